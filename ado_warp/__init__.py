@@ -1,0 +1,3 @@
+"""ado-warp: Adaptive Dynamics Orchestration for MPPI on rough terrain, in NVIDIA Warp."""
+
+__version__ = "0.1.0"

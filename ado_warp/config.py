@@ -1,0 +1,230 @@
+"""Typed settings (vehicle, map, MPPI, sim) that load from a TOML file and are validated on load.
+
+Every field carries its unit and its allowed range in the dataclass metadata; a value out of
+range, of the wrong type, or an unknown key raises :class:`ConfigError` naming the section, the
+field and the value. The defaults are the dataclass defaults below.
+
+Example::
+
+    cfg = load_config("my_run.toml")          # missing sections/fields keep their defaults
+    cfg = replace_in(cfg, "mppi", samples=256)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A setting is unknown, of the wrong type, or out of range."""
+
+
+def _f(default: Any, lo: float | None = None, hi: float | None = None, unit: str = "", doc: str = ""):
+    """A dataclass field with its allowed closed range [lo, hi] and unit in metadata."""
+    return field(default=default, metadata={"lo": lo, "hi": hi, "unit": unit, "doc": doc})
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """A 1/10-scale four-wheel-drive crawler (Axial SCX10 II class, the paper's platform type).
+
+    Numbers: Axial SCX10 II spec sheet (wheelbase 313 mm, 1.9" tyres of about 108 mm diameter,
+    RTR mass about 2.3 kg, plus about 1 kg of compute, camera and battery as on the paper's robot);
+    steering servo of 0.16 s / 60 deg (about 6.5 rad/s); a 35-turn crawler motor through a 40:1
+    gearbox gives about 2 m/s top speed and a few N m at the wheels.
+    """
+
+    wheelbase: float = _f(0.32, 0.05, 2.0, "m", "front-to-rear axle distance")
+    track: float = _f(0.25, 0.05, 2.0, "m", "left-to-right wheel distance")
+    length: float = _f(0.50, 0.05, 3.0, "m", "chassis length")
+    width: float = _f(0.28, 0.05, 2.0, "m", "chassis width")
+    mass: float = _f(3.2, 0.1, 100.0, "kg", "total mass")
+    wheel_radius: float = _f(0.055, 0.01, 0.5, "m", "tyre radius")
+    ride_height: float = _f(0.11, 0.0, 1.0, "m", "body origin above the wheel-contact plane")
+    max_steer: float = _f(0.50, 0.05, 1.2, "rad", "steering limit (front wheels)")
+    steer_rate: float = _f(6.5, 0.1, 100.0, "rad/s", "steering servo rate limit")
+    max_speed: float = _f(2.0, 0.1, 20.0, "m/s", "forward speed limit")
+    min_speed: float = _f(-1.0, -20.0, 0.0, "m/s", "reverse speed limit (negative)")
+    wheel_torque: float = _f(1.2, 0.01, 100.0, "N m", "peak drive torque per wheel")
+    suspension_travel: float = _f(0.03, 0.0, 0.3, "m", "suspension travel each way")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """The robot-centric 2.5D elevation map."""
+
+    size: float = _f(6.4, 0.5, 100.0, "m", "side of the square window centred on the robot")
+    resolution: float = _f(0.05, 0.005, 1.0, "m", "cell side")
+    measurement_std: float = _f(0.01, 1e-5, 1.0, "m", "height noise of one depth return")
+    max_variance: float = _f(0.04, 1e-6, 100.0, "m^2", "cells above this variance count as unknown")
+    recentre_cells: int = _f(4, 1, 1000, "cells", "recentre once the robot is this far off centre")
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """MPPI (paper Sec. III-A, V-A2) and its critics."""
+
+    samples: int = _f(2000, 1, 1_000_000, "", "K, sampled control sequences")
+    horizon: int = _f(30, 1, 1000, "steps", "H, model steps per rollout")
+    dt: float = _f(0.15, 1e-3, 2.0, "s", "model step")
+    rate_hz: float = _f(50.0, 0.1, 1000.0, "Hz", "control rate")
+    temperature: float = _f(1.0, 1e-6, 1e6, "", "lambda, softmax temperature")
+    sigma_speed: float = _f(0.4, 0.0, 10.0, "m/s", "noise std of the speed command")
+    sigma_steer: float = _f(0.25, 0.0, 2.0, "rad", "noise std of the steering command")
+    noise_smoothing: float = _f(0.6, 0.0, 0.99, "", "AR(1) coefficient of the noise over the horizon")
+    seed: int = _f(0, 0, 2**31 - 1, "", "base seed; cycle c uses seed + c")
+    target_speed: float = _f(1.2, 0.0, 20.0, "m/s", "preferred cruise speed")
+    # critics (weight 0 disables one)
+    w_path: float = _f(4.0, 0.0, 1e6, "1/m^2", "squared distance to the global path")
+    w_speed: float = _f(0.5, 0.0, 1e6, "s^2/m^2", "squared deviation from target speed")
+    w_progress: float = _f(6.0, 0.0, 1e6, "1/m", "terminal distance-to-goal along the path")
+    w_attitude: float = _f(8.0, 0.0, 1e6, "1/rad^2", "squared roll and pitch")
+    rollover_limit: float = _f(0.6, 0.05, 1.5, "rad", "|roll| or |pitch| above this is a crash")
+    crash_cost: float = _f(1e4, 0.0, 1e9, "", "cost added per step past a hard limit")
+    w_unknown: float = _f(2.0, 0.0, 1e6, "", "per step on cells the map does not know")
+    max_step_height: float = _f(0.08, 0.0, 2.0, "m", "wheel-contact height spread above this is untraversable")
+    w_control: float = _f(0.05, 0.0, 1e6, "", "squared change of the command between steps")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The closed-loop simulation (the stand-in for the robot)."""
+
+    course: str = _f("default", doc="course name or a course file path")
+    seed: int = _f(0, 0, 2**31 - 1, "", "course and world seed")
+    timestep: float = _f(0.002, 1e-4, 0.02, "s", "physics step")
+    pose_rate_hz: float = _f(50.0, 1.0, 1000.0, "Hz", "ground-truth pose rate (motion capture)")
+    camera_rate_hz: float = _f(10.0, 0.1, 100.0, "Hz", "depth camera rate")
+    camera_width: int = _f(64, 4, 4096, "px", "depth image width")
+    camera_height: int = _f(48, 4, 4096, "px", "depth image height")
+    camera_fov: float = _f(75.0, 10.0, 170.0, "deg", "horizontal field of view (Azure Kinect NFOV)")
+    camera_max_range: float = _f(4.0, 0.1, 50.0, "m", "depth range")
+    max_time: float = _f(60.0, 1.0, 3600.0, "s", "give up after this much simulated time")
+    goal_tolerance: float = _f(0.35, 0.01, 10.0, "m", "goal reached within this distance")
+    stuck_time: float = _f(4.0, 0.5, 600.0, "s", "stuck when it moved < stuck_distance in this time")
+    stuck_distance: float = _f(0.1, 0.0, 10.0, "m", "see stuck_time")
+    rollover_angle: float = _f(1.2, 0.1, 3.1, "rad", "|roll| or |pitch| above this is a rollover")
+
+
+@dataclass(frozen=True)
+class Config:
+    """All settings of a run."""
+
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    mppi: MPPIConfig = field(default_factory=MPPIConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+_SECTION_TYPES = {"vehicle": VehicleConfig, "map": MapConfig, "mppi": MPPIConfig, "sim": SimConfig}
+
+
+def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
+    """Type- and range-check one value; return it converted to the field's type."""
+    name = f"{section}.{f.name}"
+    default = f.default
+    if isinstance(value, bool):
+        raise ConfigError(f"{name} = {value!r}: expected a {type(default).__name__}, not a boolean")
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} = {value!r}: expected a string")
+        return value
+    if isinstance(default, int):
+        if not isinstance(value, int):
+            raise ConfigError(f"{name} = {value!r}: expected an integer")
+    elif isinstance(default, float):
+        if not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} = {value!r}: expected a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{name} = {value!r}: must be finite")
+    lo, hi, unit = f.metadata.get("lo"), f.metadata.get("hi"), f.metadata.get("unit", "")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{name} = {value!r} is out of range [{lo}, {hi}] {unit}".rstrip())
+    return value
+
+
+def make_section(section: str, values: dict[str, Any] | None = None, base: Any = None):
+    """Build one validated section from a dict of overrides.
+
+    Args:
+        section: "vehicle", "map", "mppi" or "sim".
+        values: field overrides; unknown keys raise :class:`ConfigError`.
+        base: section object whose values are the starting point (defaults if None).
+    """
+    cls = _SECTION_TYPES.get(section)
+    if cls is None:
+        raise ConfigError(f"unknown config section [{section}]; known: {sorted(_SECTION_TYPES)}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    current = {n: getattr(base, n) for n in fields} if base is not None else {}
+    for key, value in (values or {}).items():
+        if key not in fields:
+            raise ConfigError(f"unknown setting {section}.{key}; known: {sorted(fields)}")
+        current[key] = value
+    checked = {k: _check_value(section, fields[k], v) for k, v in current.items()}
+    obj = cls(**checked)
+    _check_section(section, obj)
+    return obj
+
+
+def _check_section(section: str, obj: Any) -> None:
+    """Checks that involve more than one field."""
+    if section == "map":
+        cells = obj.size / obj.resolution
+        if cells > 4096:
+            raise ConfigError(f"map.size / map.resolution = {cells:.0f} cells per side; at most 4096")
+    if section == "vehicle" and obj.wheelbase > obj.length:
+        raise ConfigError(f"vehicle.wheelbase = {obj.wheelbase} is longer than vehicle.length = {obj.length}")
+
+
+def make_config(**sections: dict[str, Any]) -> Config:
+    """Build a validated :class:`Config` from per-section dicts, e.g. ``make_config(mppi={"samples": 64})``."""
+    for name in sections:
+        if name not in _SECTION_TYPES:
+            raise ConfigError(f"unknown config section [{name}]; known: {sorted(_SECTION_TYPES)}")
+    return Config(**{name: make_section(name, sections.get(name)) for name in _SECTION_TYPES})
+
+
+def replace_in(cfg: Config, section: str, **values: Any) -> Config:
+    """Copy of ``cfg`` with some fields of one section changed (validated)."""
+    new = make_section(section, values, base=getattr(cfg, section))
+    return dataclasses.replace(cfg, **{section: new})
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load and validate settings from a TOML file (None: the built-in defaults).
+
+    Sections and fields missing from the file keep their defaults.
+
+    Raises:
+        FileNotFoundError: the file does not exist (the message names the path).
+        ConfigError: a table, key or value is invalid (the message names it).
+    """
+    if path is None:
+        return Config()
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    for key, value in data.items():
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: top-level key {key!r} must be a [table]; known: {sorted(_SECTION_TYPES)}")
+    return make_config(**data)
+
+
+def config_to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """Plain nested dict of a config (for logs)."""
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,20 @@
+"""State/control indices of :mod:`ado_warp.state` as Warp compile-time constants."""
+
+import warp as wp
+
+from ado_warp import state as _s
+
+X = wp.constant(_s.X)
+Y = wp.constant(_s.Y)
+Z = wp.constant(_s.Z)
+ROLL = wp.constant(_s.ROLL)
+PITCH = wp.constant(_s.PITCH)
+YAW = wp.constant(_s.YAW)
+VX = wp.constant(_s.VX)
+VY = wp.constant(_s.VY)
+WZ = wp.constant(_s.WZ)
+NX = wp.constant(_s.NX)
+
+SPEED = wp.constant(_s.SPEED)
+STEER = wp.constant(_s.STEER)
+NU = wp.constant(_s.NU)

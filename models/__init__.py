@@ -1,0 +1,1 @@
+"""The dynamics-model library (installed as ``ado_warp.models``)."""
