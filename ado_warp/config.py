@@ -51,6 +51,7 @@ class VehicleConfig:
     mass: float = _f(3.2, 0.1, 100.0, "kg", "total mass")
     wheel_radius: float = _f(0.055, 0.01, 0.5, "m", "tyre radius")
     ride_height: float = _f(0.11, 0.0, 1.0, "m", "body origin above the wheel-contact plane")
+    clearance: float = _f(0.07, 0.0, 1.0, "m", "lowest chassis point above the wheel-contact plane")
     max_steer: float = _f(0.50, 0.05, 1.2, "rad", "steering limit (front wheels)")
     steer_rate: float = _f(6.5, 0.1, 100.0, "rad/s", "steering servo rate limit")
     max_speed: float = _f(2.0, 0.1, 20.0, "m/s", "forward speed limit")

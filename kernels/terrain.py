@@ -1,0 +1,303 @@
+"""Elevation-map kernels: bilinear height lookup, wheel-contact plane fit, map update, recentring.
+
+Grid convention (as in :mod:`ado_warp.course`): ``heights[iy, ix]`` is the height [m] of the cell
+centred at world ``origin + (ix, iy) * resolution``. Unknown cells hold NaN.
+
+The map metadata lives in a one-element array of :class:`MapMeta` so that a captured CUDA graph
+reads the *current* origin after a recentring step (a struct passed by value would be frozen into
+the graph).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+vec5 = wp.types.vector(length=5, dtype=wp.float32)
+"""Plane-fit result: (z_body [m], roll [rad], pitch [rad], twist [m], known fraction [0..1])."""
+
+PLANE_Z = wp.constant(0)
+PLANE_ROLL = wp.constant(1)
+PLANE_PITCH = wp.constant(2)
+PLANE_TWIST = wp.constant(3)
+PLANE_KNOWN = wp.constant(4)
+
+
+@wp.struct
+class MapMeta:
+    """Placement of a height grid in the world.
+
+    Attributes:
+        origin: world (x, y) of the centre of cell [0, 0] [m].
+        resolution: cell side [m].
+        nx: cells along x (columns).
+        ny: cells along y (rows).
+    """
+
+    origin: wp.vec2
+    resolution: float
+    nx: int
+    ny: int
+
+
+@wp.struct
+class VehicleGeom:
+    """Vehicle geometry used by models and critics (from :class:`ado_warp.config.VehicleConfig`).
+
+    Attributes:
+        wheelbase: front-to-rear axle distance [m]; axles at +-wheelbase/2 from the body origin.
+        track: left-to-right wheel distance [m].
+        ride_height: body origin above the wheel-contact plane [m].
+        clearance: ground clearance under the chassis centre [m].
+        length: chassis length [m].
+        max_steer: steering limit [rad].
+    """
+
+    wheelbase: float
+    track: float
+    ride_height: float
+    clearance: float
+    length: float
+    max_steer: float
+
+
+def vehicle_geom(vehicle) -> VehicleGeom:
+    """:class:`VehicleGeom` from a vehicle config (any object with the VehicleConfig attributes)."""
+    g = VehicleGeom()
+    g.wheelbase = float(vehicle.wheelbase)
+    g.track = float(vehicle.track)
+    g.ride_height = float(vehicle.ride_height)
+    g.clearance = float(vehicle.clearance)
+    g.length = float(vehicle.length)
+    g.max_steer = float(vehicle.max_steer)
+    return g
+
+
+@wp.func
+def height_bilinear(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, x: float, y: float, fallback: float) -> wp.vec2:
+    """Bilinear height at world (x, y), clamped at the border, skipping unknown (NaN) corners.
+
+    Returns:
+        (height [m], known weight in [0, 1]). Known corners are re-weighted to sum to one; when
+        all four corners are unknown the height is ``fallback`` and the weight is 0.
+    """
+    fx = wp.clamp((x - meta.origin[0]) / meta.resolution, 0.0, float(meta.nx - 1))
+    fy = wp.clamp((y - meta.origin[1]) / meta.resolution, 0.0, float(meta.ny - 1))
+    ix = wp.min(int(wp.floor(fx)), meta.nx - 2)
+    iy = wp.min(int(wp.floor(fy)), meta.ny - 2)
+    tx = fx - float(ix)
+    ty = fy - float(iy)
+    acc = float(0.0)
+    wsum = float(0.0)
+    for c in range(4):
+        dx = c % 2
+        dy = c // 2
+        w = wp.where(dx == 1, tx, 1.0 - tx) * wp.where(dy == 1, ty, 1.0 - ty)
+        h = heights[iy + dy, ix + dx]
+        if wp.isfinite(h):
+            acc += w * h
+            wsum += w
+    if wsum > 1.0e-6:
+        return wp.vec2(acc / wsum, wsum)
+    return wp.vec2(fallback, 0.0)
+
+
+@wp.func
+def plane_fit(
+    heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float, fallback: float
+) -> vec5:
+    """Least-squares plane through the four wheel contacts of a vehicle at (x, y, yaw).
+
+    The contacts sit at (+-wheelbase/2, +-track/2) in the yaw-aligned frame. For this symmetric
+    layout the least-squares normal equations decouple, giving the exact solution
+    ``c = mean(h)``, ``a = (h_fl + h_fr - h_rl - h_rr) / (2 wheelbase)`` (slope along the heading),
+    ``b = (h_fl - h_fr + h_rl - h_rr) / (2 track)`` (slope to the left), and the residual
+    ``twist = (h_fl - h_fr - h_rl + h_rr) / 4`` at every contact (+-).
+
+    With body axes R = Rz(yaw) Ry(pitch) Rx(roll) and body z along the plane normal
+    n ~ (-a, -b, 1): pitch = -atan(a), roll = atan(b cos(pitch)), and the body origin, ride_height
+    along the normal above the plane, is at z = c + ride_height * sqrt(1 + a^2 + b^2).
+
+    Returns:
+        vec5 (z [m], roll [rad], pitch [rad], twist [m], known fraction of the contacts [0..1]).
+    """
+    cy = wp.cos(yaw)
+    sy = wp.sin(yaw)
+    hl = 0.5 * geom.wheelbase
+    hw = 0.5 * geom.track
+    # front-left, front-right, rear-left, rear-right
+    fl = height_bilinear(heights, meta, x + cy * hl - sy * hw, y + sy * hl + cy * hw, fallback)
+    fr = height_bilinear(heights, meta, x + cy * hl + sy * hw, y + sy * hl - cy * hw, fallback)
+    rl = height_bilinear(heights, meta, x - cy * hl - sy * hw, y - sy * hl + cy * hw, fallback)
+    rr = height_bilinear(heights, meta, x - cy * hl + sy * hw, y - sy * hl - cy * hw, fallback)
+    c = 0.25 * (fl[0] + fr[0] + rl[0] + rr[0])
+    a = (fl[0] + fr[0] - rl[0] - rr[0]) / (2.0 * geom.wheelbase)
+    b = (fl[0] - fr[0] + rl[0] - rr[0]) / (2.0 * geom.track)
+    twist = 0.25 * (fl[0] - fr[0] - rl[0] + rr[0])
+    pitch = -wp.atan(a)
+    roll = wp.atan(b * wp.cos(pitch))
+    z = c + geom.ride_height * wp.sqrt(1.0 + a * a + b * b)
+    known = 0.25 * (fl[1] + fr[1] + rl[1] + rr[1])
+    return vec5(z, roll, pitch, twist, known)
+
+
+@wp.kernel
+def sample_heights_kernel(
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    points: wp.array(dtype=wp.vec2),
+    fallback: float,
+    # Out:
+    height_out: wp.array(dtype=wp.vec2),
+):
+    """Bilinear lookup at many points: height_out[i] = (height [m], known weight)."""
+    i = wp.tid()
+    p = points[i]
+    height_out[i] = height_bilinear(heights, meta[0], p[0], p[1], fallback)
+
+
+@wp.kernel
+def plane_fit_kernel(
+    # Params:
+    geom: VehicleGeom,
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    poses: wp.array(dtype=wp.vec3),
+    fallback: float,
+    # Out:
+    fit_out: wp.array(dtype=vec5),
+):
+    """Plane fit at many (x [m], y [m], yaw [rad]) poses; see :func:`plane_fit`."""
+    i = wp.tid()
+    p = poses[i]
+    fit_out[i] = plane_fit(heights, meta[0], geom, p[0], p[1], p[2], fallback)
+
+
+@wp.kernel
+def accumulate_points_kernel(
+    # In:
+    points: wp.array(dtype=wp.vec3),
+    meta: wp.array(dtype=MapMeta),
+    # Out:
+    sum_out: wp.array2d(dtype=wp.float32),
+    count_out: wp.array2d(dtype=wp.int32),
+):
+    """Bin world points into cells: sums of z [m] and counts (cells outside the window are dropped)."""
+    i = wp.tid()
+    p = points[i]
+    if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])):
+        return
+    m = meta[0]
+    ix = int(wp.floor((p[0] - m.origin[0]) / m.resolution + 0.5))
+    iy = int(wp.floor((p[1] - m.origin[1]) / m.resolution + 0.5))
+    if ix < 0 or iy < 0 or ix >= m.nx or iy >= m.ny:
+        return
+    wp.atomic_add(sum_out, iy, ix, p[2])
+    wp.atomic_add(count_out, iy, ix, 1)
+
+
+@wp.kernel
+def fuse_cells_kernel(
+    # Params:
+    measurement_var: float,
+    # In:
+    sums: wp.array2d(dtype=wp.float32),
+    counts: wp.array2d(dtype=wp.int32),
+    # Out:
+    heights_out: wp.array2d(dtype=wp.float32),
+    variance_out: wp.array2d(dtype=wp.float32),
+):
+    """Fuse the binned measurement of each cell into the map (scalar Kalman update).
+
+    A cell with n returns of mean z gets a measurement of variance measurement_var / n; an unknown
+    cell takes it as is, a known one blends by the ratio of variances.
+    """
+    iy, ix = wp.tid()
+    n = counts[iy, ix]
+    if n == 0:
+        return
+    z = sums[iy, ix] / float(n)
+    r = measurement_var / float(n)
+    h = heights_out[iy, ix]
+    v = variance_out[iy, ix]
+    if wp.isfinite(h) and wp.isfinite(v):
+        k = v / (v + r)
+        heights_out[iy, ix] = h + k * (z - h)
+        variance_out[iy, ix] = (1.0 - k) * v
+    else:
+        heights_out[iy, ix] = z
+        variance_out[iy, ix] = r
+
+
+@wp.kernel
+def footprint_kernel(
+    # Params:
+    geom: VehicleGeom,
+    width: float,
+    variance: float,
+    # In:
+    meta: wp.array(dtype=MapMeta),
+    pose: wp.array(dtype=wp.float32),
+    # Out:
+    heights_out: wp.array2d(dtype=wp.float32),
+    variance_out: wp.array2d(dtype=wp.float32),
+):
+    """Fill *unknown* cells under the vehicle footprint from its own pose (proprioceptive update).
+
+    The ground under the chassis is the wheel-contact plane implied by the pose (x, y, z, roll,
+    pitch, yaw in the state layout): origin minus ride_height along the body normal.
+    """
+    iy, ix = wp.tid()
+    if wp.isfinite(heights_out[iy, ix]):
+        return
+    m = meta[0]
+    cx = m.origin[0] + float(ix) * m.resolution - pose[0]
+    cy = m.origin[1] + float(iy) * m.resolution - pose[1]
+    yaw = pose[5]
+    fwd = wp.cos(yaw) * cx + wp.sin(yaw) * cy
+    left = -wp.sin(yaw) * cx + wp.cos(yaw) * cy
+    if wp.abs(fwd) > 0.5 * geom.length or wp.abs(left) > 0.5 * width:
+        return
+    roll = pose[3]
+    pitch = pose[4]
+    # plane slopes along heading / left from pitch = -atan(a), roll = atan(b cos(pitch))
+    a = -wp.tan(pitch)
+    b = wp.tan(roll) / wp.cos(pitch)
+    c = pose[2] - geom.ride_height * wp.sqrt(1.0 + a * a + b * b)
+    heights_out[iy, ix] = c + a * fwd + b * left
+    variance_out[iy, ix] = variance
+
+
+@wp.kernel
+def shift_grid_kernel(
+    # Params:
+    di: int,
+    dj: int,
+    fill: float,
+    # In:
+    src: wp.array2d(dtype=wp.float32),
+    # Out:
+    dst_out: wp.array2d(dtype=wp.float32),
+):
+    """dst[iy, ix] = src[iy + di, ix + dj], ``fill`` where that falls outside the grid."""
+    iy, ix = wp.tid()
+    sy = iy + di
+    sx = ix + dj
+    if sy < 0 or sx < 0 or sy >= src.shape[0] or sx >= src.shape[1]:
+        dst_out[iy, ix] = fill
+    else:
+        dst_out[iy, ix] = src[sy, sx]
+
+
+@wp.kernel
+def count_known_kernel(
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    # Out:
+    count_out: wp.array(dtype=wp.int32),
+):
+    """count_out[0] += number of finite cells."""
+    iy, ix = wp.tid()
+    if wp.isfinite(heights[iy, ix]):
+        wp.atomic_add(count_out, 0, 1)

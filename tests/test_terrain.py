@@ -1,0 +1,252 @@
+"""Terrain kernels against NumPy float64 references: bilinear lookup, plane fit, map updates."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from ado_warp.config import MapConfig, VehicleConfig
+from ado_warp.kernels import terrain as tk
+from ado_warp.terrain import TerrainMap
+
+# float32 kernels vs float64 references on heights of O(1 m): a few ulp of 1 m
+ATOL_H = 2e-6
+ATOL_ANGLE = 2e-6
+
+
+def make_meta(origin, res, nx, ny, device):
+    m = tk.MapMeta()
+    m.origin = wp.vec2(*origin)
+    m.resolution = res
+    m.nx = nx
+    m.ny = ny
+    return wp.array([m], dtype=tk.MapMeta, device=device)
+
+
+def bilinear_ref(h, origin, res, x, y, fallback):
+    """float64 reference of height_bilinear: clamp, skip NaN corners, renormalise."""
+    ny, nx = h.shape
+    fx = np.clip((x - origin[0]) / res, 0, nx - 1)
+    fy = np.clip((y - origin[1]) / res, 0, ny - 1)
+    ix, iy = min(int(np.floor(fx)), nx - 2), min(int(np.floor(fy)), ny - 2)
+    tx, ty = fx - ix, fy - iy
+    acc = wsum = 0.0
+    for dy in (0, 1):
+        for dx in (0, 1):
+            w = (tx if dx else 1 - tx) * (ty if dy else 1 - ty)
+            v = h[iy + dy, ix + dx]
+            if np.isfinite(v):
+                acc += w * v
+                wsum += w
+    return (acc / wsum, wsum) if wsum > 1e-6 else (fallback, 0.0)
+
+
+def run_bilinear(h, origin, res, pts, fallback, device):
+    ny, nx = h.shape
+    out = wp.zeros(len(pts), dtype=wp.vec2, device=device)
+    wp.launch(
+        tk.sample_heights_kernel,
+        dim=len(pts),
+        inputs=[wp.array(h, dtype=wp.float32, device=device), make_meta(origin, res, nx, ny, device),
+                wp.array(pts, dtype=wp.vec2, device=device), fallback],
+        outputs=[out],
+        device=device,
+    )
+    return out.numpy()
+
+
+def test_bilinear_random_maps_match_reference(device, rng):
+    for trial in range(3):
+        ny, nx = rng.integers(3, 20, size=2)
+        h = rng.normal(0, 0.3, size=(ny, nx)).astype(np.float32)
+        origin, res = rng.uniform(-3, 3, size=2), rng.uniform(0.02, 0.3)
+        pts = np.stack([rng.uniform(origin[0] - 0.5, origin[0] + nx * res + 0.5, 200),
+                        rng.uniform(origin[1] - 0.5, origin[1] + ny * res + 0.5, 200)], 1).astype(np.float32)
+        got = run_bilinear(h, origin, res, pts, 0.0, device)
+        ref = np.array([bilinear_ref(h.astype(np.float64), origin, res, *p, 0.0) for p in pts.astype(np.float64)])
+        # tolerance: the query point is float32, so fx carries ~1e-7 relative error times the slope
+        np.testing.assert_allclose(got, ref, atol=5e-5)
+
+
+def test_bilinear_exact_at_cell_centres_and_midpoints(device):
+    h = np.array([[0.0, 1.0], [2.0, 4.0]], dtype=np.float32)
+    pts = np.array([[0, 0], [1, 0], [0, 1], [1, 1], [0.5, 0.5], [0.25, 0.0]], dtype=np.float32)
+    got = run_bilinear(h, (0.0, 0.0), 1.0, pts, -9.0, device)
+    # centre (0.5, 0.5): (0 + 1 + 2 + 4) / 4 = 1.75; (0.25, 0): 0.75 * 0 + 0.25 * 1 = 0.25
+    np.testing.assert_allclose(got[:, 0], [0, 1, 2, 4, 1.75, 0.25], atol=ATOL_H)
+    np.testing.assert_allclose(got[:, 1], 1.0, atol=ATOL_H)
+
+
+def test_bilinear_clamps_at_border(device):
+    h = np.arange(12, dtype=np.float32).reshape(3, 4)
+    pts = np.array([[-5, -5], [10, 10], [-1, 1], [1.5, 7]], dtype=np.float32)
+    got = run_bilinear(h, (0.0, 0.0), 1.0, pts, 0.0, device)
+    # clamped to corners / edges: (0,0)->0, (3,2)->11, (0,1)->4, (1.5,2)->(9+10)/2 = 9.5 (row 2 is 8..11)
+    np.testing.assert_allclose(got[:, 0], [0, 11, 4, 9.5], atol=ATOL_H)
+
+
+def test_bilinear_skips_nan_cells_and_falls_back(device):
+    h = np.array([[1.0, np.nan], [3.0, np.nan]], dtype=np.float32)
+    pts = np.array([[0.5, 0.5], [1.0, 0.0], [0.25, 0.0]], dtype=np.float32)
+    got = run_bilinear(h, (0.0, 0.0), 1.0, pts, -7.0, device)
+    # (0.5,0.5): known corners 1 and 3 with weight 0.25 each -> mean 2, weight 0.5
+    # (1,0): only the NaN corner has weight -> fallback -7, weight 0
+    # (0.25,0): weights 0.75 (h=1) known, 0.25 unknown -> 1.0, weight 0.75
+    np.testing.assert_allclose(got, [[2.0, 0.5], [-7.0, 0.0], [1.0, 0.75]], atol=ATOL_H)
+    assert np.all(np.isfinite(got))
+
+
+def plane_fit_ref(height_fn, geom, x, y, yaw):
+    """float64 reference: numpy lstsq plane through the four contacts, then angles from the normal."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    offs = [(geom.wheelbase / 2, geom.track / 2), (geom.wheelbase / 2, -geom.track / 2),
+            (-geom.wheelbase / 2, geom.track / 2), (-geom.wheelbase / 2, -geom.track / 2)]
+    P = np.array([[x + c * f - s * l, y + s * f + c * l] for f, l in offs])
+    z = np.array([height_fn(px, py) for px, py in P])
+    A = np.c_[P - [x, y], np.ones(4)]
+    (gx, gy, c0), *_ = np.linalg.lstsq(A, z, rcond=None)
+    n = np.array([-gx, -gy, 1.0]) / np.linalg.norm([-gx, -gy, 1.0])
+    # body z = Rz(yaw) Ry(pitch) Rx(roll) e3 = n  ->  in the yaw frame: (cos r sin p, -sin r, cos r cos p)
+    nb = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) @ n
+    roll = -np.arcsin(nb[1])
+    pitch = np.arctan2(nb[0], nb[2])
+    return c0 + geom.ride_height / n[2], roll, pitch
+
+
+GEOM_CFG = VehicleConfig()
+
+
+@pytest.mark.parametrize("gx,gy", [(0.2, 0.0), (-0.2, 0.0), (0.0, 0.3), (0.0, -0.3), (0.15, -0.25)])
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
+def test_plane_fit_on_analytic_planes(device, gx, gy, yaw):
+    """On z = 0.1 + gx x + gy y the fit is exact; check against the lstsq reference and by hand."""
+    geom = tk.vehicle_geom(GEOM_CFG)
+    res, n = 0.05, 81
+    origin = (-2.0, -2.0)
+    xs = origin[0] + np.arange(n) * res
+    ys = origin[1] + np.arange(n) * res
+    X, Y = np.meshgrid(xs, ys)
+    plane = lambda x, y: 0.1 + gx * x + gy * y  # noqa: E731
+    h = plane(X, Y).astype(np.float32)
+    x, y = 0.13, -0.21
+    out = wp.zeros(1, dtype=tk.vec5, device=device)
+    wp.launch(tk.plane_fit_kernel, dim=1,
+              inputs=[geom, wp.array(h, device=device), make_meta(origin, res, n, n, device),
+                      wp.array([wp.vec3(x, y, yaw)], dtype=wp.vec3, device=device), 0.0],
+              outputs=[out], device=device)
+    z, roll, pitch, twist, known = out.numpy()[0]
+    zr, rr, pr = plane_fit_ref(plane, GEOM_CFG, x, y, yaw)
+    # bilinear interpolation of a plane is exact, so only float32 rounding remains
+    assert z == pytest.approx(zr, abs=1e-5)
+    assert roll == pytest.approx(rr, abs=1e-5)
+    assert pitch == pytest.approx(pr, abs=1e-5)
+    assert twist == pytest.approx(0.0, abs=1e-5)
+    assert known == pytest.approx(1.0)
+    # by hand: slope along the heading a = gx cos(yaw) + gy sin(yaw); nose-up slope -> negative pitch
+    a = gx * np.cos(yaw) + gy * np.sin(yaw)
+    b = -gx * np.sin(yaw) + gy * np.cos(yaw)
+    assert pitch == pytest.approx(-np.arctan(a), abs=1e-5)
+    assert roll == pytest.approx(np.arctan(b * np.cos(np.arctan(a))), abs=1e-5)
+    assert np.sign(roll) == np.sign(b) or abs(b) < 1e-9
+
+
+def test_plane_fit_known_tilt_by_hand(device):
+    """A 10 deg ramp rising along +x, vehicle heading +x: pitch = -10 deg, roll = 0,
+    z = 0.5 + ride_height / cos(10 deg) at x = 0 on z = 0.5 + tan(10 deg) x."""
+    geom = tk.vehicle_geom(GEOM_CFG)
+    t = math.tan(math.radians(10))
+    n, res = 41, 0.05
+    X, _ = np.meshgrid(-1 + np.arange(n) * res, -1 + np.arange(n) * res)
+    h = (0.5 + t * X).astype(np.float32)
+    out = wp.zeros(2, dtype=tk.vec5, device=device)
+    wp.launch(tk.plane_fit_kernel, dim=2,
+              inputs=[geom, wp.array(h, device=device), make_meta((-1, -1), res, n, n, device),
+                      wp.array([wp.vec3(0, 0, 0), wp.vec3(0, 0, math.pi / 2)], dtype=wp.vec3, device=device), 0.0],
+              outputs=[out], device=device)
+    r = out.numpy()
+    assert r[0, 2] == pytest.approx(-math.radians(10), abs=1e-5)
+    assert r[0, 1] == pytest.approx(0.0, abs=1e-5)
+    assert r[0, 0] == pytest.approx(0.5 + GEOM_CFG.ride_height / math.cos(math.radians(10)), abs=1e-5)
+    # heading +y on the same ramp: the ground falls to the left (+x is to the right) -> roll = -10 deg
+    assert r[1, 1] == pytest.approx(-math.radians(10), abs=1e-5)
+    assert r[1, 2] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_plane_fit_twist_and_unknown(device):
+    """A single raised contact: LS residual (twist) = dh / 4; an unknown map gives known = 0."""
+    geom = tk.vehicle_geom(GEOM_CFG)
+    n, res = 61, 0.01
+    h = np.zeros((n, n), np.float32)
+    origin = (-0.3, -0.3)
+    # raise the cell under the front-left contact (0.16, 0.125) by 0.04 m, over a 3x3 patch
+    ix, iy = round((0.16 + 0.3) / res), round((0.125 + 0.3) / res)
+    h[iy - 1:iy + 2, ix - 1:ix + 2] = 0.04
+    out = wp.zeros(2, dtype=tk.vec5, device=device)
+    unknown = np.full((n, n), np.nan, np.float32)
+    for i, grid in enumerate((h, unknown)):
+        wp.launch(tk.plane_fit_kernel, dim=1,
+                  inputs=[geom, wp.array(grid, device=device), make_meta(origin, res, n, n, device),
+                          wp.array([wp.vec3(0, 0, 0)], dtype=wp.vec3, device=device), 0.2],
+                  outputs=[out[i:i + 1]], device=device)
+    r = out.numpy()
+    assert r[0, 3] == pytest.approx(0.01, abs=1e-5)  # 0.04 / 4
+    assert r[0, 0] == pytest.approx(0.01 + GEOM_CFG.ride_height * math.sqrt(1 + (0.04 / 0.64) ** 2 + (0.04 / 0.5) ** 2), abs=1e-5)
+    assert r[1, 4] == 0.0 and r[1, 0] == pytest.approx(0.2 + GEOM_CFG.ride_height)
+
+
+def test_map_integrates_points_and_recentres(device):
+    cfg = MapConfig(size=1.0, resolution=0.1, recentre_cells=2)
+    m = TerrainMap(cfg, VehicleConfig(), centre=(0.0, 0.0), device=device)
+    assert m.known_cells() == 0
+    with pytest.raises(ValueError, match="all 100 cells are unknown"):
+        m.check_usable()
+    o = m.origin
+    # two returns in one cell (mean 0.3), one in another; one far outside the window is dropped
+    pts = np.array([[o[0], o[1], 0.2], [o[0] + 0.01, o[1], 0.4], [o[0] + 0.3, o[1] + 0.2, -0.1], [50, 50, 1.0]])
+    m.integrate_points(pts)
+    h = m.heights_numpy()
+    assert h[0, 0] == pytest.approx(0.3) and h[2, 3] == pytest.approx(-0.1)
+    assert m.known_cells() == 2
+    var = m.variance.numpy()
+    assert var[0, 0] == pytest.approx(cfg.measurement_std**2 / 2) and np.isinf(var[1, 1])
+    # a second return of 0.5 at cell (2,3) with equal variance: Kalman blend -> mean -0.1 / 0.5 = 0.2
+    m.integrate_points(np.array([[o[0] + 0.3, o[1] + 0.2, 0.5]]))
+    assert m.heights_numpy()[2, 3] == pytest.approx(0.2)
+    # recentre 3 cells along +x and 2 along +y: cell (2,3) moves to (0,0)
+    before = m.heights_numpy()
+    assert not m.recentre(m.centre + [0.1, 0.1])
+    assert m.recentre(m.centre + [0.3, 0.2])
+    after = m.heights_numpy()
+    np.testing.assert_allclose(after[0, 0], before[2, 3])
+    np.testing.assert_array_equal(np.isnan(after[-2:, :]), True)
+    np.testing.assert_allclose(m.origin, o + [0.3, 0.2])
+    assert np.isinf(m.variance.numpy()[-1, -1])
+
+
+def test_footprint_fills_unknown_cells_only(device):
+    cfg = MapConfig(size=1.0, resolution=0.05)
+    veh = VehicleConfig()
+    m = TerrainMap(cfg, veh, centre=(0.0, 0.0), device=device)
+    h = np.full((m.n, m.n), np.nan, np.float32)
+    h[0, 0] = 5.0
+    m.set_heights(h)
+    pitch = -0.1  # nose up: ground rises ahead
+    state = np.zeros(9)
+    state[2] = 0.3 + veh.ride_height * math.sqrt(1 + math.tan(pitch) ** 2)
+    state[4] = pitch
+    m.integrate_footprint(state)
+    got = m.heights_numpy()
+    assert got[0, 0] == 5.0
+    # the cell at the centre: plane height 0.3; 0.2 m ahead: 0.3 + tan(0.1) * 0.2
+    ic = round((0 - m.origin[0]) / cfg.resolution)
+    assert got[ic, ic] == pytest.approx(0.3, abs=1e-5)
+    assert got[ic, ic + 4] == pytest.approx(0.3 + math.tan(0.1) * (m.origin[0] + (ic + 4) * 0.05), abs=1e-5)
+    # outside the footprint (0.45 m to the side) stays unknown
+    assert np.isnan(got[ic + 9, ic])
+
+
+def test_map_rejects_bad_points(device):
+    m = TerrainMap(MapConfig(size=1.0, resolution=0.1), VehicleConfig(), device=device)
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\)"):
+        m.integrate_points(np.zeros((4, 2)))
