@@ -1,1 +1,24 @@
-"""The dynamics-model library (installed as ``ado_warp.models``)."""
+"""The dynamics-model library (installed as ``ado_warp.models``).
+
+``make_model(name, vehicle, dt=..., device=...)`` builds a model by its registry name.
+"""
+
+from __future__ import annotations
+
+from ado_warp.models.base import DynamicsModel
+from ado_warp.models.m1 import M1
+
+REGISTRY = {"m1": M1}
+"""Model name -> class; every class implements :class:`DynamicsModel`."""
+
+
+def make_model(name: str, vehicle, *, dt: float, device=None) -> DynamicsModel:
+    """Build the model registered as ``name`` (e.g. "m1") for a vehicle config and step dt [s]."""
+    try:
+        cls = REGISTRY[name.lower()]
+    except KeyError:
+        raise ValueError(f"unknown model {name!r}; known models: {sorted(REGISTRY)}") from None
+    return cls(vehicle, dt=dt, device=device)
+
+
+__all__ = ["DynamicsModel", "M1", "REGISTRY", "make_model"]

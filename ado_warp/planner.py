@@ -1,0 +1,254 @@
+"""MPPI planner host object: allocates once, captures one CUDA graph per model, runs a cycle.
+
+The planner knows nothing of the orchestrator: it runs the model it is given. On CUDA each model's
+whole cycle (seed, sampling, rollout, critics, weights, update) is one captured graph; the cycle
+copies the state and path window in, launches the graph and reads back the command (the only
+host synchronisation). On CPU the same kernels are launched directly.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ado_warp.config import Config
+from ado_warp.kernels import mppi as mk
+from ado_warp.kernels.terrain import vehicle_geom
+from ado_warp.state import NU, NX, STATE_NAMES
+
+PATH_WINDOW = 48
+"""Global-path points handed to the critics each cycle (the nearest one and those after it)."""
+PATH_SPACING = 0.2
+"""Spacing of the resampled global path [m]."""
+
+
+def resample_path(path_xy, spacing: float = PATH_SPACING) -> np.ndarray:
+    """Resample a polyline at fixed arc-length spacing; returns (P, 3) of (x, y, s) [m], float64."""
+    p = np.asarray(path_xy, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or len(p) < 2:
+        raise ValueError(f"path must be (P >= 2, 2) points [m], got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("path contains non-finite points")
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    if s[-1] <= 0:
+        raise ValueError("path has zero length")
+    n = max(int(math.ceil(s[-1] / spacing)) + 1, 2)
+    si = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(si, s, p[:, 0]), np.interp(si, s, p[:, 1]), si], axis=1)
+
+
+def check_state(state) -> np.ndarray:
+    """Validate a state vector (NX,) and return it as float64; names the first bad field."""
+    x = np.asarray(state, dtype=np.float64).reshape(-1)
+    if x.shape != (NX,):
+        raise ValueError(f"state must have {NX} entries {STATE_NAMES}, got shape {np.shape(state)}")
+    bad = ~np.isfinite(x)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"state.{STATE_NAMES[i]} = {x[i]} is not finite")
+    return x
+
+
+@dataclass
+class CycleResult:
+    """What one planning cycle produced.
+
+    Attributes:
+        command: (speed [m/s], steer [rad]) to apply now.
+        latency: wall time of the cycle [s] (copy in, launch, read back).
+    """
+
+    command: np.ndarray
+    latency: float
+
+
+class MPPIPlanner:
+    """MPPI over a dynamics model on a terrain map (paper Sec. III-A, V-A2).
+
+    Args:
+        cfg: settings (``cfg.mppi`` sizes and critics, ``cfg.vehicle`` bounds and geometry).
+        model: a :class:`ado_warp.models.DynamicsModel` (its ``dt`` must equal ``cfg.mppi.dt``).
+        terrain: a :class:`ado_warp.terrain.TerrainMap` on the same device.
+        device: Warp device (default: the terrain map's).
+        use_graph: capture a CUDA graph per model (default: on CUDA devices).
+    """
+
+    def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None):
+        self.cfg = cfg
+        mp = cfg.mppi
+        self.device = wp.get_device(device if device is not None else terrain.device)
+        if abs(model.dt - mp.dt) > 1e-9:
+            raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {mp.dt} s")
+        self.terrain = terrain
+        self.models = {}
+        self.graphs = {}
+        self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph)
+        self.K, self.H = mp.samples, mp.horizon
+        if self.K < 2:
+            raise ValueError(f"mppi.samples = {self.K}: need at least 2 (the nominal and a stop)")
+        d = self.device
+        self.x0 = wp.zeros(NX, dtype=wp.float32, device=d)
+        self.nominal = wp.zeros((self.H, NU), dtype=wp.float32, device=d)
+        self.controls = wp.zeros((self.K, self.H, NU), dtype=wp.float32, device=d)
+        self.states = wp.zeros((self.K, self.H, NX), dtype=wp.float32, device=d)
+        self.cost = wp.zeros(self.K, dtype=wp.float32, device=d)
+        self.critic = wp.zeros((self.K, mk.N_CRITICS), dtype=wp.float32, device=d)
+        self.weights = wp.zeros(self.K, dtype=wp.float32, device=d)
+        self.stats = wp.zeros(3, dtype=wp.float32, device=d)
+        self.command = wp.zeros(NU, dtype=wp.float32, device=d)
+        self.critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=d)
+        self.seed = wp.array([mp.seed], dtype=wp.int32, device=d)
+        self.path = wp.zeros(PATH_WINDOW, dtype=wp.vec3, device=d)
+        self.path_length = wp.zeros(1, dtype=wp.float32, device=d)
+        self._path = None
+        self._path_index = 0
+        self.geom = vehicle_geom(cfg.vehicle)
+        self.sampling = self._sampling_params()
+        self.critics = self._critic_params()
+        self.shift = 1.0 / (mp.rate_hz * mp.dt)
+        self.active = None
+        self.add_model(model)
+        self.active = model.name
+
+    # ------------------------------------------------------------- setup
+    def _sampling_params(self) -> mk.SamplingParams:
+        mp, v = self.cfg.mppi, self.cfg.vehicle
+        p = mk.SamplingParams()
+        p.sigma = wp.vec2(mp.sigma_speed, mp.sigma_steer)
+        p.smoothing = mp.noise_smoothing
+        p.u_min = wp.vec2(v.min_speed, -v.max_steer)
+        p.u_max = wp.vec2(v.max_speed, v.max_steer)
+        return p
+
+    def _critic_params(self) -> mk.CriticParams:
+        mp = self.cfg.mppi
+        c = mk.CriticParams()
+        c.w_path = mp.w_path
+        c.w_speed = mp.w_speed
+        c.target_speed = mp.target_speed
+        c.slow_radius = max(mp.target_speed * 1.0, 0.3)
+        c.w_progress = mp.w_progress
+        c.w_attitude = mp.w_attitude
+        c.rollover_limit = mp.rollover_limit
+        c.crash_cost = mp.crash_cost
+        c.max_step = mp.max_step_height
+        c.w_unknown = mp.w_unknown
+        c.w_control = mp.w_control
+        return c
+
+    def add_model(self, model) -> None:
+        """Register a model (and, on CUDA, compile and capture its cycle graph now)."""
+        if abs(model.dt - self.cfg.mppi.dt) > 1e-9:
+            raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {self.cfg.mppi.dt} s")
+        self.models[model.name] = model
+        if self.use_graph:
+            # compile every module with one real launch before capture, then restore the
+            # warm start and the noise counter that launch advanced
+            seed, nominal = self.seed.numpy().copy(), self.nominal.numpy().copy()
+            self._launch_cycle(model)
+            wp.synchronize_device(self.device)
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._launch_cycle(model)
+            self.graphs[model.name] = capture.graph
+            self.seed.assign(seed)
+            self.nominal.assign(nominal)
+
+    def set_model(self, name: str) -> None:
+        """Make a registered model the one the next cycle runs."""
+        if name not in self.models:
+            raise ValueError(f"model {name!r} is not registered with the planner; registered: {sorted(self.models)}")
+        self.active = name
+
+    def set_path(self, path_xy) -> None:
+        """Set the global path (P, 2) [m] from the robot's position to the goal."""
+        self._path = resample_path(path_xy)
+        self._path_index = 0
+        self.path_length.assign([self._path[-1, 2]])
+
+    def reset(self) -> None:
+        """Forget the warm start (nominal = standstill) and restart the noise sequence."""
+        self.nominal.zero_()
+        self.seed.assign([self.cfg.mppi.seed])
+
+    @property
+    def goal(self) -> np.ndarray:
+        """The last point of the global path (x, y) [m]."""
+        if self._path is None:
+            raise RuntimeError("no global path: call set_path first")
+        return self._path[-1, :2].copy()
+
+    # ------------------------------------------------------------- cycle
+    def _launch_cycle(self, model) -> None:
+        d = self.device
+        wp.launch(mk.advance_seed_kernel, dim=1, inputs=[self.seed], device=d)
+        wp.launch(mk.sample_controls_kernel, dim=self.K, inputs=[self.sampling, self.seed, self.nominal], outputs=[self.controls], device=d)
+        model.rollout(self.x0, self.controls, self.terrain, self.states)
+        wp.launch(
+            mk.critics_kernel,
+            dim=self.K,
+            inputs=[self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length, self.controls, self.states],
+            outputs=[self.cost, self.critic],
+            device=d,
+        )
+        wp.launch(mk.softmax_weights_kernel, dim=1, inputs=[self.cfg.mppi.temperature, self.cost], outputs=[self.weights, self.stats], device=d)
+        wp.launch(
+            mk.update_nominal_kernel,
+            dim=self.H,
+            inputs=[self.shift, self.weights, self.controls, self.critic],
+            outputs=[self.nominal, self.command, self.critic_mean],
+            device=d,
+        )
+
+    def _path_window(self, xy) -> np.ndarray:
+        """PATH_WINDOW points of the path from the one nearest to xy (never moving backwards)."""
+        p = self._path
+        lo = self._path_index
+        hi = min(len(p), lo + PATH_WINDOW)
+        i = lo + int(np.argmin(np.sum((p[lo:hi, :2] - xy) ** 2, axis=1)))
+        self._path_index = i
+        win = p[i : i + PATH_WINDOW]
+        if len(win) < PATH_WINDOW:
+            win = np.vstack([win, np.repeat(win[-1:], PATH_WINDOW - len(win), axis=0)])
+        return win
+
+    def step(self, state) -> CycleResult:
+        """Run one MPPI cycle from ``state`` (NX,) and return the command to apply now."""
+        x = check_state(state)
+        if self._path is None:
+            raise RuntimeError("no global path: call set_path first")
+        t0 = time.perf_counter()
+        self.x0.assign(x.astype(np.float32))
+        self.path.assign(self._path_window(x[:2]).astype(np.float32))
+        model = self.models[self.active]
+        if self.use_graph:
+            wp.capture_launch(self.graphs[self.active])
+        else:
+            self._launch_cycle(model)
+        cmd = self.command.numpy().astype(np.float64)
+        latency = time.perf_counter() - t0
+        if not np.all(np.isfinite(cmd)):
+            raise FloatingPointError(f"MPPI produced a non-finite command {cmd} with model {self.active}; state {x}")
+        return CycleResult(command=cmd, latency=latency)
+
+    # ------------------------------------------------------------- readouts (host syncs; for logs)
+    def critic_costs(self) -> dict[str, float]:
+        """Weighted mean cost of each critic in the last cycle."""
+        return dict(zip(mk.CRITIC_NAMES, (float(v) for v in self.critic_mean.numpy())))
+
+    def weight_stats(self) -> dict[str, float]:
+        """(min cost, softmax normaliser, effective sample size) of the last cycle."""
+        s = self.stats.numpy()
+        return {"min_cost": float(s[0]), "normaliser": float(s[1]), "ess": float(s[2])}
+
+    def nominal_plan(self) -> np.ndarray:
+        """States of sample 0 (the warm-started nominal) of the last cycle, (H, NX)."""
+        return self.states.numpy()[0].copy()
+
+    def nominal_controls(self) -> np.ndarray:
+        """The warm start for the next cycle, (H, NU)."""
+        return self.nominal.numpy().copy()

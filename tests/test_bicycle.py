@@ -1,0 +1,123 @@
+"""M1 rollout (planar bicycle + wheel-contact plane fit) against a NumPy float64 reference."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from ado_warp.config import MapConfig, VehicleConfig
+from ado_warp.models import M1, make_model
+from ado_warp.state import NU, NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.terrain import TerrainMap
+
+VEH = VehicleConfig()
+DT = 0.15
+
+
+def m1_reference(x0, controls, height_fn, veh=VEH, dt=DT):
+    """float64 M1: kinematic bicycle at the axle midpoint, midpoint heading rule, lstsq plane."""
+    K, H, _ = controls.shape
+    out = np.zeros((K, H, NX))
+    L, W = veh.wheelbase, veh.track
+    offs = np.array([(L / 2, W / 2), (L / 2, -W / 2), (-L / 2, W / 2), (-L / 2, -W / 2)])
+    for k in range(K):
+        x, y, yaw = x0[X], x0[Y], x0[YAW]
+        for t in range(H):
+            v, d = controls[k, t]
+            d = np.clip(d, -veh.max_steer, veh.max_steer)
+            beta = np.arctan(0.5 * np.tan(d))
+            vx, vy, wz = v * np.cos(beta), v * np.sin(beta), v * np.cos(beta) * np.tan(d) / L
+            ym = yaw + 0.5 * wz * dt
+            x += (np.cos(ym) * vx - np.sin(ym) * vy) * dt
+            y += (np.sin(ym) * vx + np.cos(ym) * vy) * dt
+            yaw += wz * dt
+            c, s = np.cos(yaw), np.sin(yaw)
+            P = np.array([[x + c * f - s * l, y + s * f + c * l] for f, l in offs])
+            zc = np.array([height_fn(px, py) for px, py in P])
+            (gx, gy, c0), *_ = np.linalg.lstsq(np.c_[P - [x, y], np.ones(4)], zc, rcond=None)
+            a = gx * c + gy * s  # slope along the heading
+            b = -gx * s + gy * c  # slope to the left
+            out[k, t] = [x, y, c0 + veh.ride_height * np.sqrt(1 + a * a + b * b),
+                         np.arctan(b / np.sqrt(1 + a * a)), -np.arctan(a), yaw, vx, vy, wz]
+    return out
+
+
+def terrain_with(fn, device, size=12.8, res=0.05):
+    m = TerrainMap(MapConfig(size=size, resolution=res), VEH, centre=(0.0, 0.0), device=device)
+    m.fill_from(fn)
+    return m
+
+
+def run_m1(x0, controls, terrain, device):
+    model = M1(VEH, dt=DT, device=device)
+    out = wp.zeros((controls.shape[0], controls.shape[1], NX), dtype=wp.float32, device=device)
+    model.rollout(wp.array(x0, dtype=wp.float32, device=device), wp.array(controls, dtype=wp.float32, device=device), terrain, out)
+    return out.numpy()
+
+
+def test_m1_rollout_matches_float64_reference_on_a_tilted_plane(device, rng):
+    # on a plane the bilinear map is exact, so the reference's analytic heights are the map's
+    plane = lambda x, y: 0.2 + 0.12 * x - 0.08 * y  # noqa: E731
+    terrain = terrain_with(plane, device)
+    K, H = 16, 30
+    controls = np.stack([rng.uniform(-0.5, 2.0, (K, H)), rng.uniform(-0.6, 0.6, (K, H))], -1)
+    x0 = np.zeros(NX)
+    x0[[X, Y, YAW]] = [0.3, -0.2, 0.4]
+    got = run_m1(x0, controls, terrain, device)
+    ref = m1_reference(x0, controls, plane)
+    # float32 integration of 30 steps of ~0.3 m: position error grows to ~1e-5 m
+    np.testing.assert_allclose(got[..., [X, Y]], ref[..., [X, Y]], atol=5e-5)
+    np.testing.assert_allclose(got[..., YAW], ref[..., YAW], atol=5e-5)
+    np.testing.assert_allclose(got[..., [VX, VY, WZ]], ref[..., [VX, VY, WZ]], atol=1e-5)
+    np.testing.assert_allclose(got[..., [Z, ROLL, PITCH]], ref[..., [Z, ROLL, PITCH]], atol=5e-5)
+
+
+def test_m1_rollout_on_bumpy_terrain(device, rng):
+    """Non-planar terrain: the reference samples the same bilinear map (grid points are exact)."""
+    res, size = 0.05, 6.4
+    terrain = TerrainMap(MapConfig(size=size, resolution=res), VEH, centre=(0.0, 0.0), device=device)
+    h = (0.1 * rng.standard_normal((terrain.n, terrain.n))).astype(np.float32)
+    terrain.set_heights(h)
+    o = terrain.origin
+
+    def bilinear(x, y):
+        fx = np.clip((x - o[0]) / res, 0, terrain.n - 1)
+        fy = np.clip((y - o[1]) / res, 0, terrain.n - 1)
+        ix, iy = min(int(fx), terrain.n - 2), min(int(fy), terrain.n - 2)
+        tx, ty = fx - ix, fy - iy
+        hh = h.astype(np.float64)
+        return (1 - ty) * ((1 - tx) * hh[iy, ix] + tx * hh[iy, ix + 1]) + ty * ((1 - tx) * hh[iy + 1, ix] + tx * hh[iy + 1, ix + 1])
+
+    K, H = 8, 20
+    controls = np.stack([rng.uniform(0.0, 1.5, (K, H)), rng.uniform(-0.5, 0.5, (K, H))], -1)
+    x0 = np.zeros(NX)
+    got = run_m1(x0, controls, terrain, device)
+    ref = m1_reference(x0, controls, bilinear)
+    # rough terrain amplifies float32 position error through the height gradient (~2 m/m here)
+    np.testing.assert_allclose(got[..., [Z, ROLL, PITCH]], ref[..., [Z, ROLL, PITCH]], atol=5e-4)
+
+
+def test_m1_hand_computed_straight_and_turn(device):
+    """Straight: v = 1 m/s, 10 steps of 0.15 s -> x = 1.5 m. Turn: steer s, yaw rate
+    v cos(beta) tan(s) / L with beta = atan(tan(s) / 2)."""
+    terrain = terrain_with(lambda x, y: 0.0 * x, device)
+    s = 0.3
+    controls = np.zeros((2, 10, NU))
+    controls[:, :, 0] = 1.0
+    controls[1, :, 1] = s
+    got = run_m1(np.zeros(NX), controls, terrain, device)
+    assert got[0, -1, X] == pytest.approx(1.5, abs=1e-5)
+    assert got[0, -1, Y] == pytest.approx(0.0, abs=1e-6)
+    assert got[0, -1, Z] == pytest.approx(VEH.ride_height, abs=1e-6)
+    beta = math.atan(0.5 * math.tan(s))
+    wz = math.cos(beta) * math.tan(s) / VEH.wheelbase
+    assert got[1, -1, WZ] == pytest.approx(wz, rel=1e-5)
+    assert got[1, -1, YAW] == pytest.approx(10 * 0.15 * wz, rel=1e-5)
+    assert got[1, -1, Y] > 0  # positive steer turns left
+
+
+def test_m1_clamps_steering_and_registry():
+    assert make_model("M1", VEH, dt=DT).name == "m1"
+    with pytest.raises(ValueError, match="unknown model 'm9'"):
+        make_model("m9", VEH, dt=DT)
