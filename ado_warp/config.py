@@ -115,6 +115,12 @@ class SimConfig:
     stuck_time: float = _f(4.0, 0.5, 600.0, "s", "stuck when it moved < stuck_distance in this time")
     stuck_distance: float = _f(0.1, 0.0, 10.0, "m", "see stuck_time")
     rollover_angle: float = _f(1.2, 0.1, 3.1, "rad", "|roll| or |pitch| above this is a rollover")
+    # depth-camera mount on the chassis (Azure Kinect on the paper's robots: front of the roof,
+    # tilted down so the ground is seen from about 0.4 m to 3 m ahead)
+    camera_pitch: float = _f(20.0, -10.0, 80.0, "deg", "camera tilt below the chassis x axis")
+    camera_offset_x: float = _f(0.2, -1.0, 1.0, "m", "camera ahead of the body origin (body x)")
+    camera_offset_z: float = _f(0.2, -0.5, 1.0, "m", "camera above the body origin (body z)")
+    settle_time: float = _f(0.4, 0.0, 5.0, "s", "physics run at reset so the suspension is loaded")
 
 
 @dataclass(frozen=True)
@@ -135,7 +141,7 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
     name = f"{section}.{f.name}"
     default = f.default
     if isinstance(value, bool):
-        raise ConfigError(f"{name} = {value!r}: expected a {type(default).__name__}, not a boolean")
+        raise ConfigError(f"{name} = {value!r}: expected {type(default).__name__}, not a boolean")
     if isinstance(default, str):
         if not isinstance(value, str):
             raise ConfigError(f"{name} = {value!r}: expected a string")

@@ -1,0 +1,23 @@
+"""Benchmark fixtures: devices, and sizes of the paper's planner (K = 2000, H = 30)."""
+
+import pytest
+import warp as wp
+
+wp.config.quiet = True
+wp.init()
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+K_FULL = 2000
+H_FULL = 30
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    """Warp device name: "cpu", and "cuda:0" when present."""
+    return request.param
+
+
+def device_info(device: str) -> dict:
+    """extra_info for a benchmark record: device and its name."""
+    d = wp.get_device(device)
+    return {"device": str(d), "device_name": d.name, "warp": wp.config.version}

@@ -1,0 +1,57 @@
+"""Typed settings: TOML loading and validation with errors that name the field and the value."""
+
+import pytest
+
+from ado_warp.config import Config, ConfigError, load_config, make_config, replace_in
+
+
+def write(tmp_path, text):
+    p = tmp_path / "run.toml"
+    p.write_text(text)
+    return p
+
+
+def test_defaults_and_partial_file(tmp_path):
+    assert load_config() == Config()
+    cfg = load_config(write(tmp_path, "[mppi]\nsamples = 64\ntemperature = 2\n[sim]\ncourse = 'flat'\n"))
+    assert cfg.mppi.samples == 64 and cfg.mppi.temperature == 2.0 and isinstance(cfg.mppi.temperature, float)
+    assert cfg.sim.course == "flat"
+    assert cfg.vehicle == Config().vehicle
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("[mppi]\nsamples = 0\n", r"mppi.samples = 0 is out of range \[1, 1000000\]"),
+        ("[mppi]\ndt = -0.1\n", r"mppi.dt = -0.1 is out of range"),
+        ("[vehicle]\nmax_steer = 'wide'\n", r"vehicle.max_steer = 'wide': expected a number"),
+        ("[mppi]\nsamples = 2.5\n", r"mppi.samples = 2.5: expected an integer"),
+        ("[mppi]\nsamples = true\n", r"mppi.samples = True: expected int, not a boolean"),
+        ("[mppi]\nsamplez = 5\n", r"unknown setting mppi.samplez"),
+        ("[planner]\nx = 1\n", r"unknown config section \[planner\]"),
+        ("[map]\nsize = 100.0\nresolution = 0.005\n", r"20000 cells per side"),
+        ("[vehicle]\nwheelbase = 0.6\nlength = 0.5\n", r"vehicle.wheelbase = 0.6 is longer than vehicle.length = 0.5"),
+        ("mppi = 3\n", r"top-level key 'mppi' must be a \[table\]"),
+        ("[mppi\n", r"not valid TOML"),
+    ],
+)
+def test_bad_values_name_the_field(tmp_path, text, match):
+    with pytest.raises(ConfigError, match=match):
+        load_config(write(tmp_path, text))
+
+
+def test_nan_is_rejected():
+    with pytest.raises(ConfigError, match=r"mppi.temperature = nan: must be finite"):
+        make_config(mppi={"temperature": float("nan")})
+
+
+def test_missing_file_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="config file not found: .*nope.toml"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_replace_in_validates():
+    cfg = replace_in(Config(), "mppi", samples=128)
+    assert cfg.mppi.samples == 128 and cfg.mppi.horizon == 30
+    with pytest.raises(ConfigError, match="mppi.horizon = 0"):
+        replace_in(cfg, "mppi", horizon=0)
