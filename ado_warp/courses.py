@@ -1,0 +1,779 @@
+"""Courses for the simulated world: procedural mixed terrain, small test courses, and loaders.
+
+Every function returns an :class:`ado_warp.course.Course` whose cell ``[0, 0]`` is centred at world
+``(0, 0)``, so a course of side ``size`` spans ``[0, size] x [0, size]`` (cell centres).
+
+* :func:`make_mixed_course` builds a seedable course like the paper's 8 x 8 m indoor testbed
+  (Sec. VI-A): regions of sand, stone dust, rock, concrete and grass with smooth boundaries, gentle
+  rolling relief, a mesa with drivable ramps, a rock garden with some boulders too tall to drive
+  over, and a boulder on the straight line from start to goal. The generator checks that a
+  drivable route joins start and goal (grid A* over a traversability mask) and stores it in
+  ``course.meta["route"]``.
+* :func:`flat_course` and :func:`ramp_course` are small courses for behaviour tests.
+* :func:`load_verti_bench` reads a Verti-Bench world folder and scales it to a 1/10 robot.
+* :func:`load_course` resolves a name or a path; :func:`save_course` writes an exact ``.npz``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ado_warp.course import Course
+from ado_warp.terrain_classes import CONCRETE, GRASS, MUD, NUM_CLASSES, ROCK, SAND, STONE_DUST
+
+KNOWN_COURSES = ("default", "mixed", "flat", "ramp")
+"""Course names :func:`load_course` accepts besides paths."""
+
+COURSE_FILE_VERSION = 1
+"""Format version written by :func:`save_course`."""
+
+# Traversability thresholds for the 1/10 crawler (wheel radius 0.055 m, ground clearance about
+# 0.11 m, steepest safe slope about 20 deg). Used only to check that a generated course has a route.
+ROUTE_MAX_SLOPE_DEG = 18.0
+"""Cells steeper than this (on the footprint-smoothed surface) [deg] count as blocked."""
+ROUTE_MAX_STEP = 0.09
+"""Height spread within a 0.2 m window above this [m] counts as blocked (below the 0.11 m clearance)."""
+ROUTE_INFLATION = 0.22
+"""Blocked cells are grown by this radius [m]: half the 0.28 m chassis width plus 0.08 m margin."""
+ROUTE_BORDER = 0.35
+"""Cells closer than this to the course edge [m] count as blocked."""
+
+VERTI_BENCH_LABELS = ("clay", "concrete", "dirt", "grass", "gravel", "rock", "wood", "mud", "sand", "snow")
+"""Verti-Bench ``labels.npy`` values 0..9 by name. Verified against the ``terrain_type`` of every
+16 x 16 texture patch in ``config.yaml`` of all 80 worlds under ``shared/data/verti_bench``: rigid
+classes alphabetical, then the deformable mud, sand, snow."""
+
+VERTI_BENCH_TO_CLASS = {
+    "clay": STONE_DUST,  # dry packed clay: firm, fine-grained, mu/crr of a packed fine soil
+    "concrete": CONCRETE,
+    "dirt": STONE_DUST,  # packed dirt: firm soil, crr 0.05-0.1 like stone dust
+    "grass": GRASS,
+    "gravel": STONE_DUST,  # loose fine gravel: the testbed's stone dust is the nearest class
+    "rock": ROCK,
+    "wood": CONCRETE,  # rigid and smooth, friction close to concrete
+    "mud": MUD,
+    "sand": SAND,
+    "snow": MUD,  # low friction, high rolling resistance
+}
+"""Verti-Bench terrain name -> our class index (:mod:`ado_warp.terrain_classes`)."""
+
+VERTI_BENCH_ROCK_HEIGHT = 0.15
+"""Height [m, after scaling] added to Verti-Bench obstacle cells (``obstacles.bmp`` == 255).
+The benchmark's rocks are boulders a few metres across that block its full-size vehicle; at the
+1/16 horizontal scale of an 8 m course they are 0.2-0.3 m wide, and 0.15 m, above the crawler's
+0.11 m ground clearance, keeps them obstacles to drive around."""
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def _grid(size: float, resolution: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """World X, Y of the cell centres, shape (n, n), for a square course of side ``size``."""
+    if not (np.isfinite(size) and size > 0):
+        raise ValueError(f"size = {size!r} must be > 0 m")
+    if not (np.isfinite(resolution) and 0 < resolution <= size / 2):
+        raise ValueError(f"resolution = {resolution!r} must lie in (0, size / 2] m")
+    n = int(round(size / resolution)) + 1
+    xs = np.arange(n, dtype=np.float64) * resolution
+    X, Y = np.meshgrid(xs, xs)
+    return X, Y, n
+
+
+def _blur(a: np.ndarray, sigma_cells: float) -> np.ndarray:
+    """Gaussian blur with reflecting borders (float64 in, float64 out)."""
+    if sigma_cells <= 0:
+        return a
+    k = int(2 * math.ceil(3 * sigma_cells) + 1)
+    return cv2.GaussianBlur(a, (k, k), sigmaX=sigma_cells, sigmaY=sigma_cells, borderType=cv2.BORDER_REFLECT)
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, sigma_cells: float) -> np.ndarray:
+    """Zero-mean, unit-std smooth random field, shape (n, n)."""
+    f = _blur(rng.standard_normal((n, n)), sigma_cells)
+    f -= f.mean()
+    std = f.std()
+    return f / std if std > 0 else f
+
+
+def _json_meta(meta: dict) -> dict:
+    """Meta converted to plain JSON types (so a saved course round-trips exactly)."""
+    return json.loads(json.dumps(meta))
+
+
+def _bump(X: np.ndarray, Y: np.ndarray, cx: float, cy: float, radius: float, height: float) -> np.ndarray:
+    """A rounded rock: ``height * (1 - (r / radius)^2)^0.75`` inside ``radius``, 0 outside."""
+    r2 = ((X - cx) ** 2 + (Y - cy) ** 2) / radius**2
+    return height * np.clip(1.0 - r2, 0.0, None) ** 0.75
+
+
+# ----------------------------------------------------------------------------------------------
+# route check
+
+
+def _blocked_mask(heights: np.ndarray, resolution: float) -> np.ndarray:
+    """Cells the crawler cannot occupy: too steep, too big a step, too close to a blocker or the edge."""
+    h = heights.astype(np.float64)
+    smooth = _blur(h, 0.08 / resolution)
+    gy, gx = np.gradient(smooth, resolution)
+    steep = np.hypot(gx, gy) > math.tan(math.radians(ROUTE_MAX_SLOPE_DEG))
+    w = max(3, int(round(0.2 / resolution)) | 1)
+    kernel = np.ones((w, w), np.uint8)
+    spread = cv2.dilate(h, kernel) - cv2.erode(h, kernel)
+    blocked = (steep | (spread > ROUTE_MAX_STEP)).astype(np.uint8)
+    r = int(math.ceil(ROUTE_INFLATION / resolution))
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    blocked = cv2.dilate(blocked, disk).astype(bool)
+    b = int(math.ceil(ROUTE_BORDER / resolution))
+    blocked[:b, :] = blocked[-b:, :] = True
+    blocked[:, :b] = blocked[:, -b:] = True
+    return blocked
+
+
+def find_route(course: Course, *, stride: int = 2) -> list[tuple[float, float]] | None:
+    """Shortest drivable route from start to goal on a coarse grid (8-connected A*), or None.
+
+    Drivable means not steeper than ``ROUTE_MAX_SLOPE_DEG``, no step above ``ROUTE_MAX_STEP`` and
+    at least ``ROUTE_INFLATION`` from such cells and ``ROUTE_BORDER`` from the edge. The start and
+    goal cells themselves are always allowed.
+
+    Args:
+        course: the course.
+        stride: search grid = every ``stride``-th cell (a cell is blocked if any fine cell in its
+            block is).
+
+    Returns:
+        Waypoints (x [m], y [m]) from start to goal, or None when no route exists.
+    """
+    blocked = _blocked_mask(course.heights, course.resolution)
+    ny, nx = blocked.shape
+    cy, cx = -(-ny // stride), -(-nx // stride)
+    pad = np.ones((cy * stride, cx * stride), bool)
+    pad[:ny, :nx] = blocked
+    coarse = pad.reshape(cy, stride, cx, stride).any(axis=(1, 3))
+    res = course.resolution * stride
+    x0, y0 = course.origin
+
+    def node(x, y):
+        return (int(np.clip(round((y - y0) / res), 0, cy - 1)), int(np.clip(round((x - x0) / res), 0, cx - 1)))
+
+    s, g = node(*course.start[:2]), node(*course.goal)
+    coarse[s] = coarse[g] = False
+    steps = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+    cost = {(dy, dx): math.hypot(dy, dx) for dy, dx in steps}
+    best = np.full((cy, cx), np.inf)
+    parent = {}
+    best[s] = 0.0
+    heap = [(math.hypot(s[0] - g[0], s[1] - g[1]), 0.0, s)]
+    while heap:
+        _, d, cur = heapq.heappop(heap)
+        if cur == g:
+            break
+        if d > best[cur]:
+            continue
+        for dy, dx in steps:
+            nb = (cur[0] + dy, cur[1] + dx)
+            if not (0 <= nb[0] < cy and 0 <= nb[1] < cx) or coarse[nb]:
+                continue
+            nd = d + cost[(dy, dx)]
+            if nd < best[nb]:
+                best[nb] = nd
+                parent[nb] = cur
+                heapq.heappush(heap, (nd + math.hypot(nb[0] - g[0], nb[1] - g[1]), nd, nb))
+    if not np.isfinite(best[g]):
+        return None
+    path = [g]
+    while path[-1] != s:
+        path.append(parent[path[-1]])
+    path.reverse()
+    pts = [(x0 + ix * res, y0 + iy * res) for iy, ix in path]
+    pts[0] = tuple(course.start[:2])
+    pts[-1] = tuple(course.goal)
+    return pts
+
+
+def _route_summary(course: Course, route: list[tuple[float, float]], spacing: float = 0.25) -> dict:
+    """Route length, decimated waypoints and the share of each terrain class along it."""
+    p = np.asarray(route, dtype=np.float64)
+    seg = np.hypot(*np.diff(p, axis=0).T)
+    length = float(seg.sum())
+    # resample at ``spacing``
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.linspace(0.0, length, max(2, int(round(length / spacing)) + 1))
+    pts = np.stack([np.interp(q, s, p[:, 0]), np.interp(q, s, p[:, 1])], axis=1)
+    counts = np.bincount([course.label_at(x, y) for x, y in pts], minlength=NUM_CLASSES)
+    from ado_warp.terrain_classes import CLASSES
+
+    share = {CLASSES[i].name: round(float(c) / len(pts), 3) for i, c in enumerate(counts) if c}
+    return {
+        "route_length": round(length, 3),
+        "route": [[round(float(x), 3), round(float(y), 3)] for x, y in pts],
+        "route_classes": share,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# procedural courses
+
+
+def _mixed_attempt(rng: np.random.Generator, size: float, resolution: float, max_relief: float):
+    """One draw of the mixed course: (heights, labels, start, goal, features) or raises nothing."""
+    X, Y, n = _grid(size, resolution)
+    r = max_relief / 0.7  # feature heights are designed for the testbed's 0.7 m and scale with it
+    cells = 1.0 / resolution
+
+    # start near the (0, 0) corner, goal near the opposite one; route frame (s along, w left)
+    j = rng.uniform(-0.02, 0.02, 2) * size
+    start_xy = np.array([0.1 * size + j[0], 0.1 * size + j[1]])
+    goal_xy = np.array([0.9 * size - j[1], 0.9 * size - j[0]])
+    d = goal_xy - start_xy
+    L = float(np.hypot(*d))
+    e = d / L
+    nrm = np.array([-e[1], e[0]])
+    S = (X - start_xy[0]) * e[0] + (Y - start_xy[1]) * e[1]
+    W = (X - start_xy[0]) * nrm[0] + (Y - start_xy[1]) * nrm[1]
+
+    def at(s, w):
+        p = start_xy + s * e + w * nrm
+        return float(p[0]), float(p[1])
+
+    # --- background classes: argmax of smooth random fields (boundaries are smooth curves)
+    fields = {c: _smooth_noise(rng, n, 1.0 * cells) for c in (GRASS, STONE_DUST, CONCRETE)}
+    fields[GRASS] += 0.3  # grass is the most common ground cover of the testbed
+    keys = list(fields)
+    labels = np.asarray(keys, np.int32)[np.argmax(np.stack([fields[k] for k in keys]), axis=0)]
+    boundary_noise = _smooth_noise(rng, n, 0.25 * cells)
+
+    def region(cx, cy, radius, wobble=0.15):
+        """Blob with a smooth, wobbly boundary around (cx, cy)."""
+        return np.hypot(X - cx, Y - cy) + wobble * boundary_noise < radius
+
+    # --- gentle rolling relief (slope kept below 6 deg)
+    heights = _smooth_noise(rng, n, 0.9 * cells) * 0.05 * r
+    gy, gx = np.gradient(heights, resolution)
+    max_grad = float(np.hypot(gx, gy).max())
+    if max_grad > math.tan(math.radians(6.0)):
+        heights *= math.tan(math.radians(6.0)) / max_grad
+
+    features = {}
+
+    # --- start pad: concrete, flattened
+    pad = region(*start_xy, 0.6)
+    labels[pad] = CONCRETE
+
+    # --- rock garden on the route: small drivable rocks and a few boulders too tall to cross
+    g_s, g_w, g_r = L * rng.uniform(0.19, 0.23), rng.uniform(-0.2, 0.2), rng.uniform(0.75, 0.9)
+    gx_, gy_ = at(g_s, g_w)
+    garden = region(gx_, gy_, g_r)
+    labels[garden] = ROCK
+    rocks = np.zeros_like(heights)
+    for _ in range(int(rng.integers(35, 50))):
+        a, rad = rng.uniform(0, 2 * math.pi), g_r * math.sqrt(rng.uniform(0, 1))
+        rocks = np.maximum(
+            rocks,
+            _bump(X, Y, gx_ + rad * math.cos(a), gy_ + rad * math.sin(a), rng.uniform(0.05, 0.12), rng.uniform(0.015, 0.045) * r),
+        )
+    # boulders: one near the middle of the garden on the route line, others to its sides, gaps >= 0.9 m
+    boulders = []
+    side = float(rng.choice([-1.0, 1.0]))
+    offsets = [(0.0, rng.uniform(-0.1, 0.1)), (rng.uniform(-0.35, 0.35), side * rng.uniform(0.5, 0.6))]
+    for ds, dw in offsets:
+        bs, bw = g_s + ds, g_w + dw
+        bx, by = at(bs, bw)
+        boulders.append((bx, by, rng.uniform(0.16, 0.22), rng.uniform(0.3, 0.38) * r))
+    for bx, by, br, bh in boulders:
+        rocks = np.maximum(rocks, _bump(X, Y, bx, by, br, bh))
+        labels[region(bx, by, br + 0.1, wobble=0.05)] = ROCK
+    features["rock_garden"] = {"centre": [round(gx_, 3), round(gy_, 3)], "radius": round(g_r, 3)}
+
+    # --- mesa with a drivable ramp at each end along the route, steep side walls
+    m_s, m_w = L * rng.uniform(0.49, 0.53), rng.uniform(-0.3, 0.3)
+    m_h = rng.uniform(0.2, 0.24) * r
+    ramp_deg = rng.uniform(11.0, 14.0)
+    ramp_len = m_h / math.tan(math.radians(ramp_deg))
+    top_half, half_w, wall = 0.45, rng.uniform(0.6, 0.75), m_h / math.tan(math.radians(40.0))
+    f_s = np.clip((top_half + ramp_len - np.abs(S - m_s)) / ramp_len, 0.0, 1.0)
+    f_w = np.clip((half_w + wall - np.abs(W - m_w)) / wall, 0.0, 1.0)
+    mesa = m_h * np.minimum(f_s, f_w)
+    labels[mesa > 0.005] = CONCRETE
+    # damp the rolling relief to 20% over the mesa so its ramps keep their design slope (~1 deg)
+    footprint = _blur((mesa > 0.0).astype(np.float64), 0.2 * cells)
+    heights = heights * (1.0 - 0.8 * footprint)
+    features["mesa"] = {
+        "centre": [round(v, 3) for v in at(m_s, m_w)],
+        "height": round(m_h, 4),
+        "ramp_slope_deg": round(ramp_deg, 3),
+        "ramp_length": round(ramp_len, 3),
+        "top_length": 2 * top_half,
+        "width": round(2 * half_w, 3),
+    }
+
+    # --- sand patch after the mesa (slightly sunken), and stone dust across the route
+    sd_s = L * rng.uniform(0.35, 0.38)
+    stone = region(*at(sd_s, rng.uniform(-0.3, 0.3)), rng.uniform(0.5, 0.6))
+    labels[stone & (mesa <= 0.005) & ~garden] = STONE_DUST
+    s_s = L * rng.uniform(0.73, 0.77)
+    sand = region(*at(s_s, rng.uniform(-0.1, 0.1)), rng.uniform(0.75, 0.9))
+    sand &= mesa <= 0.005
+    labels[sand] = SAND
+    heights -= 0.02 * r * _blur(sand.astype(np.float64), 0.1 * cells)
+    features["sand"] = {"centre": [round(v, 3) for v in at(s_s, 0.0)]}
+
+    # --- a lone boulder on the straight start-goal line, clear on both sides
+    b_s = L * rng.uniform(0.86, 0.89)
+    bx, by = at(b_s, rng.uniform(-0.05, 0.05))
+    br, bh = rng.uniform(0.18, 0.24), rng.uniform(0.32, 0.4) * r
+    rocks = np.maximum(rocks, _bump(X, Y, bx, by, br, bh))
+    labels[region(bx, by, br + 0.12, wobble=0.05)] = ROCK
+    boulders.append((bx, by, br, bh))
+    features["boulders"] = [[round(v, 3) for v in b] for b in boulders]
+
+    # --- grassy mounds in the two off-route corners bring the relief towards max_relief
+    base = heights + rocks + mesa
+    base -= base.min()
+    mounds = np.zeros_like(base)
+    for k, corner in enumerate(((size, 0.0), (0.0, size))):
+        cx = corner[0] + (0.6 if corner[0] == 0.0 else -0.6)
+        cy = corner[1] + (0.6 if corner[1] == 0.0 else -0.6)
+        sigma = rng.uniform(0.9, 1.1)
+        bump = np.exp(-((X - cx) ** 2 + (Y - cy) ** 2) / (2 * sigma**2))
+        local = float(base[bump > 0.95].mean())
+        top = 0.97 * max_relief if k == 0 else rng.uniform(0.5, 0.8) * max_relief
+        mounds = np.maximum(mounds, max(top - local, 0.0) * bump)
+    labels[(mounds > 0.05 * max_relief) & (labels != ROCK)] = GRASS
+
+    # flatten the start pad softly so the car starts level
+    pad_w = _blur(pad.astype(np.float64), 0.1 * cells)
+    start_level = float(np.mean(heights[pad]))
+    heights = heights * (1 - pad_w) + start_level * pad_w
+
+    total = heights + rocks + mesa + mounds
+    total -= total.min()
+    relief = float(total.max())
+    if relief > max_relief:  # safety net: scale down (slopes become gentler, never steeper)
+        total *= max_relief / relief
+    start = (float(start_xy[0]), float(start_xy[1]), math.atan2(e[1], e[0]))
+    goal = (float(goal_xy[0]), float(goal_xy[1]))
+    return total.astype(np.float32), labels, start, goal, features
+
+
+def make_mixed_course(seed: int = 0, *, size: float = 8.0, resolution: float = 0.05, max_relief: float = 0.7) -> Course:
+    """A procedural mixed-terrain course like the paper's 8 x 8 m indoor testbed (Sec. VI-A).
+
+    Layout along the diagonal from the start (near the (0, 0) corner, facing the goal) to the goal
+    (near the opposite corner), with positions, sizes and heights drawn from ``seed``:
+
+    * a flat concrete start pad;
+    * a rock garden (radius 0.75-0.9 m) at about 20% of the way: small drivable rocks
+      (1.5-4.5 cm) and two boulders (0.3-0.38 m, too tall to drive over), one on the route line,
+      the other 0.5-0.6 m to one side, so the way round is on the other side;
+    * a patch of stone dust, then a concrete mesa (0.2-0.24 m high, 0.9 m top, 1.2-1.5 m wide)
+      reached by a ramp of 11-14 deg at each end along the route (the rolling relief is damped
+      over it, so the ramps keep their slope to about 1 deg); its side walls are 40 deg (not
+      drivable);
+    * a slightly sunken sand patch (radius 0.75-0.9 m) at about 75%;
+    * a lone boulder (0.32-0.4 m) on the straight start-goal line at about 87%, with clear
+      ground on both sides;
+    * grass, stone dust and concrete elsewhere (smooth random regions), gentle rolling relief
+      (below 6 deg), and grassy mounds in the two off-route corners that bring the relief up to
+      about ``max_relief``.
+
+    Feature heights scale with ``max_relief / 0.7``. The generator retries (deterministically)
+    until a drivable route exists; ``meta`` holds the route (``route``, ``route_length``,
+    ``route_classes``), the feature positions and the settings.
+
+    Args:
+        seed: random seed; the same seed gives the same course.
+        size: side of the square course [m].
+        resolution: cell side [m].
+        max_relief: upper bound of max(height) - min(height) [m].
+
+    Raises:
+        ValueError: an argument is out of range.
+        RuntimeError: no draw with a drivable route was found (does not happen for the defaults).
+    """
+    if not (np.isfinite(max_relief) and max_relief > 0):
+        raise ValueError(f"max_relief = {max_relief!r} must be > 0 m")
+    if size < 4.0:
+        raise ValueError(f"size = {size!r}: the mixed course needs at least 4 m")
+    if resolution > 0.1:
+        raise ValueError(f"resolution = {resolution!r}: the mixed course needs cells of at most 0.1 m")
+    rng = np.random.default_rng(seed)
+    for attempt in range(20):
+        heights, labels, start, goal, features = _mixed_attempt(rng, size, resolution, max_relief)
+        course = Course(f"mixed-{seed}", heights, labels, resolution, (0.0, 0.0), start, goal)
+        route = find_route(course)
+        if route is not None:
+            course.meta = _json_meta(
+                {
+                    "generator": "make_mixed_course",
+                    "seed": seed,
+                    "attempt": attempt,
+                    "size": size,
+                    "resolution": resolution,
+                    "max_relief": max_relief,
+                    "relief": round(float(heights.max() - heights.min()), 4),
+                    "features": features,
+                    **_route_summary(course, route),
+                }
+            )
+            return course
+    raise RuntimeError(f"make_mixed_course(seed={seed}): no draw with a drivable route in 20 attempts")
+
+
+def default_course() -> Course:
+    """The course a run uses when none is named: ``make_mixed_course(seed=0)``, named "default".
+
+    Start (0.84, 0.73) m facing the goal (7.27, 7.16) m (yaw 45 deg; straight line 9.1 m, blocked
+    by a 0.33 m boulder at (6.49, 6.33)). The drivable route (meta ``route``, about 9.9 m, about
+    10 s at 1 m/s) skirts the 0.36 m boulder in the rock garden at (2.17, 2.20) on its left (a
+    second one, 0.31 m, stands at (2.55, 1.73)), crosses stone dust and grass, climbs and descends
+    the 0.23 m mesa centred at (4.12, 4.17) by its 12 deg ramps, crosses the sand patch at (5.7,
+    5.6) and passes the lone boulder on its left onto grass at the goal.
+    """
+    course = make_mixed_course(seed=0)
+    course.name = "default"
+    return course
+
+
+def flat_course(label: int = CONCRETE, *, size: float = 4.0, resolution: float = 0.05) -> Course:
+    """A flat square course of one terrain class, height 0.
+
+    Start at (0.5, size / 2) facing +x, goal at (size - 0.5, size / 2).
+
+    Args:
+        label: terrain class index (:mod:`ado_warp.terrain_classes`).
+        size: side [m].
+        resolution: cell side [m].
+    """
+    if not (0 <= int(label) < NUM_CLASSES):
+        raise ValueError(f"label = {label!r} must lie in [0, {NUM_CLASSES - 1}]")
+    X, _, n = _grid(size, resolution)
+    if size < 1.5:
+        raise ValueError(f"size = {size!r}: a flat course needs at least 1.5 m")
+    from ado_warp.terrain_classes import CLASSES
+
+    name = CLASSES[int(label)].name
+    return Course(
+        f"flat-{name}",
+        np.zeros((n, n), np.float32),
+        np.full((n, n), int(label), np.int32),
+        resolution,
+        (0.0, 0.0),
+        (0.5, size / 2, 0.0),
+        (size - 0.5, size / 2),
+        meta={"generator": "flat_course", "label": name, "size": size, "resolution": resolution},
+    )
+
+
+def ramp_course(
+    slope_deg: float,
+    *,
+    run_up: float = 1.5,
+    ramp_length: float = 3.0,
+    width: float = 2.0,
+    resolution: float = 0.05,
+    label: int = CONCRETE,
+) -> Course:
+    """Flat run-up along +x, then a constant incline to the end of the course.
+
+    ``height(x, y) = tan(slope) * max(x - run_up, 0)`` exactly at every cell centre (``run_up``
+    is snapped to a cell centre). Start at (0.5, width / 2) facing +x; goal 0.4 m before the top
+    end of the ramp, on the centre line.
+
+    Args:
+        slope_deg: incline [deg], in [-30, 30] (negative: downhill).
+        run_up: flat length before the incline [m].
+        ramp_length: length of the incline along x [m].
+        width: course width along y [m].
+        resolution: cell side [m].
+        label: terrain class of the whole course.
+    """
+    if not (np.isfinite(slope_deg) and -30.0 <= slope_deg <= 30.0):
+        raise ValueError(f"slope_deg = {slope_deg!r} must lie in [-30, 30] deg")
+    if run_up < 1.0 or ramp_length < 0.5 or width < 1.0:
+        raise ValueError(f"run_up = {run_up}, ramp_length = {ramp_length}, width = {width}: need >= 1.0, 0.5, 1.0 m")
+    if not (0 <= int(label) < NUM_CLASSES):
+        raise ValueError(f"label = {label!r} must lie in [0, {NUM_CLASSES - 1}]")
+    nx = int(round((run_up + ramp_length) / resolution)) + 1
+    ny = int(round(width / resolution)) + 1
+    x0 = round(run_up / resolution) * resolution
+    xs = np.arange(nx, dtype=np.float64) * resolution
+    row = math.tan(math.radians(slope_deg)) * np.maximum(xs - x0, 0.0)
+    heights = np.repeat(row[None, :], ny, axis=0)
+    length = (nx - 1) * resolution
+    w = (ny - 1) * resolution
+    return Course(
+        f"ramp-{slope_deg:g}deg",
+        heights,
+        np.full((ny, nx), int(label), np.int32),
+        resolution,
+        (0.0, 0.0),
+        (0.5, w / 2, 0.0),
+        (length - 0.4, w / 2),
+        meta={"generator": "ramp_course", "slope_deg": float(slope_deg), "ramp_start_x": x0, "resolution": resolution},
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Verti-Bench
+
+
+def _read_gray_bmp(path: Path) -> np.ndarray:
+    """A single-channel 8/16-bit image as float64 in [0, 1]; ValueError naming the file if unreadable."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    if img.ndim == 3:
+        if not all(np.array_equal(img[..., 0], img[..., c]) for c in range(1, img.shape[2])):
+            raise ValueError(f"{path}: expected a grey-scale height image, got {img.shape[2]} different channels")
+        img = img[..., 0]
+    if img.dtype not in (np.uint8, np.uint16) or img.ndim != 2 or min(img.shape) < 2:
+        raise ValueError(f"{path}: expected a 2D 8- or 16-bit image, got {img.dtype} of shape {img.shape}")
+    return img.astype(np.float64) / np.iinfo(img.dtype).max, img
+
+
+def load_verti_bench(
+    world_dir: str | Path,
+    *,
+    size: float = 8.0,
+    max_relief: float = 0.7,
+    pair: int = 0,
+    rock_height: float = VERTI_BENCH_ROCK_HEIGHT,
+) -> Course:
+    """Read a Verti-Bench world folder and scale it to the 1/10 robot.
+
+    The folder holds ``height.bmp`` (grey height image, metres = value / 255 * (max_height -
+    min_height) + min_height), ``labels.npy`` (int class per cell, see ``VERTI_BENCH_LABELS``),
+    ``config.yaml`` (``terrain``: length, width, max_height, min_height; ``positions``: start/goal
+    pairs in metres) and optionally ``obstacles.bmp`` (255 = rock). Image row 0 is world +y (north)
+    and the world spans [-length, length] x [-width, width] metres centred at 0 (checked: the
+    benchmark's rock positions fall on the 255 cells of ``obstacles.bmp`` only with this frame).
+
+    Scaling: horizontally by ``size / (2 * length)`` so the course spans ``size`` metres;
+    vertically by the same factor (true slopes) unless the relief would then exceed
+    ``max_relief``, in which case by ``max_relief / relief`` (gentler slopes). Rock cells are set to
+    class rock and raised by ``rock_height``; heights are then clipped to ``max_relief`` above the
+    lowest cell. The factors are in ``meta["scale_xy"]`` and ``meta["scale_z"]``.
+
+    Args:
+        world_dir: the world folder (e.g. ``verti_bench/worlds/001``).
+        size: side of the scaled course [m].
+        max_relief: upper bound of the scaled relief [m].
+        pair: which start/goal pair of ``config.yaml: positions`` to use.
+        rock_height: height added to obstacle cells [m, scaled].
+
+    Raises:
+        FileNotFoundError: the folder or a required file is missing (names the path).
+        ValueError: a file is corrupt or inconsistent, or ``pair`` is out of range (names it).
+    """
+    import yaml
+
+    world_dir = Path(world_dir)
+    if not world_dir.is_dir():
+        raise FileNotFoundError(f"Verti-Bench world folder not found: {world_dir}")
+    paths = {k: world_dir / k for k in ("height.bmp", "labels.npy", "config.yaml")}
+    for p in paths.values():
+        if not p.is_file():
+            raise FileNotFoundError(f"Verti-Bench world file not found: {p}")
+
+    try:
+        cfg = yaml.safe_load(paths["config.yaml"].read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ValueError(f"{paths['config.yaml']}: not valid YAML: {e}") from None
+    try:
+        terrain = cfg["terrain"]
+        half_x, half_y = float(terrain["length"]), float(terrain["width"])
+        hmax, hmin = float(terrain["max_height"]), float(terrain["min_height"])
+        positions = list(cfg["positions"])
+    except (TypeError, KeyError, ValueError) as e:
+        raise ValueError(
+            f"{paths['config.yaml']}: needs terrain.length/width/max_height/min_height and positions ({type(e).__name__}: {e})"
+        ) from None
+    if not (half_x > 0 and half_y > 0 and np.isfinite(hmax) and np.isfinite(hmin) and hmax >= hmin):
+        raise ValueError(f"{paths['config.yaml']}: bad terrain size/heights {terrain}")
+    if not 0 <= pair < len(positions):
+        raise ValueError(f"pair = {pair}: {paths['config.yaml']} has {len(positions)} start/goal pairs")
+    try:
+        s_vb = [float(v) for v in positions[pair]["start"][:2]]
+        g_vb = [float(v) for v in positions[pair]["goal"][:2]]
+    except (TypeError, KeyError, ValueError, IndexError):
+        raise ValueError(f"{paths['config.yaml']}: positions[{pair}] needs start and goal [x, y, z]") from None
+
+    unit, raw = _read_gray_bmp(paths["height.bmp"])
+    try:
+        vb_labels = np.load(paths["labels.npy"], allow_pickle=False)
+    except Exception as e:  # numpy raises ValueError/OSError/EOFError/UnpicklingError for bad files
+        raise ValueError(f"{paths['labels.npy']}: not a readable .npy array ({type(e).__name__}: {e})") from None
+    if vb_labels.shape != unit.shape or not np.issubdtype(vb_labels.dtype, np.integer):
+        raise ValueError(
+            f"{paths['labels.npy']}: expected integer labels of shape {unit.shape}, got {vb_labels.dtype} {vb_labels.shape}"
+        )
+    if vb_labels.min() < 0 or vb_labels.max() >= len(VERTI_BENCH_LABELS):
+        raise ValueError(
+            f"{paths['labels.npy']}: labels must lie in [0, {len(VERTI_BENCH_LABELS) - 1}] ({', '.join(VERTI_BENCH_LABELS)})"
+        )
+
+    nrow, ncol = unit.shape
+    res_x, res_y = 2 * half_x / (ncol - 1), 2 * half_y / (nrow - 1)
+    if abs(res_x - res_y) > 0.01 * res_x:
+        raise ValueError(f"{world_dir}: cells are not square ({res_x:.4f} x {res_y:.4f} m)")
+    scale_xy = size / (2 * half_x)
+    resolution = res_x * scale_xy
+
+    # image row 0 is +y: flip so that row iy runs along +y as in Course
+    h_m = np.flipud(unit * (hmax - hmin) + hmin)
+    lut = np.array([VERTI_BENCH_TO_CLASS[name] for name in VERTI_BENCH_LABELS], np.int32)
+    labels = lut[np.flipud(vb_labels)]
+
+    relief = float(h_m.max() - h_m.min())
+    scale_z = scale_xy if relief * scale_xy <= max_relief else max_relief / relief
+    heights = (h_m - h_m.min()) * scale_z
+
+    n_rock = 0
+    obst_path = world_dir / "obstacles.bmp"
+    if obst_path.is_file():
+        _, obst = _read_gray_bmp(obst_path)
+        if obst.shape != unit.shape:
+            raise ValueError(f"{obst_path}: shape {obst.shape} != height.bmp shape {unit.shape}")
+        rock = np.flipud(obst == np.iinfo(obst.dtype).max) & (np.flipud(raw) != np.iinfo(raw.dtype).max)
+        n_rock = int(rock.sum())
+        labels[rock] = ROCK
+        heights[rock] += rock_height
+    heights = np.minimum(heights, max_relief)
+
+    def to_course(p):
+        return ((p[0] + half_x) * scale_xy, (p[1] + half_y) * scale_xy)
+
+    sx, sy = to_course(s_vb)
+    gx, gy = to_course(g_vb)
+    meta = {
+        "generator": "load_verti_bench",
+        "source": world_dir.name,
+        "pair": pair,
+        "scale_xy": scale_xy,
+        "scale_z": scale_z,
+        "source_relief": relief,
+        "source_extent": [-half_x, half_x, -half_y, half_y],
+        "difficulty": str(terrain.get("difficulty", "")),
+        "rock_cells": n_rock,
+        "rock_height": rock_height,
+        "label_map": {k: int(v) for k, v in VERTI_BENCH_TO_CLASS.items()},
+    }
+    return Course(
+        f"verti-bench-{world_dir.name}",
+        heights.astype(np.float32),
+        labels,
+        resolution,
+        (0.0, 0.0),
+        (sx, sy, math.atan2(gy - sy, gx - sx)),
+        (gx, gy),
+        meta=_json_meta(meta),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# files
+
+
+_COURSE_KEYS = ("version", "name", "heights", "labels", "resolution", "origin", "start", "goal", "meta")
+
+
+def save_course(course: Course, path: str | Path) -> Path:
+    """Write a course to ``path`` (``.npz`` appended if missing); :func:`load_course` reads it back exactly.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: ``course.meta`` is not JSON-serialisable.
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
+    try:
+        meta = json.dumps(course.meta)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"course {course.name!r}: meta must be JSON-serialisable ({e})") from None
+    np.savez_compressed(
+        path,
+        version=np.int32(COURSE_FILE_VERSION),
+        name=np.str_(course.name),
+        heights=course.heights,
+        labels=course.labels,
+        resolution=np.float64(course.resolution),
+        origin=np.asarray(course.origin, np.float64),
+        start=np.asarray(course.start, np.float64),
+        goal=np.asarray(course.goal, np.float64),
+        meta=np.str_(meta),
+    )
+    return path
+
+
+def _load_course_file(path: Path) -> Course:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in _COURSE_KEYS if k not in z.files]
+            if missing:
+                raise ValueError(f"{path}: not a saved course (missing {missing})")
+            version = int(z["version"])
+            if version != COURSE_FILE_VERSION:
+                raise ValueError(f"{path}: course file version {version}, this reader knows {COURSE_FILE_VERSION}")
+            return Course(
+                str(z["name"]),
+                z["heights"],
+                z["labels"],
+                float(z["resolution"]),
+                tuple(z["origin"].tolist()),
+                tuple(z["start"].tolist()),
+                tuple(z["goal"].tolist()),
+                meta=json.loads(str(z["meta"])),
+            )
+    except ValueError as e:
+        if str(path) in str(e):
+            raise
+        raise ValueError(f"{path}: not a valid course file ({e})") from None
+    except Exception as e:  # zipfile.BadZipFile, OSError, EOFError for corrupt files
+        raise ValueError(f"{path}: not a valid course file ({type(e).__name__}: {e})") from None
+
+
+def load_course(spec: str | Path, *, seed: int = 0) -> Course:
+    """Resolve a course name or path.
+
+    Args:
+        spec: "default", "mixed" (``make_mixed_course(seed)``), "flat" (concrete), "ramp"
+            (10 deg), a saved course ``.npz`` or a Verti-Bench world folder.
+        seed: seed for "mixed".
+
+    Raises:
+        ValueError: unknown name (lists the known ones) or a corrupt file (names it).
+        FileNotFoundError: a path that does not exist (names it).
+    """
+    s = str(spec)
+    if s == "default":
+        return default_course()
+    if s == "mixed":
+        return make_mixed_course(seed)
+    if s == "flat":
+        return flat_course()
+    if s == "ramp":
+        return ramp_course(10.0)
+    path = Path(s)
+    if path.is_dir():
+        return load_verti_bench(path)
+    if path.is_file():
+        if path.suffix != ".npz":
+            raise ValueError(f"course file {path}: expected a .npz saved by save_course")
+        return _load_course_file(path)
+    looks_like_path = path.suffix == ".npz" or "/" in s or "\\" in s
+    if looks_like_path:
+        raise FileNotFoundError(
+            f"course {s!r}: no such .npz file or Verti-Bench world folder ({path}); known names: {list(KNOWN_COURSES)}"
+        )
+    raise ValueError(f"unknown course {s!r}; known names: {list(KNOWN_COURSES)}, or a .npz path or a Verti-Bench world folder")

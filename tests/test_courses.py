@@ -1,0 +1,312 @@
+"""Procedural courses, the small test courses, the loaders and the course file format."""
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from ado_warp.course import Course
+from ado_warp.courses import (
+    KNOWN_COURSES,
+    VERTI_BENCH_LABELS,
+    VERTI_BENCH_TO_CLASS,
+    default_course,
+    find_route,
+    flat_course,
+    load_course,
+    load_verti_bench,
+    make_mixed_course,
+    ramp_course,
+    save_course,
+)
+from ado_warp.terrain_classes import CLASSES, CONCRETE, GRASS, NUM_CLASSES, ROCK, SAND, STONE_DUST
+
+VERTI_BENCH = Path(__file__).resolve().parents[2] / "shared" / "data" / "verti_bench"
+F32_TOL = 1e-6  # m: heights are stored as float32 (7 digits on values below 1 m)
+
+
+def _same_course(a: Course, b: Course) -> bool:
+    return (
+        a.name == b.name
+        and np.array_equal(a.heights, b.heights)
+        and np.array_equal(a.labels, b.labels)
+        and a.resolution == b.resolution
+        and a.origin == b.origin
+        and a.start == b.start
+        and a.goal == b.goal
+        and json.dumps(a.meta, sort_keys=True) == json.dumps(b.meta, sort_keys=True)
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# mixed course
+
+
+def test_mixed_course_is_deterministic():
+    assert _same_course(make_mixed_course(3), make_mixed_course(3))
+    assert not np.array_equal(make_mixed_course(3).heights, make_mixed_course(4).heights)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 5])
+def test_mixed_course_layout(seed):
+    c = make_mixed_course(seed)
+    assert c.shape == (161, 161) and c.resolution == 0.05 and c.extent == (0.0, 8.0, 0.0, 8.0)
+    relief = float(np.ptp(c.heights))
+    assert 0.5 < relief <= 0.7 + F32_TOL
+    # every testbed class covers a real share of the course
+    share = np.bincount(c.labels.ravel(), minlength=NUM_CLASSES) / c.labels.size
+    for cls in (CONCRETE, GRASS, STONE_DUST, SAND, ROCK):
+        assert share[cls] > 0.01, CLASSES[cls].name
+    # start near the (0, 0) corner facing the goal near the opposite one
+    sx, sy, syaw = c.start
+    gx, gy = c.goal
+    assert sx < 1.2 and sy < 1.2 and gx > 6.8 and gy > 6.8
+    assert syaw == pytest.approx(math.atan2(gy - sy, gx - sx))
+    # a drivable route, a bit longer than the straight line (which a boulder blocks), with variety
+    straight = math.hypot(gx - sx, gy - sy)
+    assert straight < c.meta["route_length"] < 1.3 * straight
+    assert len(c.meta["route_classes"]) >= 3
+    bx, by, br, bh = c.meta["features"]["boulders"][-1]
+    t = ((bx - sx) * (gx - sx) + (by - sy) * (gy - sy)) / straight**2
+    off_line = abs((bx - sx) * (gy - sy) - (by - sy) * (gx - sx)) / straight
+    assert 0 < t < 1 and off_line < 0.1 and bh > 0.2  # too tall for the 0.11 m ground clearance
+    # gentle start pad: level within 2 cm under the car
+    iy, ix = c.cell(sx, sy)
+    pad = c.heights[iy - 5 : iy + 6, ix - 5 : ix + 6]
+    assert np.ptp(pad) < 0.02
+
+
+def test_mixed_course_ramp_slope():
+    c = make_mixed_course(0)
+    mesa = c.meta["features"]["mesa"]
+    assert 11.0 <= mesa["ramp_slope_deg"] <= 14.0
+    # slope along the route on the ramp, halfway up: (height rise) / (run) over 0.2 m
+    cx, cy = mesa["centre"]
+    sx, sy, yaw = c.start
+    e = np.array([math.cos(yaw), math.sin(yaw)])
+    d_mid = mesa["top_length"] / 2 + mesa["ramp_length"] / 2  # from the mesa centre to the ramp middle
+    p = np.array([cx, cy]) - d_mid * e
+    h0, h1 = c.height_at(*(p - 0.1 * e)), c.height_at(*(p + 0.1 * e))
+    # the rolling relief is damped to 20% over the mesa: within 1 deg of the design slope
+    assert math.degrees(math.atan((h1 - h0) / 0.2)) == pytest.approx(mesa["ramp_slope_deg"], abs=1.0)
+
+
+def test_mixed_course_relief_bound_scales():
+    c = make_mixed_course(1, max_relief=0.4)
+    assert np.ptp(c.heights) <= 0.4 + F32_TOL
+    assert c.meta["max_relief"] == 0.4
+
+
+def test_mixed_course_bad_arguments():
+    with pytest.raises(ValueError, match="max_relief"):
+        make_mixed_course(0, max_relief=-1.0)
+    with pytest.raises(ValueError, match="size"):
+        make_mixed_course(0, size=2.0)
+
+
+def test_default_course():
+    c = default_course()
+    assert c.name == "default"
+    m = make_mixed_course(0)
+    assert np.array_equal(c.heights, m.heights) and c.start == m.start
+    # 10-15 s at ~1 m/s
+    assert 9.0 < c.meta["route_length"] < 13.0
+
+
+def test_find_route_none_when_walled_off():
+    c = flat_course(CONCRETE, size=4.0)
+    heights = c.heights.copy()
+    heights[:, 38:42] = 0.5  # a wall across the course
+    walled = Course("walled", heights, c.labels, c.resolution, c.origin, c.start, c.goal)
+    assert find_route(walled) is None
+    assert find_route(c) is not None
+
+
+# ----------------------------------------------------------------------------------------------
+# small courses
+
+
+def test_flat_course():
+    c = flat_course(SAND, size=3.0)
+    assert np.all(c.heights == 0) and np.all(c.labels == SAND)
+    assert c.extent == (0.0, 3.0, 0.0, 3.0)
+    assert c.contains(*c.start[:2]) and c.contains(*c.goal)
+    assert c.start[2] == 0.0 and c.goal[1] == c.start[1]
+
+
+@pytest.mark.parametrize("slope_deg", [5.0, 10.0, 15.0, -8.0])
+def test_ramp_course_slope_exact(slope_deg):
+    c = ramp_course(slope_deg, run_up=1.5, ramp_length=3.0)
+    x0 = c.meta["ramp_start_x"]
+    assert x0 == pytest.approx(1.5)
+    xs = c.origin[0] + np.arange(c.shape[1]) * c.resolution
+    expected = math.tan(math.radians(slope_deg)) * np.maximum(xs - x0, 0.0)
+    # every row is the analytic profile: flat run-up, then tan(slope) * (x - x0)
+    assert np.abs(c.heights - expected[None, :]).max() < F32_TOL
+    rise = c.heights[0, -1] - c.heights[0, int(round(x0 / c.resolution))]
+    assert math.degrees(math.atan(rise / (xs[-1] - x0))) == pytest.approx(slope_deg, abs=1e-4)
+    assert c.start[0] < x0 < c.goal[0]
+
+
+def test_ramp_course_bad_slope():
+    with pytest.raises(ValueError, match="slope_deg"):
+        ramp_course(45.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# files and names
+
+
+def test_save_load_round_trip(tmp_path):
+    c = make_mixed_course(2)
+    path = save_course(c, tmp_path / "course")
+    assert path.suffix == ".npz" and path.is_file()
+    back = load_course(str(path))
+    assert _same_course(c, back)
+    assert back.heights.dtype == np.float32 and back.labels.dtype == np.int32
+
+
+def test_load_course_names():
+    assert load_course("default").name == "default"
+    assert load_course("mixed", seed=4).name == "mixed-4"
+    assert load_course("flat").name.startswith("flat")
+    assert load_course("ramp").meta["slope_deg"] == 10.0
+
+
+def test_load_course_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown course 'hills'") as e:
+        load_course("hills")
+    for name in KNOWN_COURSES:
+        assert name in str(e.value)
+    missing = tmp_path / "nope.npz"
+    with pytest.raises(FileNotFoundError, match="nope.npz"):
+        load_course(str(missing))
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="bad.npz"):
+        load_course(str(bad))
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(3))
+    with pytest.raises(ValueError, match="other.npz.*missing"):
+        load_course(str(other))
+    txt = tmp_path / "course.txt"
+    txt.write_text("hello")
+    with pytest.raises(ValueError, match="course.txt"):
+        load_course(str(txt))
+
+
+# ----------------------------------------------------------------------------------------------
+# Verti-Bench
+
+
+def _write_world(folder: Path, *, n: int = 33, half: float = 16.0, hmax: float = 8.0) -> dict:
+    """A synthetic Verti-Bench world: height rises along +x, labels change along +y (image row 0 = +y)."""
+    folder.mkdir(parents=True)
+    col = np.linspace(0, 255, n).round().astype(np.uint8)
+    img = np.repeat(col[None, :], n, axis=0)
+    cv2.imwrite(str(folder / "height.bmp"), img)
+    labels = np.zeros((n, n), np.int32)
+    labels[: n // 2, :] = VERTI_BENCH_LABELS.index("sand")  # top rows of the image = north = +y
+    labels[n // 2 :, :] = VERTI_BENCH_LABELS.index("grass")
+    np.save(folder / "labels.npy", labels)
+    obst = img.copy()
+    obst[n // 2, n // 4] = 255  # one rock at image row n//2, column n//4
+    cv2.imwrite(str(folder / "obstacles.bmp"), obst)
+    cfg = {
+        "terrain": {"length": half, "width": half, "max_height": hmax, "min_height": 0.0, "difficulty": "low"},
+        "positions": [{"start": [-12.0, -12.0, 1.0], "goal": [12.0, 12.0, 1.0]}],
+    }
+    (folder / "config.yaml").write_text(yaml.safe_dump(cfg))
+    return {"n": n, "half": half, "hmax": hmax}
+
+
+def test_verti_bench_conventions(tmp_path):
+    info = _write_world(tmp_path / "007")
+    n, half = info["n"], info["half"]
+    c = load_verti_bench(tmp_path / "007", size=8.0, max_relief=0.7)
+    assert c.name == "verti-bench-007" and c.shape == (n, n)
+    assert c.extent == pytest.approx((0.0, 8.0, 0.0, 8.0))
+    scale = 8.0 / (2 * half)
+    assert c.meta["scale_xy"] == pytest.approx(scale)
+    # source relief 8 m; 8 * 0.25 = 2 m > 0.7 m, so compressed to 0.7 m
+    assert c.meta["scale_z"] == pytest.approx(0.7 / 8.0)
+    assert np.ptp(c.heights) <= 0.7 + F32_TOL
+    # height rises along +x
+    assert c.heights[3, 0] == pytest.approx(0.0, abs=F32_TOL) and c.heights[3, -1] == pytest.approx(0.7, abs=F32_TOL)
+    # image row 0 (sand) is the north edge: high y in the course
+    assert c.label_at(4.0, 7.9) == VERTI_BENCH_TO_CLASS["sand"] == SAND
+    assert c.label_at(4.0, 0.1) == VERTI_BENCH_TO_CLASS["grass"] == GRASS
+    # the rock: image (row n//2, col n//4) -> course iy = n - 1 - n//2, ix = n//4, raised and labelled
+    iy, ix = n - 1 - n // 2, n // 4
+    assert c.labels[iy, ix] == ROCK
+    assert c.heights[iy, ix] - c.heights[iy, ix + 1] > 0.1
+    # start/goal scaled from [-12, 12] in a [-16, 16] world: (-12 + 16) * 0.25 = 1.0, (12 + 16) * 0.25 = 7.0
+    assert c.start[:2] == pytest.approx((1.0, 1.0)) and c.goal == pytest.approx((7.0, 7.0))
+    assert c.start[2] == pytest.approx(math.pi / 4)
+
+
+def test_verti_bench_keeps_true_slopes_when_relief_is_small(tmp_path):
+    _write_world(tmp_path / "w", hmax=1.0)
+    c = load_verti_bench(tmp_path / "w")
+    assert c.meta["scale_z"] == pytest.approx(c.meta["scale_xy"])  # 1 m * 0.25 = 0.25 m <= 0.7 m
+
+
+def test_verti_bench_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no_world"):
+        load_verti_bench(tmp_path / "no_world")
+    _write_world(tmp_path / "a")
+    (tmp_path / "a" / "labels.npy").unlink()
+    with pytest.raises(FileNotFoundError, match="labels.npy"):
+        load_verti_bench(tmp_path / "a")
+    _write_world(tmp_path / "b")
+    (tmp_path / "b" / "height.bmp").write_bytes(b"BM garbage")
+    with pytest.raises(ValueError, match="height.bmp"):
+        load_verti_bench(tmp_path / "b")
+    _write_world(tmp_path / "c")
+    (tmp_path / "c" / "config.yaml").write_text("terrain: [unclosed")
+    with pytest.raises(ValueError, match="config.yaml"):
+        load_verti_bench(tmp_path / "c")
+    _write_world(tmp_path / "d")
+    (tmp_path / "d" / "labels.npy").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="labels.npy"):
+        load_verti_bench(tmp_path / "d")
+    _write_world(tmp_path / "e")
+    with pytest.raises(ValueError, match="pair = 3"):
+        load_verti_bench(tmp_path / "e", pair=3)
+    # a Verti-Bench folder through load_course
+    assert load_course(str(tmp_path / "e")).name == "verti-bench-e"
+
+
+def test_verti_bench_real_world():
+    world = VERTI_BENCH / "worlds" / "001"
+    if not world.is_dir():
+        pytest.skip(f"Verti-Bench data not found at {VERTI_BENCH}")
+    cfg = yaml.safe_load((world / "config.yaml").read_text())
+    c = load_verti_bench(world, pair=1)
+    assert c.shape == (129, 129) and c.extent == pytest.approx((0.0, 8.0, 0.0, 8.0))
+    assert np.ptp(c.heights) <= 0.7 + F32_TOL
+    half = cfg["terrain"]["length"]
+    scale = 8.0 / (2 * half)
+    assert c.meta["scale_xy"] == pytest.approx(scale)
+    assert c.meta["scale_z"] <= scale + 1e-12
+    # start/goal of pair 1, scaled
+    p = cfg["positions"][1]
+    assert c.start[:2] == pytest.approx(((p["start"][0] + half) * scale, (p["start"][1] + half) * scale))
+    assert c.goal == pytest.approx(((p["goal"][0] + half) * scale, (p["goal"][1] + half) * scale))
+    # every listed rock lies on (or next to) a raised rock cell
+    assert c.meta["rock_cells"] > 0
+    for rock in cfg["obstacles"]["rocks"]:
+        x, y = (rock["position"]["x"] + half) * scale, (rock["position"]["y"] + half) * scale
+        iy, ix = c.cell(x, y)
+        assert (c.labels[max(iy - 1, 0) : iy + 2, max(ix - 1, 0) : ix + 2] == ROCK).any(), rock
+    # texture patches' terrain types agree with the mapped labels at their centres
+    agree = 0
+    for t in cfg["textures"]:
+        x, y = (t["center_position"]["x"] + half) * scale, (t["center_position"]["y"] + half) * scale
+        agree += c.label_at(x, y) in (VERTI_BENCH_TO_CLASS[t["terrain_type"]], ROCK)
+    assert agree == len(cfg["textures"])
+    assert set(np.unique(c.labels)) <= set(range(NUM_CLASSES))
