@@ -137,6 +137,10 @@ class World:
         self.course = course
         self.vehicle = vehicle = vehicle if vehicle is not None else VehicleConfig()
         self.sim = sim = sim if sim is not None else SimConfig()
+        if vehicle.ride_height <= vehicle.wheel_radius:
+            raise ValueError(
+                f"vehicle.ride_height = {vehicle.ride_height} must exceed vehicle.wheel_radius = {vehicle.wheel_radius}"
+            )
         self._xml = self._mjcf()
         spec = mujoco.MjSpec.from_string(self._xml)
         self._add_ray_mesh(spec)
@@ -152,11 +156,9 @@ class World:
         self._wheel_geoms = np.array([name(G, f"wheel_{w}") for w in WHEELS])
         self._spin_dofs = np.array([m.jnt_dofadr[name(J, f"spin_{w}")] for w in WHEELS])
         self._steer_qadr = np.array([m.jnt_qposadr[name(J, f"steer_{w}")] for w in ("fl", "fr")])
-        self._susp_qadr = np.array([m.jnt_qposadr[name(J, f"susp_{w}")] for w in WHEELS])
         self._act_steer = np.array([name(A, f"steer_{w}") for w in ("fl", "fr")])
         self._act_drive = np.array([name(A, f"drive_{w}") for w in WHEELS])
         self._free_qadr = m.jnt_qposadr[name(J, "root")]
-        self._free_dofadr = m.jnt_dofadr[name(J, "root")]
         self._geom_to_wheel = {int(g): i for i, g in enumerate(self._wheel_geoms)}
 
         self._mu = np.array([c.mu for c in CLASSES])
@@ -178,7 +180,6 @@ class World:
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         rays_cam = np.stack([(u - self._intrinsics[2]) / fx, (v - self._intrinsics[3]) / fx, np.ones_like(u)], axis=-1)
         self._rays_cam = rays_cam.reshape(-1, 3)  # z = 1: distance along the ray = depth along the axis
-        self._ray_norm = np.linalg.norm(self._rays_cam, axis=1)
         p = math.radians(sim.camera_pitch)
         cp, sp = math.cos(p), math.sin(p)
         # body-from-camera rotation, camera axes x right, y down, z forward (optical axis)
@@ -194,6 +195,7 @@ class World:
     # model
 
     def _car_numbers(self) -> dict:
+        """Masses [kg], spring [N/m] and damper [N s/m] per corner, spring reference and gains of the car."""
         v = self.vehicle
         g = 9.81
         m_wheel = _WHEEL_MASS_FRACTION * v.mass

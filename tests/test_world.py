@@ -279,3 +279,8 @@ def test_step_is_whole_timesteps(flat_world):
     w.reset()
     w.step((0.5, 0.0), 0.0203)
     assert w.time == pytest.approx(10 * SIM.timestep)
+
+
+def test_vehicle_geometry_checked():
+    with pytest.raises(ValueError, match="ride_height"):
+        World(flat_course(), VehicleConfig(ride_height=0.05), SIM)
