@@ -7,8 +7,10 @@ from __future__ import annotations
 
 from ado_warp.models.base import DynamicsModel
 from ado_warp.models.m1 import M1
+from ado_warp.models.m2 import M2
+from ado_warp.models.m3 import M3
 
-REGISTRY = {"m1": M1}
+REGISTRY = {"m1": M1, "m2": M2, "m3": M3}
 """Model name -> class; every class implements :class:`DynamicsModel`."""
 
 
@@ -21,4 +23,4 @@ def make_model(name: str, vehicle, *, dt: float, device=None) -> DynamicsModel:
     return cls(vehicle, dt=dt, device=device)
 
 
-__all__ = ["DynamicsModel", "M1", "REGISTRY", "make_model"]
+__all__ = ["DynamicsModel", "M1", "M2", "M3", "REGISTRY", "make_model"]

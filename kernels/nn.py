@@ -1,0 +1,386 @@
+"""Neural-network layers as hand-written Warp kernels, batched over K rows (samples).
+
+Layout: every activation is a row-major 2D float32 array of shape (K, F), one row per sample.
+Convolution activations use torch's ``flatten`` order, ``f = (c * H + y) * W + x`` for channel c,
+row y, column x, so a conv output feeds a dense layer (or the next conv) without a copy, and
+weights exported from ``torch.nn.Linear`` / ``torch.nn.Conv2d`` are used as they are:
+dense weights (n_out, n_in), conv weights (c_out, c_in, k, k), biases (n_out,) / (c_out,).
+
+Two paths compute the same thing:
+
+* **scalar** (CPU and CUDA): one thread per output element, ``dim = (K, n_out)`` for a dense layer
+  and ``(K, c_out * h_out * w_out)`` for a convolution. On a GPU this spreads even K = 1000 rows
+  over 64k+ threads, so small batches still fill the device.
+* **tile** (written for CUDA, also runs on CPU): one thread block per ``rows`` batch rows. A dense
+  layer loads the (rows, n_in) input tile and the (n_out, n_in) weight tile cooperatively
+  (``wp.tile_load``), multiplies with ``wp.tile_matmul`` (cuBLASDx on CUDA), adds the broadcast
+  bias, applies the activation with ``wp.tile_map`` and stores with ``wp.tile_store``. A
+  convolution is an implicit GEMM: each thread gathers the receptive field of one (row, output
+  pixel) into registers (im2col, zero padding), ``wp.tile`` assembles the (c_in k k, block) tile
+  and one ``wp.tile_matmul`` with the (c_out, c_in k k) weights gives all output channels.
+  Out-of-range rows of the last block load as zero and are not stored.
+
+Layer sizes are compile-time constants: each factory below builds (and caches) one kernel per
+size/activation in its own Warp module (``module="unique"``), with ``wp.static`` for the sizes and
+the activation, so there are no per-size copies of the code and each variant compiles once.
+
+The ``*_vec`` factories give the same dense layer as a ``@wp.func`` on a per-thread vector, for
+models that fuse a small MLP into a larger per-sample kernel.
+"""
+
+import functools
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+ACTIVATIONS = ("none", "tanh", "elu", "relu")
+"""Activation names accepted by the factories (ELU with alpha = 1)."""
+
+TILE_ROWS = 32
+"""Batch rows per block of the dense tile kernel."""
+TILE_BLOCK = 64
+"""Threads per block of the tile kernels (a multiple of the 32-lane warp)."""
+
+_KERNEL_OPTS = {"enable_backward": False}
+
+
+@wp.func
+def _identity(x: float) -> float:
+    return x
+
+
+@wp.func
+def _tanh(x: float) -> float:
+    return wp.tanh(x)
+
+
+@wp.func
+def _elu(x: float) -> float:
+    return wp.where(x > 0.0, x, wp.exp(x) - 1.0)
+
+
+@wp.func
+def _relu(x: float) -> float:
+    return wp.max(x, 0.0)
+
+
+_ACT_FUNCS = {"none": _identity, "tanh": _tanh, "elu": _elu, "relu": _relu}
+
+
+def activation(name: str):
+    """The ``@wp.func`` (float -> float) of an activation name in :data:`ACTIVATIONS`."""
+    try:
+        return _ACT_FUNCS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; known: {list(ACTIVATIONS)}") from None
+
+
+def conv_out_size(size: int, kernel: int, stride: int, padding: int) -> int:
+    """Output side of a convolution: ``(size + 2 padding - kernel) // stride + 1`` (torch's rule)."""
+    out = (size + 2 * padding - kernel) // stride + 1
+    if out < 1:
+        raise ValueError(f"convolution of a side of {size} with kernel {kernel}, stride {stride}, padding {padding} is empty")
+    return out
+
+
+def _check_sizes(**sizes: int) -> None:
+    for name, v in sizes.items():
+        if int(v) != v or v < 1:
+            raise ValueError(f"{name} = {v}: layer sizes must be positive integers")
+
+
+# --------------------------------------------------------------------------- dense
+
+
+@functools.cache
+def dense_kernel(n_in: int, n_out: int, act: str):
+    """Scalar dense layer ``y = act(x W^T + b)``; launch with ``dim = (K, n_out)``.
+
+    Args:
+        n_in: input features.
+        n_out: output features.
+        act: activation name (see :data:`ACTIVATIONS`).
+
+    Returns:
+        A kernel ``(x (K, n_in), w (n_out, n_in), b (n_out,), y_out (K, n_out))``.
+    """
+    _check_sizes(n_in=n_in, n_out=n_out)
+    fn = activation(act)
+
+    @wp.kernel(module="unique", **_KERNEL_OPTS)
+    def dense(
+        # In:
+        x: wp.array2d(dtype=wp.float32),
+        w: wp.array2d(dtype=wp.float32),
+        b: wp.array1d(dtype=wp.float32),
+        # Out:
+        y_out: wp.array2d(dtype=wp.float32),
+    ):
+        k, j = wp.tid()
+        acc = b[j]
+        for i in range(wp.static(n_in)):
+            acc += w[j, i] * x[k, i]
+        y_out[k, j] = wp.static(fn)(acc)
+
+    return dense
+
+
+@functools.cache
+def dense_tile_kernel(n_in: int, n_out: int, act: str, rows: int = TILE_ROWS):
+    """Tile dense layer ``y = act(x W^T + b)``; launch with ``wp.launch_tiled(dim=ceil(K / rows))``.
+
+    Args:
+        n_in: input features.
+        n_out: output features.
+        act: activation name (see :data:`ACTIVATIONS`).
+        rows: batch rows per block.
+
+    Returns:
+        A kernel ``(x (K, n_in), w (n_out, n_in), b (n_out,), y_out (K, n_out))``.
+    """
+    _check_sizes(n_in=n_in, n_out=n_out, rows=rows)
+    fn = activation(act)
+
+    @wp.kernel(module="unique", **_KERNEL_OPTS)
+    def dense_tile(
+        # In:
+        x: wp.array2d(dtype=wp.float32),
+        w: wp.array2d(dtype=wp.float32),
+        b: wp.array1d(dtype=wp.float32),
+        # Out:
+        y_out: wp.array2d(dtype=wp.float32),
+    ):
+        blk = wp.tid()
+        xt = wp.tile_load(x, shape=(wp.static(rows), wp.static(n_in)), offset=(blk * wp.static(rows), 0))
+        wt = wp.tile_load(w, shape=(wp.static(n_out), wp.static(n_in)), storage="shared")
+        bt = wp.tile_load(b, shape=wp.static(n_out))
+        bias = wp.tile_broadcast(wp.tile_reshape(bt, shape=(1, wp.static(n_out))), shape=(wp.static(rows), wp.static(n_out)))
+        z = wp.tile_matmul(xt, wp.tile_transpose(wt)) + bias
+        wp.tile_store(y_out, wp.tile_map(wp.static(fn), z), offset=(blk * wp.static(rows), 0))
+
+    return dense_tile
+
+
+def dense(x: wp.array, w: wp.array, b: wp.array, y: wp.array, *, act: str, tile: bool = False, device=None) -> None:
+    """Launch a dense layer ``y = act(x W^T + b)`` over all K rows (no allocation, no sync).
+
+    Args:
+        x: inputs, shape (K, n_in), float32 (may be a column slice of a wider array).
+        w: weights, shape (n_out, n_in), float32 (``torch.nn.Linear.weight``).
+        b: bias, shape (n_out,), float32.
+        y: outputs, shape (K, n_out), float32 (may be a column slice of a wider array).
+        act: activation name.
+        tile: use the tile path (cooperative ``tile_matmul``) instead of the scalar path.
+        device: Warp device (default: the device of ``x``).
+    """
+    n_out, n_in = w.shape
+    k = x.shape[0]
+    if tuple(x.shape) != (k, n_in) or tuple(y.shape) != (k, n_out) or tuple(b.shape) != (n_out,):
+        raise ValueError(f"dense {n_in} -> {n_out}: got x {tuple(x.shape)}, b {tuple(b.shape)}, y {tuple(y.shape)}")
+    device = x.device if device is None else device
+    if tile:
+        kern = dense_tile_kernel(n_in, n_out, act)
+        grid = (k + TILE_ROWS - 1) // TILE_ROWS
+        wp.launch_tiled(kern, dim=[grid], inputs=[x, w, b], outputs=[y], block_dim=TILE_BLOCK, device=device)
+    else:
+        wp.launch(dense_kernel(n_in, n_out, act), dim=(k, n_out), inputs=[x, w, b], outputs=[y], device=device)
+
+
+@functools.cache
+def dense_vec(n_in: int, n_out: int, act: str):
+    """Per-thread dense layer as a ``@wp.func``: ``(x: vector(n_in), w, b) -> vector(n_out)``.
+
+    Args:
+        n_in: input features.
+        n_out: output features.
+        act: activation name.
+
+    Returns:
+        ``(func, vec_in_type, vec_out_type)``; ``func(x, w (n_out, n_in), b (n_out,))`` returns
+        ``act(W x + b)``.
+    """
+    _check_sizes(n_in=n_in, n_out=n_out)
+    fn = activation(act)
+    vin = wp.types.vector(length=n_in, dtype=wp.float32)
+    vout = wp.types.vector(length=n_out, dtype=wp.float32)
+
+    @wp.func(name=f"dense_vec_{n_in}_{n_out}_{act}", module="unique")
+    def layer(x: vin, w: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32)):
+        y = vout()
+        for j in range(wp.static(n_out)):
+            acc = b[j]
+            for i in range(wp.static(n_in)):
+                acc += w[j, i] * x[i]
+            y[j] = wp.static(fn)(acc)
+        return y
+
+    return layer, vin, vout
+
+
+# --------------------------------------------------------------------------- conv2d
+
+
+@functools.cache
+def conv2d_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stride: int, padding: int, act: str):
+    """Scalar 2D convolution (cross-correlation, as torch) + activation; ``dim = (K, c_out h_out w_out)``.
+
+    Args:
+        c_in: input channels.
+        h_in: input rows.
+        w_in: input columns.
+        c_out: output channels.
+        kernel: square kernel side.
+        stride: stride (both axes).
+        padding: zero padding (both axes).
+        act: activation name.
+
+    Returns:
+        A kernel ``(x (K, c_in h_in w_in), w (c_out, c_in, kernel, kernel), b (c_out,),
+        y_out (K, c_out h_out w_out))``, flattened channel-major.
+    """
+    _check_sizes(c_in=c_in, h_in=h_in, w_in=w_in, c_out=c_out, kernel=kernel, stride=stride)
+    if padding < 0:
+        raise ValueError(f"padding = {padding}: must be >= 0")
+    h_out = conv_out_size(h_in, kernel, stride, padding)
+    w_out = conv_out_size(w_in, kernel, stride, padding)
+    fn = activation(act)
+
+    @wp.kernel(module="unique", **_KERNEL_OPTS)
+    def conv2d(
+        # In:
+        x: wp.array2d(dtype=wp.float32),
+        w: wp.array4d(dtype=wp.float32),
+        b: wp.array1d(dtype=wp.float32),
+        # Out:
+        y_out: wp.array2d(dtype=wp.float32),
+    ):
+        k, o = wp.tid()
+        co = o // wp.static(h_out * w_out)
+        oy = (o // wp.static(w_out)) % wp.static(h_out)
+        ox = o % wp.static(w_out)
+        acc = b[co]
+        for ci in range(wp.static(c_in)):
+            for ky in range(wp.static(kernel)):
+                iy = oy * wp.static(stride) - wp.static(padding) + ky
+                if iy >= 0 and iy < wp.static(h_in):
+                    for kx in range(wp.static(kernel)):
+                        ix = ox * wp.static(stride) - wp.static(padding) + kx
+                        if ix >= 0 and ix < wp.static(w_in):
+                            acc += w[co, ci, ky, kx] * x[k, (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
+        y_out[k, o] = wp.static(fn)(acc)
+
+    return conv2d
+
+
+@functools.cache
+def conv2d_tile_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stride: int, padding: int, act: str):
+    """Tile 2D convolution as an implicit GEMM; ``wp.launch(dim=K h_out w_out padded to TILE_BLOCK)``.
+
+    Thread i handles batch row ``i // (h_out w_out)`` and output pixel ``i % (h_out w_out)``: it
+    gathers its zero-padded receptive field (c_in kernel^2 values) into registers, ``wp.tile``
+    builds the (c_in kernel^2, TILE_BLOCK) tile, and ``tile_matmul`` with the (c_out, c_in kernel^2)
+    weight tile gives every output channel of every pixel of the block at once.
+
+    Args: as :func:`conv2d_kernel`.
+
+    Returns:
+        A kernel ``(n_rows: int, x (K, c_in h_in w_in), w2 (c_out, c_in kernel^2), b (c_out,),
+        y_out (K, c_out h_out w_out))``; ``w2`` is the conv weight viewed as 2D.
+    """
+    _check_sizes(c_in=c_in, h_in=h_in, w_in=w_in, c_out=c_out, kernel=kernel, stride=stride)
+    if padding < 0:
+        raise ValueError(f"padding = {padding}: must be >= 0")
+    h_out = conv_out_size(h_in, kernel, stride, padding)
+    w_out = conv_out_size(w_in, kernel, stride, padding)
+    n_pix = h_out * w_out
+    n_rf = c_in * kernel * kernel
+    fn = activation(act)
+    vrf = wp.types.vector(length=n_rf, dtype=wp.float32)
+
+    @wp.kernel(module="unique", **_KERNEL_OPTS)
+    def conv2d_tile(
+        # Params:
+        n_rows: int,
+        # In:
+        x: wp.array2d(dtype=wp.float32),
+        w2: wp.array2d(dtype=wp.float32),
+        b: wp.array1d(dtype=wp.float32),
+        # Out:
+        y_out: wp.array2d(dtype=wp.float32),
+    ):
+        i = wp.tid()
+        k = i // wp.static(n_pix)
+        p = i % wp.static(n_pix)
+        oy = p // wp.static(w_out)
+        ox = p % wp.static(w_out)
+        rf = vrf()
+        if k < n_rows:
+            for ci in range(wp.static(c_in)):
+                for ky in range(wp.static(kernel)):
+                    iy = oy * wp.static(stride) - wp.static(padding) + ky
+                    for kx in range(wp.static(kernel)):
+                        ix = ox * wp.static(stride) - wp.static(padding) + kx
+                        if iy >= 0 and iy < wp.static(h_in) and ix >= 0 and ix < wp.static(w_in):
+                            rf[(ci * wp.static(kernel) + ky) * wp.static(kernel) + kx] = x[k, (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
+        a = wp.tile(rf)
+        wt = wp.tile_load(w2, shape=(wp.static(c_out), wp.static(n_rf)), storage="shared")
+        bt = wp.tile_load(b, shape=wp.static(c_out))
+        z = wp.tile_matmul(wt, a)
+        bias = wp.tile_broadcast(wp.tile_reshape(bt, shape=(wp.static(c_out), 1)), shape=z.shape)
+        r = wp.untile(wp.tile_map(wp.static(fn), z + bias))
+        if k < n_rows:
+            for co in range(wp.static(c_out)):
+                y_out[k, co * wp.static(n_pix) + p] = r[co]
+
+    return conv2d_tile
+
+
+def conv2d(
+    x: wp.array,
+    w: wp.array,
+    b: wp.array,
+    y: wp.array,
+    *,
+    in_hw: tuple[int, int],
+    stride: int,
+    padding: int,
+    act: str,
+    tile: bool = False,
+    device=None,
+) -> None:
+    """Launch a 2D convolution + activation over all K rows (no allocation, no sync).
+
+    Args:
+        x: inputs, shape (K, c_in h_in w_in), float32, flattened channel-major.
+        w: weights, shape (c_out, c_in, k, k), float32 (``torch.nn.Conv2d.weight``); contiguous.
+        b: bias, shape (c_out,), float32.
+        y: outputs, shape (K, c_out h_out w_out), float32, flattened channel-major.
+        in_hw: input (rows, columns).
+        stride: stride (both axes).
+        padding: zero padding (both axes).
+        act: activation name.
+        tile: use the tile path (implicit GEMM with ``tile_matmul``) instead of the scalar path.
+        device: Warp device (default: the device of ``x``).
+    """
+    c_out, c_in, kh, kw = w.shape
+    if kh != kw:
+        raise ValueError(f"conv2d: only square kernels, got {kh} x {kw}")
+    h_in, w_in = in_hw
+    h_out = conv_out_size(h_in, kh, stride, padding)
+    w_out = conv_out_size(w_in, kh, stride, padding)
+    k = x.shape[0]
+    if tuple(x.shape) != (k, c_in * h_in * w_in) or tuple(y.shape) != (k, c_out * h_out * w_out) or tuple(b.shape) != (c_out,):
+        raise ValueError(
+            f"conv2d {c_in}x{h_in}x{w_in} -> {c_out}x{h_out}x{w_out}: got x {tuple(x.shape)}, b {tuple(b.shape)}, y {tuple(y.shape)}"
+        )
+    device = x.device if device is None else device
+    if tile:
+        kern = conv2d_tile_kernel(c_in, h_in, w_in, c_out, kh, stride, padding, act)
+        n = k * h_out * w_out
+        n = (n + TILE_BLOCK - 1) // TILE_BLOCK * TILE_BLOCK
+        w2 = w.reshape((c_out, c_in * kh * kw))
+        wp.launch(kern, dim=n, inputs=[k, x, w2, b], outputs=[y], block_dim=TILE_BLOCK, device=device)
+    else:
+        kern = conv2d_kernel(c_in, h_in, w_in, c_out, kh, stride, padding, act)
+        wp.launch(kern, dim=(k, c_out * h_out * w_out), inputs=[x, w, b], outputs=[y], device=device)

@@ -1,0 +1,411 @@
+"""M2: kinematic bicycle + learned residual MLP, rolled out sequentially (paper Sec. V-B2).
+
+Per step t of sample k (each step needs step t-1's output: Sequential Time Dependencies):
+
+1. features from the previous state (x0 for t = 0) and control t, in the order of
+   :data:`FEATURES`: ``[vx, vy, wz, sin(roll), sin(pitch), speed_cmd, steer_cmd, prior_vx,
+   prior_vy, prior_wz]``, where steer_cmd is clamped to the steering limit and the prior is
+   :func:`ado_warp.kernels.bicycle.bicycle_rates` of (speed_cmd, steer_cmd);
+2. normalised ``(f - norm.in_mean) / norm.in_std``; the MLP of :func:`m2_arch` (dense layers,
+   tanh hidden, linear output) gives the normalised residual ``r``;
+3. body rates = prior + ``norm.out_scale * r`` (so zero last-layer weights and bias give M1);
+4. x, y, yaw by :func:`~ado_warp.kernels.bicycle.integrate_planar` (the midpoint rule of M1),
+   z, roll, pitch by the wheel-contact plane fit at the new pose exactly as M1 (unknown cells fall
+   back to the ground height under x0);
+5. the full state row (x, y, z, roll, pitch, yaw, vx, vy, wz = the rates) into ``out[k, t]``.
+
+Two rollout structures compute this (``impl``), both only launch kernels on preallocated
+buffers, so a rollout can be captured in a CUDA graph:
+
+* ``"fused"`` (default): one kernel for the whole rollout, one sample per thread, the horizon
+  looped inside (STYLE item 8). ``"fused-scalar"`` keeps the MLP in per-thread registers (CPU and
+  CUDA); ``"fused-tile"`` (CUDA) stages the weights once in shared memory and evaluates each layer
+  for the block's samples with one cooperative ``wp.tile_matmul``, then ``wp.untile`` hands each
+  thread its residual for the scalar physics. One launch instead of H x 5 removes the per-launch
+  cost that dominates at these layer sizes (see :data:`AUTO_IMPL`).
+* ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
+  dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
+  each parallel over K x n_out threads. Kept as the generic, layer-by-layer reference path.
+"""
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from ado_warp.kernels import nn
+from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit, vehicle_geom
+from ado_warp.models.weights import resolve_weights
+
+wp.set_module_options({"enable_backward": False})
+
+FEATURES = ("vx", "vy", "wz", "sin_roll", "sin_pitch", "speed_cmd", "steer_cmd", "prior_vx", "prior_vy", "prior_wz")
+"""MLP inputs, in order (velocities [m/s, rad/s], commands [m/s, rad], prior rates [m/s, rad/s])."""
+OUTPUTS = ("dvx", "dvy", "dwz")
+"""MLP outputs: residual body rates added to the prior [m/s, m/s, rad/s] (after ``out_scale``)."""
+N_FEATURES = len(FEATURES)
+N_OUTPUTS = len(OUTPUTS)
+
+HIDDEN = 64
+"""Width of the two hidden layers."""
+ACTIVATION = "tanh"
+"""Hidden activation: smooth and bounded, so the residual stays bounded off the training data."""
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m2.npz"
+"""Shipped weights, written by :data:`TRAIN_SCRIPT`."""
+TRAIN_SCRIPT = "scripts/train_m2.py"
+"""The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
+
+IMPLS = ("fused-scalar", "fused-tile", "layers-scalar", "layers-tile")
+AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-tile"}
+"""``impl="auto"`` per device type (from the K = 2000, H = 30 rollout timings in the module notes)."""
+FUSED_BLOCK = 32
+"""Samples (threads) per block of the fused tile kernel."""
+
+
+def m2_arch(dt: float) -> dict:
+    """The M2 architecture for a model step ``dt`` [s] (what :func:`load_weights` checks).
+
+    Layers ``fc0`` 10 -> 64 tanh, ``fc1`` 64 -> 64 tanh, ``fc2`` 64 -> 3 linear (4,928 MAC per
+    sample-step); normalisation ``in_mean``/``in_std`` (10,), ``out_scale`` (3,).
+    """
+    return {
+        "model": "m2",
+        "dt": float(dt),
+        "inputs": list(FEATURES),
+        "outputs": list(OUTPUTS),
+        "layers": [
+            {"name": "fc0", "type": "dense", "in": N_FEATURES, "out": HIDDEN, "act": ACTIVATION},
+            {"name": "fc1", "type": "dense", "in": HIDDEN, "out": HIDDEN, "act": ACTIVATION},
+            {"name": "fc2", "type": "dense", "in": HIDDEN, "out": N_OUTPUTS, "act": "none"},
+        ],
+        "normalisation": {"in_mean": N_FEATURES, "in_std": N_FEATURES, "out_scale": N_OUTPUTS},
+        "positive": ["norm.in_std"],
+    }
+
+
+vec_feat = wp.types.vector(length=N_FEATURES, dtype=wp.float32)
+
+
+@wp.func
+def m2_features(
+    geom: VehicleGeom,
+    vel: wp.vec3,
+    roll: float,
+    pitch: float,
+    speed: float,
+    steer: float,
+    in_mean: wp.array(dtype=wp.float32),
+    in_std: wp.array(dtype=wp.float32),
+) -> vec_feat:
+    """Normalised MLP inputs (see :data:`FEATURES`) from the previous rates/attitude and a control."""
+    prior = bicycle_rates(speed, steer, geom.wheelbase)
+    f = vec_feat(vel[0], vel[1], vel[2], wp.sin(roll), wp.sin(pitch), speed, steer, prior[0], prior[1], prior[2])
+    for i in range(N_FEATURES):
+        f[i] = (f[i] - in_mean[i]) / in_std[i]
+    return f
+
+
+@wp.func
+def m2_rates(
+    geom: VehicleGeom,
+    speed: float,
+    steer: float,
+    residual: wp.vec3,
+    out_scale: wp.array(dtype=wp.float32),
+) -> wp.vec3:
+    """Body rates (vx, vy, wz) = bicycle prior + out_scale * residual."""
+    prior = bicycle_rates(speed, steer, geom.wheelbase)
+    return wp.vec3(prior[0] + out_scale[0] * residual[0], prior[1] + out_scale[1] * residual[1], prior[2] + out_scale[2] * residual[2])
+
+
+@wp.func
+def m2_write_row(
+    geom: VehicleGeom,
+    heights: wp.array2d(dtype=wp.float32),
+    meta: MapMeta,
+    fallback: float,
+    pose: wp.vec3,
+    rates: wp.vec3,
+    k: int,
+    t: int,
+    states_out: wp.array3d(dtype=wp.float32),
+) -> wp.vec2:
+    """Plane fit at ``pose`` and write state row ``[k, t]``; returns the new (roll, pitch) [rad]."""
+    fit = plane_fit(heights, meta, geom, pose[0], pose[1], pose[2], fallback)
+    states_out[k, t, X] = pose[0]
+    states_out[k, t, Y] = pose[1]
+    states_out[k, t, Z] = fit[0]
+    states_out[k, t, ROLL] = fit[1]
+    states_out[k, t, PITCH] = fit[2]
+    states_out[k, t, YAW] = pose[2]
+    states_out[k, t, VX] = rates[0]
+    states_out[k, t, VY] = rates[1]
+    states_out[k, t, WZ] = rates[2]
+    return wp.vec2(fit[1], fit[2])
+
+
+# --------------------------------------------------------------------------- layer-by-layer path
+
+
+@wp.kernel
+def m2_features_kernel(
+    # Params:
+    geom: VehicleGeom,
+    t: int,
+    # In:
+    x0: wp.array(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    in_mean: wp.array(dtype=wp.float32),
+    in_std: wp.array(dtype=wp.float32),
+    # Out:
+    feat_out: wp.array2d(dtype=wp.float32),
+):
+    """Normalised features (K, 10) of step t from states[k, t - 1] (x0 for t = 0) and controls[k, t]."""
+    k = wp.tid()
+    vel = wp.vec3(x0[VX], x0[VY], x0[WZ])
+    roll = x0[ROLL]
+    pitch = x0[PITCH]
+    if t > 0:
+        vel = wp.vec3(states[k, t - 1, VX], states[k, t - 1, VY], states[k, t - 1, WZ])
+        roll = states[k, t - 1, ROLL]
+        pitch = states[k, t - 1, PITCH]
+    steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
+    f = m2_features(geom, vel, roll, pitch, controls[k, t, SPEED], steer, in_mean, in_std)
+    for i in range(N_FEATURES):
+        feat_out[k, i] = f[i]
+
+
+@wp.kernel
+def m2_integrate_kernel(
+    # Params:
+    geom: VehicleGeom,
+    dt: float,
+    t: int,
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    x0: wp.array(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    residual: wp.array2d(dtype=wp.float32),
+    out_scale: wp.array(dtype=wp.float32),
+    # Out:
+    states_out: wp.array3d(dtype=wp.float32),
+):
+    """Rates = prior + residual, planar integration and plane fit: writes states_out[k, t]."""
+    k = wp.tid()
+    pose = wp.vec3(x0[X], x0[Y], x0[YAW])
+    if t > 0:
+        pose = wp.vec3(states_out[k, t - 1, X], states_out[k, t - 1, Y], states_out[k, t - 1, YAW])
+    steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
+    r = wp.vec3(residual[k, 0], residual[k, 1], residual[k, 2])
+    rates = m2_rates(geom, controls[k, t, SPEED], steer, r, out_scale)
+    pose = integrate_planar(pose, rates, dt)
+    m2_write_row(geom, heights, meta[0], x0[Z] - geom.ride_height, pose, rates, k, t, states_out)
+
+
+# --------------------------------------------------------------------------- fused path
+
+
+@functools.cache
+def m2_fused_kernel(hidden: int, act: str, tile: bool):
+    """The whole M2 rollout in one kernel, one sample per thread, the horizon looped inside.
+
+    Args:
+        hidden: width of the two hidden layers.
+        act: hidden activation.
+        tile: evaluate the MLP with cooperative tile matmuls (weights staged in shared memory) instead
+            of per-thread loops. Launch with ``dim`` = K rounded up to the block size.
+
+    Returns:
+        A kernel ``(geom, dt, heights, meta, x0, controls, w0, b0, w1, b1, w2, b2, in_mean, in_std,
+        out_scale, states_out)``.
+    """
+    fn = nn.activation(act)
+    fc0, _, _ = nn.dense_vec(N_FEATURES, hidden, act)
+    fc1, _, _ = nn.dense_vec(hidden, hidden, act)
+    fc2, _, _ = nn.dense_vec(hidden, N_OUTPUTS, "none")
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def m2_rollout(
+        # Params:
+        geom: VehicleGeom,
+        dt: float,
+        # In:
+        heights: wp.array2d(dtype=wp.float32),
+        meta: wp.array(dtype=MapMeta),
+        x0: wp.array(dtype=wp.float32),
+        controls: wp.array3d(dtype=wp.float32),
+        w0: wp.array2d(dtype=wp.float32),
+        b0: wp.array1d(dtype=wp.float32),
+        w1: wp.array2d(dtype=wp.float32),
+        b1: wp.array1d(dtype=wp.float32),
+        w2: wp.array2d(dtype=wp.float32),
+        b2: wp.array1d(dtype=wp.float32),
+        in_mean: wp.array(dtype=wp.float32),
+        in_std: wp.array(dtype=wp.float32),
+        out_scale: wp.array(dtype=wp.float32),
+        # Out:
+        states_out: wp.array3d(dtype=wp.float32),
+    ):
+        tid = wp.tid()
+        n = controls.shape[0]
+        live = tid < n
+        k = wp.min(tid, n - 1)  # padding threads of the last block compute sample n - 1, write nothing
+        m = meta[0]
+        fallback = x0[Z] - geom.ride_height
+        pose = wp.vec3(x0[X], x0[Y], x0[YAW])
+        vel = wp.vec3(x0[VX], x0[VY], x0[WZ])
+        att = wp.vec2(x0[ROLL], x0[PITCH])
+        if wp.static(tile):
+            t_w0 = wp.tile_load(w0, shape=(hidden, N_FEATURES), storage="shared")
+            t_w1 = wp.tile_load(w1, shape=(hidden, hidden), storage="shared")
+            t_w2 = wp.tile_load(w2, shape=(N_OUTPUTS, hidden), storage="shared")
+            t_b0 = wp.tile_reshape(wp.tile_load(b0, shape=hidden, storage="shared"), shape=(hidden, 1))
+            t_b1 = wp.tile_reshape(wp.tile_load(b1, shape=hidden, storage="shared"), shape=(hidden, 1))
+            t_b2 = wp.tile_reshape(wp.tile_load(b2, shape=N_OUTPUTS, storage="shared"), shape=(N_OUTPUTS, 1))
+        for t in range(controls.shape[1]):
+            speed = controls[k, t, SPEED]
+            steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
+            f = m2_features(geom, vel, att[0], att[1], speed, steer, in_mean, in_std)
+            if wp.static(tile):
+                a = wp.tile(f)
+                z = wp.tile_matmul(t_w0, a)
+                z = wp.tile_map(wp.static(fn), z + wp.tile_broadcast(t_b0, shape=z.shape))
+                z1 = wp.tile_matmul(t_w1, z)
+                z1 = wp.tile_map(wp.static(fn), z1 + wp.tile_broadcast(t_b1, shape=z1.shape))
+                o = wp.tile_matmul(t_w2, z1)
+                r = wp.untile(o + wp.tile_broadcast(t_b2, shape=o.shape))
+                residual = wp.vec3(r[0], r[1], r[2])
+            else:
+                r = fc2(fc1(fc0(f, w0, b0), w1, b1), w2, b2)
+                residual = wp.vec3(r[0], r[1], r[2])
+            vel = m2_rates(geom, speed, steer, residual, out_scale)
+            pose = integrate_planar(pose, vel, dt)
+            if live:
+                att = m2_write_row(geom, heights, m, fallback, pose, vel, k, t, states_out)
+            else:
+                fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)
+                att = wp.vec2(fit[1], fit[2])
+
+    return m2_rollout
+
+
+# --------------------------------------------------------------------------- model
+
+
+class M2:
+    """Bicycle + learned residual MLP (paper Sec. V-B2); see the module docstring for the maths.
+
+    Args:
+        vehicle: a :class:`ado_warp.config.VehicleConfig` (geometry, steering limit).
+        dt: model step [s]; must match the ``dt`` the weights were trained for.
+        device: Warp device.
+        weights: a ``.npz`` path (:mod:`ado_warp.models.weights` format), a dict of arrays with
+            the same names (``fc0.weight``, ..., ``norm.in_mean``, ...), or None for
+            :data:`DEFAULT_WEIGHTS` (FileNotFoundError naming :data:`TRAIN_SCRIPT` if absent).
+        impl: rollout structure, one of :data:`IMPLS`, or "auto" (:data:`AUTO_IMPL`).
+
+    Attributes:
+        arch: the architecture (:func:`m2_arch`).
+        params: Warp arrays of the weights, by name.
+    """
+
+    name = "m2"
+    sequential = True
+
+    def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
+        self.dt = float(dt)
+        self.geom = vehicle_geom(vehicle)
+        self.device = wp.get_device(device)
+        self.arch = m2_arch(self.dt)
+        w = resolve_weights(weights, self.arch, DEFAULT_WEIGHTS, TRAIN_SCRIPT)
+        self.weights_source = w.source
+        self.params = {n: wp.array(a, dtype=wp.float32, device=self.device) for n, a in w.arrays.items()}
+        if impl == "auto":
+            impl = AUTO_IMPL["cuda" if self.device.is_cuda else "cpu"]
+        if impl not in IMPLS:
+            raise ValueError(f"impl = {impl!r}; choose one of {IMPLS} or 'auto'")
+        self.impl = impl
+        self._bufs: dict[int, dict] = {}
+        layers = self.arch["layers"]
+        if impl.startswith("fused"):
+            self._kernel = m2_fused_kernel(layers[0]["out"], layers[0]["act"], impl == "fused-tile")
+
+    def prepare(self, k: int) -> None:
+        """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""
+        if k in self._bufs or self.impl.startswith("fused"):
+            return
+        d = self.device
+        bufs = {"feat": wp.zeros((k, N_FEATURES), dtype=wp.float32, device=d)}
+        for layer in self.arch["layers"]:
+            bufs[layer["name"]] = wp.zeros((k, layer["out"]), dtype=wp.float32, device=d)
+        self._bufs[k] = bufs
+
+    def rollout(self, x0: wp.array, controls: wp.array, terrain, out: wp.array) -> None:
+        """See :meth:`ado_warp.models.base.DynamicsModel.rollout`; writes out (K, H, NX).
+
+        Only launches kernels (after the first call for a given K, which allocates the scratch
+        buffers of the layer-by-layer path), so it can be captured in a CUDA graph. One rollout
+        per (model, K) may be in flight at a time: the scratch buffers are shared.
+        """
+        k, h = controls.shape[0], controls.shape[1]
+        p, d = self.params, self.device
+        if self.impl.startswith("fused"):
+            n = (k + FUSED_BLOCK - 1) // FUSED_BLOCK * FUSED_BLOCK
+            wp.launch(
+                self._kernel,
+                dim=n,
+                inputs=[
+                    self.geom, self.dt, terrain.heights, terrain.meta, x0, controls,
+                    p["fc0.weight"], p["fc0.bias"], p["fc1.weight"], p["fc1.bias"], p["fc2.weight"], p["fc2.bias"],
+                    p["norm.in_mean"], p["norm.in_std"], p["norm.out_scale"],
+                ],
+                outputs=[out],
+                block_dim=FUSED_BLOCK,
+                device=d,
+            )  # fmt: skip
+            return
+        self.prepare(k)
+        bufs = self._bufs[k]
+        tile = self.impl == "layers-tile"
+        for t in range(h):
+            wp.launch(
+                m2_features_kernel,
+                dim=k,
+                inputs=[self.geom, t, x0, controls, out, p["norm.in_mean"], p["norm.in_std"]],
+                outputs=[bufs["feat"]],
+                device=d,
+            )
+            x = bufs["feat"]
+            for layer in self.arch["layers"]:
+                y = bufs[layer["name"]]
+                nn.dense(x, p[layer["name"] + ".weight"], p[layer["name"] + ".bias"], y, act=layer["act"], tile=tile, device=d)
+                x = y
+            wp.launch(
+                m2_integrate_kernel,
+                dim=k,
+                inputs=[self.geom, self.dt, t, terrain.heights, terrain.meta, x0, controls, x, p["norm.out_scale"]],
+                outputs=[out],
+                device=d,
+            )
+
+
+def random_m2_arrays(rng: np.random.Generator, *, scale: float = 1.0) -> dict[str, np.ndarray]:
+    """Random M2 weights (torch's default Linear init scaled by ``scale``) with unit normalisation.
+
+    For tests and benchmarks only: the dynamics are meaningless.
+    """
+    arrays = {}
+    for layer in m2_arch(0.1)["layers"]:
+        bound = scale / np.sqrt(layer["in"])
+        arrays[layer["name"] + ".weight"] = rng.uniform(-bound, bound, (layer["out"], layer["in"])).astype(np.float32)
+        arrays[layer["name"] + ".bias"] = rng.uniform(-bound, bound, layer["out"]).astype(np.float32)
+    arrays["norm.in_mean"] = np.zeros(N_FEATURES, np.float32)
+    arrays["norm.in_std"] = np.ones(N_FEATURES, np.float32)
+    arrays["norm.out_scale"] = np.full(N_OUTPUTS, 0.1, np.float32)
+    return arrays

@@ -1,0 +1,365 @@
+"""M3: map-conditioned end-to-end network with a conv terrain encoder (paper Sec. V-B3, after TAL).
+
+Per step t of sample k, from the previous predicted state s (x0 for t = 0) and control t:
+
+1. **Terrain patch** (the paper's Environmental Perception Bottleneck, a new patch every step):
+   a robot-centric, yaw-aligned grid of :data:`PATCH` ``rows x cols`` points ``resolution`` apart,
+   centred ``ahead`` metres in front of the body origin. Patch cell (r, c) sits at body-frame
+   forward ``ahead + (r - (rows - 1) / 2) res`` and left ``(c - (cols - 1) / 2) res``, rotated by
+   the yaw only. Its value is the bilinear map height there minus the ground height under the
+   vehicle, ``z - ride_height``, divided by ``norm.patch_scale``; unknown cells give 0.
+2. **Encoder** (the encoder half of TAL's convolutional autoencoder; the decoder exists only in
+   torch, for training): conv 1 -> 8, 3x3, stride 2 + ELU (15x15 -> 7x7), conv 8 -> 16, 3x3,
+   stride 2 + ELU (7x7 -> 3x3), flatten (144), linear -> 16-d embedding. A 15 x 15 patch with no
+   padding makes both stride-2 convolutions cover every cell exactly (a 16 x 16 one would drop the
+   last row and column), centred on the patch centre.
+3. **Head** MLP on ``[embedding (16), normalised state/control (9, :data:`FEATURES`)]``:
+   25 -> 64 ELU -> 64 ELU -> 9, de-normalised as ``norm.out_mean + norm.out_std * o`` into
+   :data:`OUTPUTS`: body-frame (yaw-aligned) deltas (dx, dy) [m], dz [m], droll, dpitch, dyaw [rad],
+   and the new body rates (vx, vy [m/s], wz [rad/s]).
+4. **Integration**: ``x += cos(yaw) dx - sin(yaw) dy``, ``y += sin(yaw) dx + cos(yaw) dy`` with
+   the previous yaw; z, roll, pitch, yaw add their deltas; vx, vy, wz are the predicted rates.
+
+Cost: 22,472 MAC (conv 3,528 + 10,368, embedding 2,304, head 6,272) and 225 bilinear lookups per
+sample-step, against 4,928 MAC and 4 lookups for M2, so M3 is clearly the expensive model.
+
+Rollout structure: per step, one batched launch per stage over all K samples: patch + features
+(K x 225 threads), conv0, conv1, embedding, head x 3, integrate: 8 H launches per rollout, on
+buffers allocated once per K, so the rollout can be captured in a CUDA graph. The per-step
+launches keep every stage parallel over K x (outputs) threads, where a fused per-sample kernel
+would serialise 22k MAC and 225 lookups per thread. Layers run on the scalar or the tile path of
+:mod:`ado_warp.kernels.nn` per ``impl`` (see :data:`AUTO_IMPL`).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from ado_warp.kernels import nn
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, vehicle_geom
+from ado_warp.models.weights import resolve_weights
+
+wp.set_module_options({"enable_backward": False})
+
+FEATURES = ("vx", "vy", "wz", "sin_roll", "cos_roll", "sin_pitch", "cos_pitch", "speed_cmd", "steer_cmd")
+"""State/control inputs of the head after the embedding (steer_cmd clamped to the steering limit)."""
+OUTPUTS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "vx", "vy", "wz")
+"""Head outputs after de-normalisation (see the module docstring)."""
+N_FEATURES = len(FEATURES)
+N_OUTPUTS = len(OUTPUTS)
+EMBEDDING = 16
+"""Terrain embedding size."""
+
+PATCH = {"rows": 15, "cols": 15, "resolution": 0.08, "ahead": 0.3}
+"""Patch geometry: cells along body x (rows) and y (cols), spacing [m], centre ahead of the body origin [m]."""
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m3.npz"
+"""Shipped weights, written by :data:`TRAIN_SCRIPT`."""
+TRAIN_SCRIPT = "scripts/train_m3.py"
+"""The script that trains M3 and writes :data:`DEFAULT_WEIGHTS`."""
+
+IMPLS = ("scalar", "tile", "tile-dense")
+"""Layer paths: all scalar, all tile, or tile for the dense layers and scalar for the convolutions."""
+AUTO_IMPL = {"cpu": "scalar", "cuda": "tile-dense"}
+"""``impl="auto"`` per device type."""
+
+
+def m3_arch(dt: float) -> dict:
+    """The M3 architecture for a model step ``dt`` [s] (what :func:`load_weights` checks)."""
+    r, c = PATCH["rows"], PATCH["cols"]
+    h1, w1 = nn.conv_out_size(r, 3, 2, 0), nn.conv_out_size(c, 3, 2, 0)
+    h2, w2 = nn.conv_out_size(h1, 3, 2, 0), nn.conv_out_size(w1, 3, 2, 0)
+    conv = {"type": "conv2d", "kernel": 3, "stride": 2, "padding": 0, "act": "elu"}
+    return {
+        "model": "m3",
+        "dt": float(dt),
+        "patch": dict(PATCH),
+        "inputs": ["embedding"] * EMBEDDING + list(FEATURES),
+        "outputs": list(OUTPUTS),
+        "layers": [
+            {"name": "encoder.conv0", **conv, "in": 1, "out": 8, "in_hw": [r, c]},
+            {"name": "encoder.conv1", **conv, "in": 8, "out": 16, "in_hw": [h1, w1]},
+            {"name": "encoder.fc", "type": "dense", "in": 16 * h2 * w2, "out": EMBEDDING, "act": "none"},
+            {"name": "head.fc0", "type": "dense", "in": EMBEDDING + N_FEATURES, "out": 64, "act": "elu"},
+            {"name": "head.fc1", "type": "dense", "in": 64, "out": 64, "act": "elu"},
+            {"name": "head.fc2", "type": "dense", "in": 64, "out": N_OUTPUTS, "act": "none"},
+        ],
+        "normalisation": {"in_mean": N_FEATURES, "in_std": N_FEATURES, "patch_scale": 1, "out_mean": N_OUTPUTS, "out_std": N_OUTPUTS},
+        "positive": ["norm.in_std", "norm.patch_scale"],
+    }
+
+
+def macs_per_step(arch: dict) -> int:
+    """Multiply-accumulates of one network evaluation (one sample-step)."""
+    total = 0
+    for layer in arch["layers"]:
+        if layer["type"] == "dense":
+            total += layer["in"] * layer["out"]
+        else:
+            k, s, p = layer["kernel"], layer["stride"], layer["padding"]
+            ho = nn.conv_out_size(layer["in_hw"][0], k, s, p)
+            wo = nn.conv_out_size(layer["in_hw"][1], k, s, p)
+            total += layer["out"] * ho * wo * layer["in"] * k * k
+    return total
+
+
+vec_feat = wp.types.vector(length=N_FEATURES, dtype=wp.float32)
+vec_out = wp.types.vector(length=N_OUTPUTS, dtype=wp.float32)
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
+
+
+@wp.struct
+class PatchGeom:
+    """Terrain patch placement (see :data:`PATCH`).
+
+    Attributes:
+        rows: cells along body x.
+        cols: cells along body y.
+        resolution: cell spacing [m].
+        ahead: patch centre ahead of the body origin [m].
+    """
+
+    rows: int
+    cols: int
+    resolution: float
+    ahead: float
+
+
+def patch_geom(patch: dict) -> PatchGeom:
+    """:class:`PatchGeom` from a patch dict (:data:`PATCH`)."""
+    g = PatchGeom()
+    g.rows = int(patch["rows"])
+    g.cols = int(patch["cols"])
+    g.resolution = float(patch["resolution"])
+    g.ahead = float(patch["ahead"])
+    return g
+
+
+@wp.kernel
+def m3_inputs_kernel(
+    # Params:
+    geom: VehicleGeom,
+    pg: PatchGeom,
+    t: int,
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    x0: wp.array(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    in_mean: wp.array(dtype=wp.float32),
+    in_std: wp.array(dtype=wp.float32),
+    patch_scale: wp.array(dtype=wp.float32),
+    # Out:
+    patch_out: wp.array2d(dtype=wp.float32),
+    feat_out: wp.array2d(dtype=wp.float32),
+):
+    """Patch cell c of sample k (dim (K, rows cols)) at step t's start pose; cell 0 also writes features.
+
+    The pose is states[k, t - 1] (x0 for t = 0). patch_out (K, rows cols) holds the relative,
+    scaled heights; feat_out (K, 9) the normalised :data:`FEATURES`.
+    """
+    k, c = wp.tid()
+    x = x0[X]
+    y = x0[Y]
+    z = x0[Z]
+    roll = x0[ROLL]
+    pitch = x0[PITCH]
+    yaw = x0[YAW]
+    if t > 0:
+        x = states[k, t - 1, X]
+        y = states[k, t - 1, Y]
+        z = states[k, t - 1, Z]
+        roll = states[k, t - 1, ROLL]
+        pitch = states[k, t - 1, PITCH]
+        yaw = states[k, t - 1, YAW]
+    ground = z - geom.ride_height
+    fwd = pg.ahead + (float(c // pg.cols) - 0.5 * float(pg.rows - 1)) * pg.resolution
+    left = (float(c % pg.cols) - 0.5 * float(pg.cols - 1)) * pg.resolution
+    cy = wp.cos(yaw)
+    sy = wp.sin(yaw)
+    hk = height_bilinear(heights, meta[0], x + cy * fwd - sy * left, y + sy * fwd + cy * left, ground)
+    patch_out[k, c] = (hk[0] - ground) / patch_scale[0]
+    if c == 0:
+        vx = x0[VX]
+        vy = x0[VY]
+        wz = x0[WZ]
+        if t > 0:
+            vx = states[k, t - 1, VX]
+            vy = states[k, t - 1, VY]
+            wz = states[k, t - 1, WZ]
+        steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
+        f = vec_feat(
+            vx, vy, wz, wp.sin(roll), wp.cos(roll), wp.sin(pitch), wp.cos(pitch), controls[k, t, SPEED], steer
+        )
+        for i in range(N_FEATURES):
+            feat_out[k, i] = (f[i] - in_mean[i]) / in_std[i]
+
+
+@wp.kernel
+def m3_integrate_kernel(
+    # Params:
+    t: int,
+    # In:
+    x0: wp.array(dtype=wp.float32),
+    head_out: wp.array2d(dtype=wp.float32),
+    out_mean: wp.array(dtype=wp.float32),
+    out_std: wp.array(dtype=wp.float32),
+    # Out:
+    states_out: wp.array3d(dtype=wp.float32),
+):
+    """De-normalise the head output and integrate: states_out[k, t] from states_out[k, t - 1] (x0 at t = 0)."""
+    k = wp.tid()
+    s = vec6(x0[X], x0[Y], x0[Z], x0[ROLL], x0[PITCH], x0[YAW])
+    if t > 0:
+        for i in range(6):
+            s[i] = states_out[k, t - 1, i]
+    d = vec_out()
+    for i in range(N_OUTPUTS):
+        d[i] = out_mean[i] + out_std[i] * head_out[k, i]
+    cy = wp.cos(s[5])
+    sy = wp.sin(s[5])
+    states_out[k, t, X] = s[0] + cy * d[0] - sy * d[1]
+    states_out[k, t, Y] = s[1] + sy * d[0] + cy * d[1]
+    states_out[k, t, Z] = s[2] + d[2]
+    states_out[k, t, ROLL] = s[3] + d[3]
+    states_out[k, t, PITCH] = s[4] + d[4]
+    states_out[k, t, YAW] = s[5] + d[5]
+    states_out[k, t, VX] = d[6]
+    states_out[k, t, VY] = d[7]
+    states_out[k, t, WZ] = d[8]
+
+
+class M3:
+    """Map-conditioned network with a conv terrain encoder (paper Sec. V-B3); see the module docstring.
+
+    Args:
+        vehicle: a :class:`ado_warp.config.VehicleConfig` (ride height, steering limit).
+        dt: model step [s]; must match the ``dt`` the weights were trained for.
+        device: Warp device.
+        weights: a ``.npz`` path (:mod:`ado_warp.models.weights` format), a dict of arrays with
+            the same names (``encoder.conv0.weight``, ..., ``norm.out_std``), or None for
+            :data:`DEFAULT_WEIGHTS` (FileNotFoundError naming :data:`TRAIN_SCRIPT` if absent).
+        impl: layer paths, one of :data:`IMPLS`, or "auto" (:data:`AUTO_IMPL`).
+
+    Attributes:
+        arch: the architecture (:func:`m3_arch`).
+        params: Warp arrays of the weights, by name.
+    """
+
+    name = "m3"
+    sequential = True
+
+    def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
+        self.dt = float(dt)
+        self.geom = vehicle_geom(vehicle)
+        self.device = wp.get_device(device)
+        self.arch = m3_arch(self.dt)
+        self.patch = patch_geom(self.arch["patch"])
+        w = resolve_weights(weights, self.arch, DEFAULT_WEIGHTS, TRAIN_SCRIPT)
+        self.weights_source = w.source
+        self.params = {n: wp.array(a, dtype=wp.float32, device=self.device) for n, a in w.arrays.items()}
+        if impl == "auto":
+            impl = AUTO_IMPL["cuda" if self.device.is_cuda else "cpu"]
+        if impl not in IMPLS:
+            raise ValueError(f"impl = {impl!r}; choose one of {IMPLS} or 'auto'")
+        self.impl = impl
+        self._tile = {"dense": impl in ("tile", "tile-dense"), "conv2d": impl == "tile"}
+        self._bufs: dict[int, dict] = {}
+
+    def prepare(self, k: int) -> None:
+        """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""
+        if k in self._bufs:
+            return
+        d = self.device
+        n_patch = self.patch.rows * self.patch.cols
+        head_in = wp.zeros((k, EMBEDDING + N_FEATURES), dtype=wp.float32, device=d)
+        bufs = {"patch": wp.zeros((k, n_patch), dtype=wp.float32, device=d), "head_in": head_in}
+        # the embedding and the features are column slices of the head input: no concatenation
+        bufs["encoder.fc"] = head_in[:, :EMBEDDING]
+        bufs["features"] = head_in[:, EMBEDDING:]
+        for layer in self.arch["layers"]:
+            if layer["name"] in bufs:
+                continue
+            if layer["type"] == "dense":
+                n = layer["out"]
+            else:
+                ks, s, p = layer["kernel"], layer["stride"], layer["padding"]
+                n = layer["out"] * nn.conv_out_size(layer["in_hw"][0], ks, s, p) * nn.conv_out_size(layer["in_hw"][1], ks, s, p)
+            bufs[layer["name"]] = wp.zeros((k, n), dtype=wp.float32, device=d)
+        self._bufs[k] = bufs
+
+    def _layer(self, layer: dict, x: wp.array, y: wp.array) -> None:
+        p = self.params
+        w, b = p[layer["name"] + ".weight"], p[layer["name"] + ".bias"]
+        if layer["type"] == "dense":
+            nn.dense(x, w, b, y, act=layer["act"], tile=self._tile["dense"], device=self.device)
+        else:
+            nn.conv2d(
+                x, w, b, y,
+                in_hw=tuple(layer["in_hw"]), stride=layer["stride"], padding=layer["padding"],
+                act=layer["act"], tile=self._tile["conv2d"], device=self.device,
+            )  # fmt: skip
+
+    def rollout(self, x0: wp.array, controls: wp.array, terrain, out: wp.array) -> None:
+        """See :meth:`ado_warp.models.base.DynamicsModel.rollout`; writes out (K, H, NX).
+
+        Only launches kernels (after the first call for a given K, which allocates the scratch
+        buffers), so it can be captured in a CUDA graph. One rollout per (model, K) may be in
+        flight at a time: the scratch buffers are shared.
+        """
+        k, h = controls.shape[0], controls.shape[1]
+        self.prepare(k)
+        bufs, p, d = self._bufs[k], self.params, self.device
+        n_patch = self.patch.rows * self.patch.cols
+        for t in range(h):
+            wp.launch(
+                m3_inputs_kernel,
+                dim=(k, n_patch),
+                inputs=[
+                    self.geom, self.patch, t, terrain.heights, terrain.meta, x0, controls, out,
+                    p["norm.in_mean"], p["norm.in_std"], p["norm.patch_scale"],
+                ],
+                outputs=[bufs["patch"], bufs["features"]],
+                device=d,
+            )  # fmt: skip
+            x = bufs["patch"]
+            for layer in self.arch["layers"]:
+                if layer["name"] == "head.fc0":
+                    x = bufs["head_in"]
+                y = bufs[layer["name"]]
+                self._layer(layer, x, y)
+                x = y
+            wp.launch(
+                m3_integrate_kernel,
+                dim=k,
+                inputs=[t, x0, x, p["norm.out_mean"], p["norm.out_std"]],
+                outputs=[out],
+                device=d,
+            )
+
+
+def random_m3_arrays(rng: np.random.Generator, *, scale: float = 1.0, out_std: float = 0.05) -> dict[str, np.ndarray]:
+    """Random M3 weights (torch's default init scaled by ``scale``), unit input normalisation.
+
+    ``out_std`` [m, rad, m/s] scales every output, so random rollouts stay near the start. For
+    tests and benchmarks only: the dynamics are meaningless.
+    """
+    arrays = {}
+    for layer in m3_arch(0.1)["layers"]:
+        if layer["type"] == "dense":
+            shape, fan_in = (layer["out"], layer["in"]), layer["in"]
+        else:
+            k = layer["kernel"]
+            shape, fan_in = (layer["out"], layer["in"], k, k), layer["in"] * k * k
+        bound = scale / np.sqrt(fan_in)
+        arrays[layer["name"] + ".weight"] = rng.uniform(-bound, bound, shape).astype(np.float32)
+        arrays[layer["name"] + ".bias"] = rng.uniform(-bound, bound, layer["out"]).astype(np.float32)
+    arrays["norm.in_mean"] = np.zeros(N_FEATURES, np.float32)
+    arrays["norm.in_std"] = np.ones(N_FEATURES, np.float32)
+    arrays["norm.patch_scale"] = np.full(1, 0.1, np.float32)
+    arrays["norm.out_mean"] = np.zeros(N_OUTPUTS, np.float32)
+    arrays["norm.out_std"] = np.full(N_OUTPUTS, out_std, np.float32)
+    return arrays

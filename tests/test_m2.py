@@ -1,0 +1,237 @@
+"""M2 (bicycle + residual MLP): Warp rollouts against the torch reference, the M1 limit, weights files."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import warp as wp
+
+from ado_warp.config import MapConfig, VehicleConfig, make_config
+from ado_warp.models import M1, M2, REGISTRY
+from ado_warp.models import m2 as m2mod
+from ado_warp.models.m2 import IMPLS, m2_arch, random_m2_arrays
+from ado_warp.models.weights import WeightsError, load_weights, save_weights
+from ado_warp.planner import MPPIPlanner
+from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.terrain import TerrainMap
+
+VEH = VehicleConfig()
+DT = 0.15
+# float32 Warp vs float32 torch over <= 8 steps: transcendental and summation-order round-off
+# stays ~1e-6 m; 1e-4 leaves room without hiding a wrong index or sign (those are O(0.01..1))
+ATOL = 1e-4
+
+
+def random_terrain(rng, device, *, holes=True):
+    """Smooth random relief (+-0.1 m) on a 6.4 m map at 0.05 m, with unknown patches."""
+    m = TerrainMap(MapConfig(size=6.4, resolution=0.05), VEH, centre=(0.0, 0.0), device=device)
+    n = m.n
+    gx, gy = np.meshgrid(np.arange(n) * 0.05, np.arange(n) * 0.05)
+    h = 0.08 * np.sin(1.3 * gx + 0.4) * np.cos(0.9 * gy) + 0.02 * rng.standard_normal((n, n))
+    if holes:
+        h[60:75, 60:90] = np.nan  # a hole the rollouts drive over
+        h[:10, :] = np.nan
+    m.set_heights(h.astype(np.float32))
+    return m
+
+
+def random_controls(rng, k, h):
+    # steer beyond max_steer = 0.5 rad is clamped; include reverse
+    return np.stack([rng.uniform(-0.8, 2.0, (k, h)), rng.uniform(-0.7, 0.7, (k, h))], -1).astype(np.float32)
+
+
+def start_state():
+    x0 = np.zeros(NX, np.float32)
+    x0[[X, Y, Z, ROLL, PITCH, YAW, VX, VY, WZ]] = [0.1, -0.2, 0.15, 0.03, -0.02, 0.4, 0.6, 0.05, 0.1]
+    return x0
+
+
+def warp_rollout(model, x0, controls, terrain, device):
+    out = wp.zeros((controls.shape[0], controls.shape[1], NX), dtype=wp.float32, device=device)
+    model.rollout(wp.array(x0, dtype=wp.float32, device=device), wp.array(controls, dtype=wp.float32, device=device), terrain, out)
+    return out.numpy()
+
+
+def torch_rollout(arrays, x0, controls, terrain):
+    torch = pytest.importorskip("torch")
+    from ado_warp.models.train import ResidualMLP, TorchTerrain, load_arrays, m2_rollout
+
+    net = load_arrays(ResidualMLP(DT), arrays)
+    with torch.no_grad():
+        return m2_rollout(net, torch.from_numpy(x0), torch.from_numpy(controls), TorchTerrain.from_map(terrain), VEH).numpy()
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("horizon", [1, 8], ids=["step", "rollout"])
+def test_m2_matches_torch_reference(device, rng, impl, horizon):
+    terrain = random_terrain(rng, device)
+    arrays = random_m2_arrays(rng, scale=2.0)
+    arrays["norm.in_mean"] = rng.normal(0, 0.3, 10).astype(np.float32)
+    arrays["norm.in_std"] = rng.uniform(0.5, 2.0, 10).astype(np.float32)
+    arrays["norm.out_scale"] = np.array([0.3, 0.1, 0.5], np.float32)
+    controls = random_controls(rng, 24, horizon)
+    x0 = start_state()
+    got = warp_rollout(M2(VEH, dt=DT, device=device, weights=arrays, impl=impl), x0, controls, terrain, device)
+    ref = torch_rollout(arrays, x0, controls, terrain)
+    # the residual is large (|r| up to ~0.5 m/s): M2 is far from M1 here, so this tests the MLP path
+    assert np.abs(got[..., VX] - warp_rollout(M1(VEH, dt=DT, device=device), x0, controls, terrain, device)[..., VX]).max() > 0.05
+    np.testing.assert_allclose(got, ref, atol=ATOL)
+
+
+def test_m2_with_zero_residual_equals_m1(device, rng):
+    terrain = random_terrain(rng, device)
+    arrays = random_m2_arrays(rng)
+    arrays["fc2.weight"][:] = 0.0
+    arrays["fc2.bias"][:] = 0.0
+    controls = random_controls(rng, 16, 10)
+    x0 = start_state()
+    m1 = warp_rollout(M1(VEH, dt=DT, device=device), x0, controls, terrain, device)
+    for impl in IMPLS:
+        m2 = warp_rollout(M2(VEH, dt=DT, device=device, weights=arrays, impl=impl), x0, controls, terrain, device)
+        # same float32 operations in the same order: equal to round-off of the tile matmul (exact 0 here)
+        np.testing.assert_allclose(m2[..., [X, Y, YAW]], m1[..., [X, Y, YAW]], atol=1e-6, err_msg=impl)
+        np.testing.assert_allclose(m2[..., [Z, ROLL, PITCH, VX, VY, WZ]], m1[..., [Z, ROLL, PITCH, VX, VY, WZ]], atol=1e-6, err_msg=impl)
+
+
+def test_m2_rollout_is_sequential_in_the_velocity(device, rng):
+    """Step t's residual reads step t-1's rates: changing x0's velocity changes later steps."""
+    terrain = random_terrain(rng, device, holes=False)
+    model = M2(VEH, dt=DT, device=device, weights=random_m2_arrays(rng, scale=2.0))
+    controls = random_controls(rng, 4, 6)
+    a = start_state()
+    b = a.copy()
+    b[VX] += 1.0
+    ra, rb = (warp_rollout(model, x, controls, terrain, device) for x in (a, b))
+    assert np.abs(ra[:, 0, VX] - rb[:, 0, VX]).min() > 1e-4
+    assert np.abs(ra[:, -1, X] - rb[:, -1, X]).min() > 1e-5
+    assert model.sequential and model.name == "m2" and REGISTRY["m2"] is M2
+
+
+def test_m2_runs_in_the_planner(device, rng):
+    cfg = make_config(mppi=dict(samples=32, horizon=8))
+    terrain = random_terrain(rng, device, holes=False)
+    model = M2(cfg.vehicle, dt=cfg.mppi.dt, device=device, weights=random_m2_arrays(rng))
+    planner = MPPIPlanner(cfg, model, terrain)
+    planner.set_path([[0.0, 0.0], [3.0, 0.0]])
+    state = np.zeros(NX)
+    state[Z] = 0.11
+    for _ in range(2):
+        res = planner.step(state)
+    assert np.all(np.isfinite(res.command))
+    assert np.all(np.isfinite(planner.nominal_plan()))
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")
+@pytest.mark.parametrize("impl", IMPLS)
+def test_m2_rollout_captures_in_a_cuda_graph(rng, impl):
+    device = "cuda:0"
+    terrain = random_terrain(rng, device)
+    model = M2(VEH, dt=DT, device=device, weights=random_m2_arrays(rng), impl=impl)
+    controls = wp.array(random_controls(rng, 64, 10), dtype=wp.float32, device=device)
+    x0 = wp.array(start_state(), dtype=wp.float32, device=device)
+    direct = wp.zeros((64, 10, NX), dtype=wp.float32, device=device)
+    model.rollout(x0, controls, terrain, direct)  # compiles and allocates
+    out = wp.zeros_like(direct)
+    with wp.ScopedCapture(device=device) as cap:
+        model.rollout(x0, controls, terrain, out)
+    wp.capture_launch(cap.graph)
+    np.testing.assert_array_equal(out.numpy(), direct.numpy())
+
+
+# --------------------------------------------------------------------------- weights files
+
+
+def test_weights_round_trip_from_torch_export(tmp_path, rng, device):
+    torch = pytest.importorskip("torch")
+    from ado_warp.models.train import ResidualMLP, export_weights, module_arrays
+
+    net = ResidualMLP(DT)
+    with torch.no_grad():
+        net.norm.in_std.uniform_(0.5, 2.0)
+        net.norm.out_scale.fill_(0.2)
+    path = export_weights(net, tmp_path / "m2.npz", meta={"run": "test"})
+    w = load_weights(path, m2_arch(DT))
+    assert w.meta == {"run": "test"}
+    for name, a in module_arrays(net).items():
+        np.testing.assert_array_equal(w.arrays[name], a)
+    terrain = random_terrain(rng, device)
+    controls = random_controls(rng, 8, 5)
+    got = warp_rollout(M2(VEH, dt=DT, device=device, weights=path), start_state(), controls, terrain, device)
+    ref = torch_rollout(module_arrays(net), start_state(), controls, terrain)
+    np.testing.assert_allclose(got, ref, atol=ATOL)
+
+
+def test_weights_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.npz does not exist"):
+        M2(VEH, dt=DT, device="cpu", weights=tmp_path / "nope.npz")
+
+
+def test_default_weights_absent_names_the_training_script(tmp_path, monkeypatch):
+    monkeypatch.setattr(m2mod, "DEFAULT_WEIGHTS", tmp_path / "m2.npz")
+    with pytest.raises(FileNotFoundError, match=r"scripts/train_m2\.py"):
+        M2(VEH, dt=DT, device="cpu")
+
+
+def test_weights_corrupt_file(tmp_path):
+    bad = tmp_path / "m2.npz"
+    bad.write_bytes(b"this is not a zip archive")
+    with pytest.raises(WeightsError, match=r"m2\.npz: not a readable \.npz weights file"):
+        M2(VEH, dt=DT, device="cpu", weights=bad)
+    plain = tmp_path / "plain.npz"
+    np.savez(plain, a=np.zeros(3))
+    with pytest.raises(WeightsError, match="no '__manifest__' entry"):
+        load_weights(plain, m2_arch(DT))
+
+
+def _write_with(tmp_path, rng, name, arrays):
+    """A file whose manifest is right but whose arrays are whatever the test gives."""
+    path = save_weights(tmp_path / name, model="m2", arch=m2_arch(DT), arrays=random_m2_arrays(rng))
+    with np.load(path) as z:
+        manifest = z["__manifest__"]
+    np.savez(path, __manifest__=manifest, **arrays)
+    return path
+
+
+def test_weights_shape_mismatch(tmp_path, rng):
+    arrays = random_m2_arrays(rng)
+    arrays["fc1.weight"] = np.zeros((64, 32), np.float32)
+    path = _write_with(tmp_path, rng, "shape.npz", arrays)
+    with pytest.raises(WeightsError, match=r"shape\.npz: array 'fc1\.weight' has shape \(64, 32\), the architecture needs \(64, 64\)"):
+        M2(VEH, dt=DT, device="cpu", weights=path)
+
+
+def test_weights_missing_array_and_non_finite(tmp_path, rng):
+    arrays = random_m2_arrays(rng)
+    del arrays["norm.out_scale"]
+    path = _write_with(tmp_path, rng, "missing.npz", arrays)
+    with pytest.raises(WeightsError, match=r"missing\.npz: array 'norm\.out_scale' is missing"):
+        load_weights(path, m2_arch(DT))
+    arrays = random_m2_arrays(rng)
+    arrays["fc0.bias"][3] = np.nan
+    path = _write_with(tmp_path, rng, "nan.npz", arrays)
+    with pytest.raises(WeightsError, match=r"nan\.npz: array 'fc0\.bias' has 1 non-finite value"):
+        load_weights(path, m2_arch(DT))
+    arrays = random_m2_arrays(rng)
+    arrays["norm.in_std"][0] = 0.0
+    with pytest.raises(WeightsError, match=r"'norm\.in_std' must be > 0"):
+        M2(VEH, dt=DT, device="cpu", weights=arrays)
+
+
+def test_weights_architecture_and_model_mismatch(tmp_path, rng):
+    path = save_weights(tmp_path / "dt.npz", model="m2", arch=m2_arch(0.1), arrays=random_m2_arrays(rng))
+    with pytest.raises(WeightsError, match=r"dt\.npz: architecture mismatch: arch\.dt = 0\.1 in the file, the model expects 0\.15"):
+        M2(VEH, dt=DT, device="cpu", weights=path)
+    other = {**m2_arch(DT), "model": "m3"}
+    path = save_weights(tmp_path / "other.npz", model="m3", arch=other, arrays=random_m2_arrays(rng))
+    with pytest.raises(WeightsError, match="weights are for model 'm3', not 'm2'"):
+        load_weights(path, m2_arch(DT))
+
+
+def test_runtime_path_never_imports_torch():
+    code = (
+        "import sys; import ado_warp.models, ado_warp.models.m2, ado_warp.models.m3, ado_warp.models.weights; "
+        "import ado_warp.kernels.nn; assert 'torch' not in sys.modules, 'torch imported'; "
+        "assert 'ado_warp.models.train' not in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

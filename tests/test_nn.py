@@ -1,0 +1,119 @@
+"""Warp NN layers (dense, conv2d; scalar and tile paths) against torch on random inputs."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from ado_warp.kernels import nn
+
+torch = pytest.importorskip("torch")
+F = torch.nn.functional
+
+# float32 sums of up to 256 products of O(1) terms: round-off ~1e-6, far below this bound
+ATOL = 1e-4
+
+TORCH_ACT = {"none": lambda z: z, "tanh": torch.tanh, "elu": F.elu, "relu": F.relu}
+
+
+def _wp(a, device):
+    return wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.float32, device=device)
+
+
+@pytest.mark.parametrize("tile", [False, True], ids=["scalar", "tile"])
+@pytest.mark.parametrize("n_in,n_out,act", [(10, 64, "tanh"), (64, 64, "elu"), (64, 3, "none"), (144, 16, "relu"), (25, 64, "elu")])
+def test_dense_matches_torch(device, rng, tile, n_in, n_out, act):
+    k = 37  # not a multiple of the tile rows: the last block is partial
+    x = rng.standard_normal((k, n_in)).astype(np.float32)
+    w = (rng.uniform(-1, 1, (n_out, n_in)) / np.sqrt(n_in)).astype(np.float32)
+    b = rng.uniform(-1, 1, n_out).astype(np.float32)
+    y = wp.zeros((k, n_out), dtype=wp.float32, device=device)
+    nn.dense(_wp(x, device), _wp(w, device), _wp(b, device), y, act=act, tile=tile)
+    ref = TORCH_ACT[act](F.linear(torch.from_numpy(x), torch.from_numpy(w), torch.from_numpy(b))).numpy()
+    np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
+
+
+@pytest.mark.parametrize("tile", [False, True], ids=["scalar", "tile"])
+def test_dense_reads_and_writes_column_slices(device, rng, tile):
+    """The M3 head input is [embedding | features] in one array: layers work on column views."""
+    k = 20
+    wide_in = rng.standard_normal((k, 12)).astype(np.float32)
+    w = rng.standard_normal((5, 7)).astype(np.float32)
+    b = rng.standard_normal(5).astype(np.float32)
+    src = _wp(wide_in, device)
+    dst = wp.full((k, 9), 7.0, dtype=wp.float32, device=device)
+    nn.dense(src[:, 3:10], _wp(w, device), _wp(b, device), dst[:, 2:7], act="none", tile=tile)
+    got = dst.numpy()
+    np.testing.assert_allclose(got[:, 2:7], wide_in[:, 3:10] @ w.T + b, atol=ATOL)
+    # columns outside the slice are untouched
+    np.testing.assert_array_equal(got[:, [0, 1, 7, 8]], 7.0)
+
+
+@pytest.mark.parametrize("tile", [False, True], ids=["scalar", "tile"])
+@pytest.mark.parametrize(
+    "c_in,hw,c_out,kernel,stride,padding,act",
+    [
+        (1, (15, 15), 8, 3, 2, 0, "elu"),  # M3 conv0
+        (8, (7, 7), 16, 3, 2, 0, "elu"),  # M3 conv1
+        (1, (16, 16), 8, 3, 2, 1, "elu"),  # stride 2 with padding
+        (3, (9, 6), 5, 3, 1, 1, "tanh"),  # non-square input, "same" padding
+        (2, (8, 8), 4, 5, 1, 2, "none"),  # larger kernel, padding 2
+        (4, (7, 9), 6, 1, 1, 0, "relu"),  # 1x1 convolution
+    ],
+)
+def test_conv2d_matches_torch(device, rng, tile, c_in, hw, c_out, kernel, stride, padding, act):
+    k = 7
+    h, w_ = hw
+    x = rng.standard_normal((k, c_in * h * w_)).astype(np.float32)
+    w = (rng.uniform(-1, 1, (c_out, c_in, kernel, kernel)) / np.sqrt(c_in * kernel * kernel)).astype(np.float32)
+    b = rng.uniform(-1, 1, c_out).astype(np.float32)
+    ho, wo = nn.conv_out_size(h, kernel, stride, padding), nn.conv_out_size(w_, kernel, stride, padding)
+    y = wp.zeros((k, c_out * ho * wo), dtype=wp.float32, device=device)
+    nn.conv2d(_wp(x, device), _wp(w, device), _wp(b, device), y, in_hw=hw, stride=stride, padding=padding, act=act, tile=tile)
+    ref = F.conv2d(torch.from_numpy(x).view(k, c_in, h, w_), torch.from_numpy(w), torch.from_numpy(b), stride=stride, padding=padding)
+    ref = TORCH_ACT[act](ref).reshape(k, -1).numpy()  # channel-major flatten, as the Warp layout
+    np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
+
+
+def test_dense_vec_func_matches_torch(device, rng):
+    layer, vin, _ = nn.dense_vec(6, 4, "elu")
+
+    @wp.kernel
+    def apply(x: wp.array2d(dtype=wp.float32), w: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y_out: wp.array2d(dtype=wp.float32)):
+        i = wp.tid()
+        v = vin()
+        for j in range(6):
+            v[j] = x[i, j]
+        r = layer(v, w, b)
+        for j in range(4):
+            y_out[i, j] = r[j]
+
+    x = rng.standard_normal((9, 6)).astype(np.float32)
+    w = rng.standard_normal((4, 6)).astype(np.float32)
+    b = rng.standard_normal(4).astype(np.float32)
+    y = wp.zeros((9, 4), dtype=wp.float32, device=device)
+    wp.launch(apply, dim=9, inputs=[_wp(x, device), _wp(w, device), _wp(b, device)], outputs=[y], device=device)
+    ref = F.elu(F.linear(torch.from_numpy(x), torch.from_numpy(w), torch.from_numpy(b))).numpy()
+    np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
+
+
+def test_factories_are_cached_and_reject_bad_sizes():
+    assert nn.dense_kernel(10, 64, "tanh") is nn.dense_kernel(10, 64, "tanh")
+    with pytest.raises(ValueError, match="unknown activation 'gelu'"):
+        nn.dense_kernel(4, 4, "gelu")
+    with pytest.raises(ValueError, match="must be positive integers"):
+        nn.dense_kernel(0, 4, "none")
+    with pytest.raises(ValueError, match="is empty"):
+        nn.conv2d_kernel(1, 2, 2, 1, 3, 1, 0, "none")
+    # (15 + 0 - 3) // 2 + 1 = 7; (7 - 3) // 2 + 1 = 3; (16 + 2 - 3) // 2 + 1 = 8
+    assert nn.conv_out_size(15, 3, 2, 0) == 7
+    assert nn.conv_out_size(7, 3, 2, 0) == 3
+    assert nn.conv_out_size(16, 3, 2, 1) == 8
+
+
+def test_launcher_rejects_mismatched_shapes(device):
+    x = wp.zeros((4, 5), dtype=wp.float32, device=device)
+    w = wp.zeros((3, 6), dtype=wp.float32, device=device)
+    b = wp.zeros(3, dtype=wp.float32, device=device)
+    y = wp.zeros((4, 3), dtype=wp.float32, device=device)
+    with pytest.raises(ValueError, match="dense 6 -> 3"):
+        nn.dense(x, w, b, y, act="none")
