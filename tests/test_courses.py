@@ -14,12 +14,17 @@ from ado_warp.courses import (
     KNOWN_COURSES,
     VERTI_BENCH_LABELS,
     VERTI_BENCH_TO_CLASS,
+    ROCK_LARGE_HEIGHT,
+    ROCK_SMALL_HEIGHT,
+    TERRAIN_MAX_SLOPE_DEG,
     default_course,
+    drivable_mask,
     find_route,
     flat_course,
     load_course,
     load_verti_bench,
     make_mixed_course,
+    make_terrain_course,
     ramp_course,
     save_course,
 )
@@ -310,3 +315,90 @@ def test_verti_bench_real_world():
         agree += c.label_at(x, y) in (VERTI_BENCH_TO_CLASS[t["terrain_type"]], ROCK)
     assert agree == len(cfg["textures"])
     assert set(np.unique(c.labels)) <= set(range(NUM_CLASSES))
+
+
+# ----------------------------------------------------------------------------------------------
+# single-class terrain courses (dynamics data set)
+
+
+def _slope_deg(h: np.ndarray, res: float) -> np.ndarray:
+    gy, gx = np.gradient(h.astype(np.float64), res)
+    return np.degrees(np.arctan(np.hypot(gx, gy)))
+
+
+def test_terrain_course_is_deterministic():
+    a = make_terrain_course("sand", relief=0.3, seed=4, size=5.0)
+    b = make_terrain_course(SAND, relief=0.3, seed=4, size=5.0)  # by index, the same course
+    assert _same_course(a, b)
+    assert not np.array_equal(a.heights, make_terrain_course("sand", relief=0.3, seed=5, size=5.0).heights)
+    assert not np.array_equal(a.labels, make_terrain_course("grass", relief=0.3, seed=4, size=5.0).labels)
+    assert a.name == "terrain-sand-r0.30-s4"
+
+
+@pytest.mark.parametrize("label", [c.name for c in CLASSES])
+@pytest.mark.parametrize("relief", [0.0, 0.2, 0.5])
+def test_terrain_course_relief_and_slope_bounds(label, relief):
+    c = make_terrain_course(label, relief=relief, seed=1)
+    assert c.shape == (161, 161) and c.extent == pytest.approx((0.0, 8.0, 0.0, 8.0))
+    smooth = c.labels != ROCK  # rocks sit on rock cells only: elsewhere the surface is the smooth relief
+    assert np.ptp(c.heights[smooth]) <= relief + F32_TOL
+    assert c.meta["relief"] <= relief + 1e-4 and c.meta["max_slope_deg"] <= TERRAIN_MAX_SLOPE_DEG + 1e-6
+    # slope of the smooth relief on cells whose neighbours are not rock either
+    interior = cv2.erode(smooth.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert _slope_deg(c.heights, c.resolution)[interior].max() <= TERRAIN_MAX_SLOPE_DEG + 0.05  # float32 heights
+    if relief == 0.0:
+        assert np.all(c.heights[smooth] == 0.0)
+    elif relief >= 0.2:
+        assert c.meta["relief"] >= 0.5 * relief  # the slope cap trims, it does not flatten
+    # rocks add at most the large-rock height on top of the relief
+    assert np.ptp(c.heights) <= relief + ROCK_LARGE_HEIGHT[1] + F32_TOL
+    # the dominant class keeps most of the area, and there are patches of others
+    share = c.meta["class_share"]
+    assert share[label] > 0.6 and len(share) >= 2
+    # start and goal on drivable cells
+    ok = drivable_mask(c)
+    assert ok[c.cell(*c.start[:2])] and ok[c.cell(*c.goal)]
+
+
+def test_terrain_course_rock_garden():
+    flat = make_terrain_course("rock", relief=0.0, seed=2)
+    bumps = flat.heights[flat.labels == ROCK]
+    assert flat.meta["rocks"]["small"] > 200 and flat.meta["rocks"]["large"] >= 1
+    assert (bumps > ROCK_SMALL_HEIGHT[0]).mean() > 0.05  # many bumps of 2 cm and more
+    assert bumps.max() <= ROCK_LARGE_HEIGHT[1] + F32_TOL
+    assert bumps.max() > ROCK_SMALL_HEIGHT[1]  # plus some larger ones
+    # drivable: the small rocks leave most of the garden open and a route exists
+    assert drivable_mask(flat).mean() > 0.5 and flat.meta["route"] is not None
+
+
+def test_terrain_course_routes():
+    for label in ("concrete", "mud"):
+        c = make_terrain_course(label, relief=0.3, seed=0)
+        route = c.meta["route"]
+        assert route is not None and route[0] == pytest.approx(list(c.start[:2]), abs=1e-3)
+        assert c.meta["route_length"] > 0.5 * 8.0  # start and goal lie across the centre
+
+
+def test_terrain_course_bad_arguments():
+    with pytest.raises(ValueError, match="unknown terrain class"):
+        make_terrain_course("lava", relief=0.1, seed=0)
+    with pytest.raises(ValueError, match="label"):
+        make_terrain_course(NUM_CLASSES, relief=0.1, seed=0)
+    with pytest.raises(ValueError, match="relief"):
+        make_terrain_course("sand", relief=-0.1, seed=0)
+    with pytest.raises(ValueError, match="size"):
+        make_terrain_course("sand", relief=0.1, seed=0, size=1.0)
+    with pytest.raises(ValueError, match="resolution"):
+        make_terrain_course("sand", relief=0.1, seed=0, resolution=0.2)
+
+
+def test_drivable_mask_matches_find_route():
+    c = flat_course(size=4.0)
+    ok = drivable_mask(c)
+    b = int(math.ceil(0.35 / c.resolution))  # ROUTE_BORDER in cells
+    assert not ok[:b].any() and not ok[:, -b:].any() and ok[b:-b, b:-b].all()
+    # a wall across the course: its cells are blocked and there is no route
+    h = np.zeros_like(c.heights)
+    h[:, 38:42] = 0.5
+    walled = Course("walled", h, c.labels, c.resolution, c.origin, c.start, c.goal)
+    assert not drivable_mask(walled)[:, 38:42].any() and find_route(walled) is None
