@@ -13,7 +13,7 @@ Two paths compute the same thing:
   over 64k+ threads, so small batches still fill the device.
 * **tile** (written for CUDA, also runs on CPU): one thread block per ``rows`` batch rows. A dense
   layer loads the (rows, n_in) input tile and the (n_out, n_in) weight tile cooperatively
-  (``wp.tile_load``), multiplies with ``wp.tile_matmul`` (cuBLASDx on CUDA), adds the broadcast
+  (``wp.tile_load``), multiplies with ``wp.tile_matmul`` (see :data:`MATHDX_GEMM`), adds the broadcast
   bias, applies the activation with ``wp.tile_map`` and stores with ``wp.tile_store``. A
   convolution is an implicit GEMM: each thread gathers the receptive field of one (row, output
   pixel) into registers (im2col, zero padding), ``wp.tile`` assembles the (c_in k k, block) tile
@@ -42,7 +42,20 @@ TILE_ROWS = 32
 TILE_BLOCK = 64
 """Threads per block of the tile kernels (a multiple of the 32-lane warp)."""
 
+MATHDX_GEMM = False
+"""Whether ``tile_matmul`` uses cuBLASDx (libmathdx) on CUDA; read when a tile kernel is first built.
+
+Off by default: its LTO compile took 130-160 s per kernel on an H200 for these small GEMMs
+(against about 2 s for a scalar kernel), which a test run or a first planner start cannot afford.
+Warp's own tile GEMM is used instead. Set it to True before the first model is built to trade
+that one-off compile (cached on disk afterwards) for the faster GEMM."""
+
 _KERNEL_OPTS = {"enable_backward": False}
+
+
+def tile_module_options() -> dict:
+    """Module options of every kernel that calls ``tile_matmul`` (pass as ``module_options``)."""
+    return {"enable_mathdx_gemm": MATHDX_GEMM}
 
 
 @wp.func
@@ -142,7 +155,7 @@ def dense_tile_kernel(n_in: int, n_out: int, act: str, rows: int = TILE_ROWS):
     _check_sizes(n_in=n_in, n_out=n_out, rows=rows)
     fn = activation(act)
 
-    @wp.kernel(module="unique", **_KERNEL_OPTS)
+    @wp.kernel(module="unique", module_options=tile_module_options(), **_KERNEL_OPTS)
     def dense_tile(
         # In:
         x: wp.array2d(dtype=wp.float32),
@@ -298,7 +311,7 @@ def conv2d_tile_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int,
     fn = activation(act)
     vrf = wp.types.vector(length=n_rf, dtype=wp.float32)
 
-    @wp.kernel(module="unique", **_KERNEL_OPTS)
+    @wp.kernel(module="unique", module_options=tile_module_options(), **_KERNEL_OPTS)
     def conv2d_tile(
         # Params:
         n_rows: int,

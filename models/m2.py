@@ -17,15 +17,23 @@ Per step t of sample k (each step needs step t-1's output: Sequential Time Depen
 Two rollout structures compute this (``impl``), both only launch kernels on preallocated
 buffers, so a rollout can be captured in a CUDA graph:
 
-* ``"fused"`` (default): one kernel for the whole rollout, one sample per thread, the horizon
-  looped inside (STYLE item 8). ``"fused-scalar"`` keeps the MLP in per-thread registers (CPU and
-  CUDA); ``"fused-tile"`` (CUDA) stages the weights once in shared memory and evaluates each layer
-  for the block's samples with one cooperative ``wp.tile_matmul``, then ``wp.untile`` hands each
-  thread its residual for the scalar physics. One launch instead of H x 5 removes the per-launch
-  cost that dominates at these layer sizes (see :data:`AUTO_IMPL`).
+* ``"fused-scalar"`` / ``"fused-tile"``: one kernel for the whole rollout, one sample per thread,
+  the horizon looped inside (STYLE item 8). The scalar variant keeps the MLP in per-thread
+  registers; the tile variant stages the weights once in shared memory and evaluates each layer
+  for the block's samples with one cooperative ``wp.tile_matmul`` (``wp.tile`` of the per-thread
+  features in, ``wp.untile`` of the residuals out to the scalar physics).
 * ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
-  each parallel over K x n_out threads. Kept as the generic, layer-by-layer reference path.
+  each parallel over K x n_out threads; the generic layer-by-layer path.
+
+Measured on an NVIDIA H200 (K = 2000, H = 30, dt = 0.15 s, graph replay, median of 50): M1
+0.066 ms; M2 fused-scalar 1.64 ms (compile 2.3 s); fused-tile with cuBLASDx 0.99 ms (block 32)
+/ 0.96 ms (block 64) but 130-160 s of LTO compile per kernel; layers-scalar 1.71 ms in a graph
+(3.45 ms launched directly: 150 launches). The fused kernel is the default: as fast as the
+layered one in a graph, twice as fast without one (counterfactual replay, CPU), and no scratch
+buffers. Its scalar variant, because the tile one is 1.7x faster only with cuBLASDx
+(:data:`ado_warp.kernels.nn.MATHDX_GEMM`), whose compile a first start cannot afford; the tile
+variants on Warp's own tile GEMM were not timed on a GPU yet.
 """
 
 import functools
@@ -60,8 +68,8 @@ TRAIN_SCRIPT = "scripts/train_m2.py"
 """The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
 
 IMPLS = ("fused-scalar", "fused-tile", "layers-scalar", "layers-tile")
-AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-tile"}
-"""``impl="auto"`` per device type (from the K = 2000, H = 30 rollout timings in the module notes)."""
+AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-scalar"}
+"""``impl="auto"`` per device type (from the K = 2000, H = 30 timings in the module docstring)."""
 FUSED_BLOCK = 32
 """Samples (threads) per block of the fused tile kernel."""
 
@@ -230,7 +238,7 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
     fc1, _, _ = nn.dense_vec(hidden, hidden, act)
     fc2, _, _ = nn.dense_vec(hidden, N_OUTPUTS, "none")
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, module_options=nn.tile_module_options() if tile else None)
     def m2_rollout(
         # Params:
         geom: VehicleGeom,

@@ -62,8 +62,9 @@ TRAIN_SCRIPT = "scripts/train_m3.py"
 
 IMPLS = ("scalar", "tile", "tile-dense")
 """Layer paths: all scalar, all tile, or tile for the dense layers and scalar for the convolutions."""
-AUTO_IMPL = {"cpu": "scalar", "cuda": "tile-dense"}
-"""``impl="auto"`` per device type."""
+AUTO_IMPL = {"cpu": "scalar", "cuda": "scalar"}
+"""``impl="auto"`` per device type: scalar everywhere until the tile paths are timed on a GPU (their
+layers match torch there, but with cuBLASDx each tile kernel took 130-160 s to compile)."""
 
 
 def m3_arch(dt: float) -> dict:
