@@ -14,13 +14,16 @@ REGISTRY = {"m1": M1, "m2": M2, "m3": M3}
 """Model name -> class; every class implements :class:`DynamicsModel`."""
 
 
-def make_model(name: str, vehicle, *, dt: float, device=None) -> DynamicsModel:
-    """Build the model registered as ``name`` (e.g. "m1") for a vehicle config and step dt [s]."""
+def make_model(name: str, vehicle, *, dt: float, device=None, **options) -> DynamicsModel:
+    """Build the model registered as ``name`` (e.g. "m1") for a vehicle config and step dt [s].
+
+    ``options`` go to the model's constructor (e.g. ``weights=`` or ``impl=`` for M2 and M3).
+    """
     try:
         cls = REGISTRY[name.lower()]
     except KeyError:
         raise ValueError(f"unknown model {name!r}; known models: {sorted(REGISTRY)}") from None
-    return cls(vehicle, dt=dt, device=device)
+    return cls(vehicle, dt=dt, device=device, **options)
 
 
 __all__ = ["DynamicsModel", "M1", "M2", "M3", "REGISTRY", "make_model"]
