@@ -85,6 +85,7 @@ class MPPIConfig:
     noise_smoothing: float = _f(0.6, 0.0, 0.99, "", "AR(1) coefficient of the noise over the horizon")
     seed: int = _f(0, 0, 2**31 - 1, "", "base seed; cycle c uses seed + c")
     target_speed: float = _f(1.2, 0.0, 20.0, "m/s", "preferred cruise speed")
+    slow_radius: float = _f(1.2, 0.05, 100.0, "m", "the target speed tapers to 0 over this distance before the goal")
     # critics (weight 0 disables one)
     w_path: float = _f(4.0, 0.0, 1e6, "1/m^2", "squared distance to the global path")
     w_speed: float = _f(0.5, 0.0, 1e6, "s^2/m^2", "squared deviation from target speed")

@@ -54,6 +54,23 @@ def check_state(state) -> np.ndarray:
     return x
 
 
+def critic_params(mp) -> mk.CriticParams:
+    """The critics' kernel struct from an :class:`ado_warp.config.MPPIConfig`."""
+    c = mk.CriticParams()
+    c.w_path = mp.w_path
+    c.w_speed = mp.w_speed
+    c.target_speed = mp.target_speed
+    c.slow_radius = mp.slow_radius
+    c.w_progress = mp.w_progress
+    c.w_attitude = mp.w_attitude
+    c.rollover_limit = mp.rollover_limit
+    c.crash_cost = mp.crash_cost
+    c.max_step = mp.max_step_height
+    c.w_unknown = mp.w_unknown
+    c.w_control = mp.w_control
+    return c
+
+
 @dataclass
 class CycleResult:
     """What one planning cycle produced.
@@ -109,7 +126,7 @@ class MPPIPlanner:
         self._path_index = 0
         self.geom = vehicle_geom(cfg.vehicle)
         self.sampling = self._sampling_params()
-        self.critics = self._critic_params()
+        self.critics = critic_params(cfg.mppi)
         self.shift = 1.0 / (mp.rate_hz * mp.dt)
         self.active = None
         self.add_model(model)
@@ -124,22 +141,6 @@ class MPPIPlanner:
         p.u_min = wp.vec2(v.min_speed, -v.max_steer)
         p.u_max = wp.vec2(v.max_speed, v.max_steer)
         return p
-
-    def _critic_params(self) -> mk.CriticParams:
-        mp = self.cfg.mppi
-        c = mk.CriticParams()
-        c.w_path = mp.w_path
-        c.w_speed = mp.w_speed
-        c.target_speed = mp.target_speed
-        c.slow_radius = max(mp.target_speed * 1.0, 0.3)
-        c.w_progress = mp.w_progress
-        c.w_attitude = mp.w_attitude
-        c.rollover_limit = mp.rollover_limit
-        c.crash_cost = mp.crash_cost
-        c.max_step = mp.max_step_height
-        c.w_unknown = mp.w_unknown
-        c.w_control = mp.w_control
-        return c
 
     def add_model(self, model) -> None:
         """Register a model (and, on CUDA, compile and capture its cycle graph now)."""

@@ -11,6 +11,7 @@ from ado_warp.kernels import mppi as mk
 from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.models import M1
 from ado_warp.planner import MPPIPlanner, resample_path
+from ado_warp.planner import critic_params as planner_critic_params
 from ado_warp.state import NX, PITCH, ROLL, VX, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
 
@@ -48,21 +49,8 @@ def test_weights_stable_for_huge_costs_and_tiny_temperature(device):
 
 
 def critic_params(**over):
-    cfg = make_config(mppi=over)
-    planner_cfg = cfg.mppi
-    c = mk.CriticParams()
-    c.w_path = planner_cfg.w_path
-    c.w_speed = planner_cfg.w_speed
-    c.target_speed = planner_cfg.target_speed
-    c.slow_radius = 1.0
-    c.w_progress = planner_cfg.w_progress
-    c.w_attitude = planner_cfg.w_attitude
-    c.rollover_limit = planner_cfg.rollover_limit
-    c.crash_cost = planner_cfg.crash_cost
-    c.max_step = planner_cfg.max_step_height
-    c.w_unknown = planner_cfg.w_unknown
-    c.w_control = planner_cfg.w_control
-    return cfg, c
+    cfg = make_config(mppi={"slow_radius": 1.0, **over})
+    return cfg, planner_critic_params(cfg.mppi)
 
 
 def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0))):
