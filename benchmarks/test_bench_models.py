@@ -1,0 +1,107 @@
+"""Rollout latency of every library model at K = 2000, H = 30, beside the same model in PyTorch.
+
+Run: ``pytest benchmarks/test_bench_models.py --benchmark-json=models.json``. Weights are random
+(latency does not depend on their values); the PyTorch peers are the torch mirrors of
+``ado_warp.models.train.nets`` run under ``torch.no_grad()``, eager, and on CUDA also as a torch
+CUDA graph. Each peer is checked against the Warp rollout before it is timed.
+"""
+
+import time
+
+import numpy as np
+import pytest
+import warp as wp
+
+from ado_warp.models import make_model
+from ado_warp.models.m2 import random_m2_arrays
+from ado_warp.models.m3 import random_m3_arrays
+from ado_warp.state import NX
+
+from .conftest import H_FULL, K_FULL, device_info
+from .test_bench_m1_mppi import make_scene
+
+torch = pytest.importorskip("torch")
+from ado_warp.models.train import nets  # noqa: E402
+
+from .torch_peers import m1_rollout  # noqa: E402
+
+RANDOM_WEIGHTS = {"m2": random_m2_arrays, "m3": random_m3_arrays}
+# float32 rollouts of 30 sequential network steps drift apart by accumulated rounding
+PEER_ATOL = 5e-3
+
+
+def build(name, device):
+    cfg, terrain, controls, x0 = make_scene(device)
+    opts = {"weights": RANDOM_WEIGHTS[name](np.random.default_rng(0), scale=0.3)} if name in RANDOM_WEIGHTS else {}
+    model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, **opts)
+    return cfg, terrain, controls, x0, model, opts.get("weights")
+
+
+def torch_peer(name, arrays, cfg, terrain, tdev):
+    """A callable (x0, controls) -> (K, H, NX) tensor: the model written in PyTorch."""
+    if name == "m1":
+        h = torch.tensor(terrain.heights.numpy(), device=tdev)
+        return lambda x0, u: m1_rollout(x0, u, h, terrain.origin, terrain.resolution, cfg.vehicle, cfg.mppi.dt)
+    tt = nets.TorchTerrain.from_map(terrain, device=tdev)
+    if name == "m2":
+        net = nets.load_arrays(nets.ResidualMLP(cfg.mppi.dt), arrays).to(tdev).eval()
+        return lambda x0, u: nets.m2_rollout(net, x0, u, tt, cfg.vehicle)
+    net = nets.load_arrays(nets.M3Net(cfg.mppi.dt), arrays).to(tdev).eval()
+    return lambda x0, u: nets.m3_rollout(net, x0, u, tt, cfg.vehicle)
+
+
+@pytest.mark.parametrize("name", ["m1", "m2", "m3"])
+def test_rollout_warp(benchmark, device, name):
+    cfg, terrain, controls, x0, model, _ = build(name, device)
+    wx, wc = wp.array(x0, device=device), wp.array(controls, device=device)
+    out = wp.zeros((K_FULL, H_FULL, NX), dtype=wp.float32, device=device)
+    t = time.perf_counter()
+    model.rollout(wx, wc, terrain, out)
+    wp.synchronize_device(device)
+    compile_s = time.perf_counter() - t
+    if wp.get_device(device).is_cuda:
+        with wp.ScopedCapture(device=device) as cap:
+            model.rollout(wx, wc, terrain, out)
+        run = lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device))  # noqa: E731
+    else:
+        run = lambda: (model.rollout(wx, wc, terrain, out), wp.synchronize_device(device))  # noqa: E731
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl="warp",
+                                graph=wp.get_device(device).is_cuda, first_call_s=compile_s)
+    benchmark(run)
+
+
+@pytest.mark.parametrize("graph", [False, True], ids=["eager", "cudagraph"])
+@pytest.mark.parametrize("name", ["m2", "m3"])
+def test_rollout_torch(benchmark, device, name, graph):
+    tdev = "cuda" if device.startswith("cuda") else "cpu"
+    if graph and tdev == "cpu":
+        pytest.skip("torch CUDA graphs need CUDA")
+    cfg, terrain, controls, x0, model, arrays = build(name, device)
+    fn = torch_peer(name, arrays, cfg, terrain, tdev)
+    tx, tc = torch.tensor(x0, device=tdev), torch.tensor(controls, device=tdev)
+    out = wp.zeros((K_FULL, H_FULL, NX), dtype=wp.float32, device=device)
+    model.rollout(wp.array(x0, device=device), wp.array(controls, device=device), terrain, out)
+    with torch.no_grad():
+        np.testing.assert_allclose(fn(tx, tc).cpu().numpy(), out.numpy(), atol=PEER_ATOL)
+    sync = torch.cuda.synchronize if tdev == "cuda" else (lambda: None)
+
+    def call():
+        with torch.no_grad():
+            return fn(tx, tc)
+
+    if graph:
+        s = torch.cuda.Stream()
+        s.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(s):
+            for _ in range(3):
+                call()
+        torch.cuda.current_stream().wait_stream(s)
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            call()
+        run = lambda: (g.replay(), sync())  # noqa: E731
+    else:
+        run = lambda: (call(), sync())  # noqa: E731
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name,
+                                impl="torch-" + ("cudagraph" if graph else "eager"), torch=torch.__version__)
+    benchmark.pedantic(run, rounds=5 if tdev == "cpu" else 50, warmup_rounds=1)
