@@ -45,8 +45,8 @@ import warp as wp
 from ado_warp.kernels import nn
 from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
-from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit, vehicle_geom
-from ado_warp.models.weights import resolve_weights
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
+from ado_warp.models.base import LearnedModel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -306,7 +306,7 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
 # --------------------------------------------------------------------------- model
 
 
-class M2:
+class M2(LearnedModel):
     """Bicycle + learned residual MLP (paper Sec. V-B2); see the module docstring for the maths.
 
     Args:
@@ -326,23 +326,16 @@ class M2:
     name = "m2"
     sequential = True
 
+    IMPLS = IMPLS
+    AUTO_IMPL = AUTO_IMPL
+    DEFAULT_WEIGHTS = DEFAULT_WEIGHTS
+    TRAIN_SCRIPT = TRAIN_SCRIPT
+
     def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
-        self.dt = float(dt)
-        self.geom = vehicle_geom(vehicle)
-        self.device = wp.get_device(device)
-        self.arch = m2_arch(self.dt)
-        w = resolve_weights(weights, self.arch, DEFAULT_WEIGHTS, TRAIN_SCRIPT)
-        self.weights_source = w.source
-        self.params = {n: wp.array(a, dtype=wp.float32, device=self.device) for n, a in w.arrays.items()}
-        if impl == "auto":
-            impl = AUTO_IMPL["cuda" if self.device.is_cuda else "cpu"]
-        if impl not in IMPLS:
-            raise ValueError(f"impl = {impl!r}; choose one of {IMPLS} or 'auto'")
-        self.impl = impl
-        self._bufs: dict[int, dict] = {}
+        self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m2_arch(float(dt)))
         layers = self.arch["layers"]
-        if impl.startswith("fused"):
-            self._kernel = m2_fused_kernel(layers[0]["out"], layers[0]["act"], impl == "fused-tile")
+        if self.impl.startswith("fused"):
+            self._kernel = m2_fused_kernel(layers[0]["out"], layers[0]["act"], self.impl == "fused-tile")
 
     def prepare(self, k: int) -> None:
         """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""

@@ -38,8 +38,8 @@ import warp as wp
 
 from ado_warp.kernels import nn
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
-from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, vehicle_geom
-from ado_warp.models.weights import resolve_weights
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear
+from ado_warp.models.base import LearnedModel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -233,7 +233,7 @@ def m3_integrate_kernel(
     states_out[k, t, WZ] = d[8]
 
 
-class M3:
+class M3(LearnedModel):
     """Map-conditioned network with a conv terrain encoder (paper Sec. V-B3); see the module docstring.
 
     Args:
@@ -253,22 +253,15 @@ class M3:
     name = "m3"
     sequential = True
 
+    IMPLS = IMPLS
+    AUTO_IMPL = AUTO_IMPL
+    DEFAULT_WEIGHTS = DEFAULT_WEIGHTS
+    TRAIN_SCRIPT = TRAIN_SCRIPT
+
     def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
-        self.dt = float(dt)
-        self.geom = vehicle_geom(vehicle)
-        self.device = wp.get_device(device)
-        self.arch = m3_arch(self.dt)
+        self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m3_arch(float(dt)))
         self.patch = patch_geom(self.arch["patch"])
-        w = resolve_weights(weights, self.arch, DEFAULT_WEIGHTS, TRAIN_SCRIPT)
-        self.weights_source = w.source
-        self.params = {n: wp.array(a, dtype=wp.float32, device=self.device) for n, a in w.arrays.items()}
-        if impl == "auto":
-            impl = AUTO_IMPL["cuda" if self.device.is_cuda else "cpu"]
-        if impl not in IMPLS:
-            raise ValueError(f"impl = {impl!r}; choose one of {IMPLS} or 'auto'")
-        self.impl = impl
-        self._tile = {"dense": impl in ("tile", "tile-dense"), "conv2d": impl == "tile"}
-        self._bufs: dict[int, dict] = {}
+        self._tile = {"dense": self.impl in ("tile", "tile-dense"), "conv2d": self.impl == "tile"}
 
     def prepare(self, k: int) -> None:
         """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""
