@@ -18,12 +18,12 @@ from ado_warp.models.m3 import random_m3_arrays
 from ado_warp.state import NX
 
 from .conftest import H_FULL, K_FULL, device_info
-from .test_bench_m1_mppi import make_scene
+from .test_bench_mppi import make_scene
 
 torch = pytest.importorskip("torch")
 from ado_warp.models.train import nets  # noqa: E402
 
-from .torch_peers import m1_rollout  # noqa: E402
+from .torch_peers import m1_rollout, timed_call  # noqa: E402
 
 RANDOM_WEIGHTS = {"m2": random_m2_arrays, "m3": random_m3_arrays}
 # float32 rollouts of 30 sequential network steps drift apart by accumulated rounding
@@ -83,25 +83,11 @@ def test_rollout_torch(benchmark, device, name, graph):
     model.rollout(wp.array(x0, device=device), wp.array(controls, device=device), terrain, out)
     with torch.no_grad():
         np.testing.assert_allclose(fn(tx, tc).cpu().numpy(), out.numpy(), atol=PEER_ATOL)
-    sync = torch.cuda.synchronize if tdev == "cuda" else (lambda: None)
-
     def call():
         with torch.no_grad():
             return fn(tx, tc)
 
-    if graph:
-        s = torch.cuda.Stream()
-        s.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(s):
-            for _ in range(3):
-                call()
-        torch.cuda.current_stream().wait_stream(s)
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g):
-            call()
-        run = lambda: (g.replay(), sync())  # noqa: E731
-    else:
-        run = lambda: (call(), sync())  # noqa: E731
+    run = timed_call(call, tdev, graph=graph)
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name,
                                 impl="torch-" + ("cudagraph" if graph else "eager"), torch=torch.__version__)
     benchmark.pedantic(run, rounds=5 if tdev == "cpu" else 50, warmup_rounds=1)

@@ -50,3 +50,26 @@ def m1_rollout(x0: torch.Tensor, controls: torch.Tensor, heights: torch.Tensor, 
     roll = torch.atan(b * torch.cos(pitch))
     z = 0.25 * (fl + fr + rl + rr) + veh.ride_height * torch.sqrt(1 + a * a + b * b)
     return torch.stack([x, y, z, roll, pitch, yaw, vx, vy, wz], dim=-1)
+
+
+def timed_call(fn, device: str, *, graph: bool):
+    """A no-argument callable that runs ``fn`` and waits for it: eager, or replaying a torch CUDA graph.
+
+    Args:
+        fn: the work, a no-argument callable of torch ops.
+        device: "cpu" or "cuda".
+        graph: capture ``fn`` once (after three warm-up runs on a side stream) and replay it.
+    """
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    if not graph:
+        return lambda: (fn(), sync())
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(s)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        fn()
+    return lambda: (g.replay(), sync())

@@ -10,7 +10,7 @@ The body origin is the midpoint between the axles; with the rear and front axles
 
 import warp as wp
 
-from ado_warp.kernels.layout import NX, PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
 
 wp.set_module_options({"enable_backward": False})

@@ -12,7 +12,7 @@ from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.models import M1
 from ado_warp.planner import MPPIPlanner, resample_path
 from ado_warp.planner import critic_params as planner_critic_params
-from ado_warp.state import NX, PITCH, ROLL, VX, X, Y, YAW, Z
+from ado_warp.state import NX, PITCH, ROLL, VX, X, Y, Z
 from ado_warp.terrain import TerrainMap
 
 

@@ -1,0 +1,45 @@
+"""Latency of one full MPPI cycle with M1 at K = 2000, H = 30.
+
+Run: ``pytest benchmarks/test_bench_mppi.py --benchmark-json=bench.json``. On CUDA the cycle is one
+captured graph; the time includes the state copy-in and the command read-back.
+"""
+
+import time
+
+import numpy as np
+
+from ado_warp.config import make_config
+from ado_warp.models import M1
+from ado_warp.planner import MPPIPlanner
+from ado_warp.state import NX, Z
+from ado_warp.terrain import TerrainMap
+
+from .conftest import H_FULL, K_FULL, device_info
+
+
+
+def make_scene(device, K=K_FULL, H=H_FULL, seed=0):
+    """A rough random map (smooth bumps, 0.3 m relief) and random controls."""
+    cfg = make_config(mppi={"samples": K, "horizon": H})
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(4, 2)) * 2.0
+    terrain.fill_from(lambda X, Y: 0.15 * np.sin(f[0, 0] * X + f[0, 1] * Y) + 0.15 * np.cos(f[1, 0] * X - f[1, 1] * Y))
+    controls = np.stack([rng.uniform(-0.5, 2.0, (K, H)), rng.uniform(-0.5, 0.5, (K, H))], -1).astype(np.float32)
+    x0 = np.zeros(NX, np.float32)
+    x0[Z] = cfg.vehicle.ride_height
+    return cfg, terrain, controls, x0
+
+
+def test_mppi_cycle_m1(benchmark, device):
+    """One full cycle: state copy-in, graph launch (sample, rollout, critics, weights, update), command read-back."""
+    cfg, terrain, _, x0 = make_scene(device)
+    model = M1(cfg.vehicle, dt=cfg.mppi.dt, device=device)
+    t = time.perf_counter()
+    planner = MPPIPlanner(cfg, model, terrain)
+    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+    planner.step(x0)
+    compile_s = time.perf_counter() - t
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model="m1", impl="warp", compile_s=compile_s,
+                                graph=planner.use_graph)
+    benchmark(lambda: planner.step(x0))
