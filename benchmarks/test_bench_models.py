@@ -71,7 +71,7 @@ def test_rollout_warp(benchmark, device, name):
 
 
 @pytest.mark.parametrize("graph", [False, True], ids=["eager", "cudagraph"])
-@pytest.mark.parametrize("name", ["m2", "m3"])
+@pytest.mark.parametrize("name", ["m1", "m2", "m3"])
 def test_rollout_torch(benchmark, device, name, graph):
     tdev = "cuda" if device.startswith("cuda") else "cpu"
     if graph and tdev == "cpu":
