@@ -1,4 +1,4 @@
-"""Command line: ``ado-warp sim`` (the main job)."""
+"""Command line: ``ado-warp sim`` (the main job), ``ado-warp models`` and ``ado-warp eval-models``."""
 
 from __future__ import annotations
 
@@ -27,6 +27,78 @@ def _sim(args) -> int:
     return 0 if result.reached_goal else 1
 
 
+def _models(args) -> int:
+    from ado_warp.evaluation import library_entries
+
+    rows = library_entries(args.weights_dir)
+    head = ("model", "rollout", "params", "weights", "size", "val e", "test e", "latency")
+    table = [head]
+    for r in rows:
+        size = f"{r['size_bytes'] / 1024:.1f} KiB" if r["size_bytes"] is not None else "-"
+        lat = f"{r['latency_ms']:.2f} ms ({r['latency_device']})" if r["latency_ms"] is not None else "not recorded"
+        table.append((
+            r["name"], "sequential" if r["sequential"] else "parallel", f"{r['params']:,}", r["weights"] or "none (no weights)",
+            size, f"{r['val_e']:.3f}" if r["val_e"] is not None else "-", f"{r['test_e']:.3f}" if r["test_e"] is not None else "-", lat,
+        ))  # fmt: skip
+    widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
+    for j, row in enumerate(table):
+        print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip())
+        if j == 0:
+            print("  ".join("-" * w for w in widths))
+    return 0
+
+
+def _eval_models(args) -> int:
+    import shlex
+    from pathlib import Path
+
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_INFO if args.verbose else wp.LOG_WARNING
+    from ado_warp.evaluation import comparison_table, evaluate_models, markdown_table, record_library, write_model_cards
+    from ado_warp.models import REGISTRY
+    from ado_warp.models.m2 import DEFAULT_WEIGHTS
+
+    models = [m.strip().lower() for m in args.models.split(",") if m.strip()]
+    unknown = [m for m in models if m not in REGISTRY]
+    if unknown:
+        raise ConfigError(f"--models: unknown {unknown}; known models are {sorted(REGISTRY)}")
+    if args.samples < 1 or args.stride < 1 or args.repeats < 1:
+        raise ConfigError(f"--samples {args.samples}, --stride {args.stride}, --repeats {args.repeats}: each must be >= 1")
+    data = Path(args.data)
+    if not data.is_dir():
+        raise FileNotFoundError(f"--data {data}: no such data-set folder (make one with scripts/gen_data.py)")
+    wdir = Path(args.weights_dir) if args.weights_dir else None
+    weights = None
+    if wdir is not None:
+        weights = {m: str(wdir / f"{m}.npz") for m in models if m != "m1"}
+        for m, f in weights.items():
+            if not Path(f).is_file():
+                raise FileNotFoundError(f"--weights-dir {wdir}: no {m}.npz")
+    device = args.device
+    if device is None:
+        device = "cuda:0" if wp.is_cuda_available() else "cpu"
+    report = evaluate_models(
+        data, args.out, models=models, split=args.split, device=device, samples=args.samples, stride=args.stride,
+        max_windows=args.max_windows, weights=weights, latency_repeats=args.repeats, progress=not args.no_progress,
+    )  # fmt: skip
+    print(markdown_table(report))
+    print()
+    print(comparison_table(report))
+    for k, f in report["files"].items():
+        print(f"{k}: {f}")
+    if args.record:
+        target = wdir if wdir is not None else DEFAULT_WEIGHTS.parent
+        opts = [("--data", args.data), ("--out", args.out), ("--device", device), ("--samples", args.samples),
+                ("--models", args.models), ("--split", args.split), ("--stride", args.stride),
+                ("--max-windows", args.max_windows), ("--repeats", args.repeats), ("--weights-dir", args.weights_dir)]
+        cmd = "ado-warp eval-models " + " ".join(f"{k} {shlex.quote(str(v))}" for k, v in opts if v is not None) + " --record"
+        print(f"recorded: {record_library(report, target, command=cmd)}")
+        for c in write_model_cards(target, [m for m in models if m != "m1"]):
+            print(f"card: {c}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ado-warp", description="Adaptive Dynamics Orchestration for MPPI, in NVIDIA Warp.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -42,6 +114,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--verbose", action="store_true", help="show Warp's module compile messages")
     s.set_defaults(func=_sim)
+
+    m = sub.add_parser("models", help="list the model library (from the weights manifests and recorded evaluation)")
+    m.add_argument("--weights-dir", default=None, help="weights folder (default: the shipped models/weights)")
+    m.set_defaults(func=_models)
+
+    e = sub.add_parser("eval-models", help="open-loop error per terrain group and rollout latency of every model (test split)")
+    e.add_argument("--out", required=True, help="output folder of the table (md, csv, json) and plots (png)")
+    e.add_argument("--data", default="data", help="data-set folder of scripts/gen_data.py (default: data)")
+    e.add_argument("--device", default=None, help="cpu | cuda:0 (default: CUDA when present, else CPU)")
+    e.add_argument("--samples", type=int, default=2000, help="K of the latency rollout (default 2000)")
+    e.add_argument("--models", default="m1,m2,m3", help="comma-separated models (default m1,m2,m3)")
+    e.add_argument("--split", default="test", choices=["train", "val", "test"], help="split to evaluate (default test)")
+    e.add_argument("--stride", type=int, default=1, help="records between window starts (default 1: every window)")
+    e.add_argument("--max-windows", type=int, default=None, help="evaluate at most this many windows (evenly spaced)")
+    e.add_argument("--repeats", type=int, default=7, help="timed latency rollouts per model, median reported (default 7)")
+    e.add_argument("--weights-dir", default=None, help="evaluate the m2/m3 weights of this folder (default: the shipped ones)")
+    e.add_argument("--record", action="store_true", help="write library.json and the model cards beside the weights evaluated")
+    e.add_argument("--no-progress", action="store_true", help="no progress bars")
+    e.add_argument("--verbose", action="store_true", help="show Warp's module compile messages")
+    e.set_defaults(func=_eval_models)
     return p
 
 

@@ -1,0 +1,1224 @@
+"""Offline evaluation of the model library: open-loop error per terrain group and rollout latency.
+
+For every model (M1, M2, M3 through :func:`ado_warp.models.make_model` and ``model.rollout``, the
+runtime Warp path) and every ``N``-step window of a split (:func:`ado_warp.dataset.windows`), the
+model is rolled out from the window's true start state with the recorded commands, on the
+window's own course grid, and compared with the recorded states by the paper's discounted
+open-loop error (Sec. IV-A)::
+
+    e = (1 - lam) / (1 - lam^N) * sum_{j=1..N} lam^(j-1) (e_pos_j + e_rot_j)
+
+with ``e_pos_j`` the 3-D position error [m] and ``e_rot_j`` the geodesic angle [rad] between the
+predicted and the true orientation (both from ZYX roll/pitch/yaw) after step j. The mean and
+variance of e over the windows of a group are reported per model, together with the median
+wall time of one K x H rollout (K = 2000, H = 30 by default) on the device used.
+
+Groups of windows:
+
+* ``class``: terrain class under the body at the window start (the paper's per-class competence
+  is updated with the context at the window start, Sec. IV-B);
+* ``relief``: the relief of the window's course from the course meta of its episode record
+  (``relief`` of :func:`~ado_warp.courses.make_terrain_course` and mixed courses,
+  ``source_relief * scale_z`` of Verti-Bench worlds, else the grid's height span), binned by
+  :data:`RELIEF_BINS`;
+* ``kind``: course kind (single-class terrain, mixed, Verti-Bench);
+* ``rough``: rock windows or steep-relief windows (:data:`ROUGH`), and ``flat concrete``
+  (concrete windows on flat courses), the groups of the library's Pareto targets.
+
+Each model's rollout takes one start state for all its K rows (:class:`ado_warp.models.base.DynamicsModel`),
+so the windows, each with its own start state, are replayed one rollout (K = 1) each, grouped by
+course grid so that every grid is loaded into one :class:`ado_warp.terrain.TerrainMap` once.
+
+Outputs of :func:`evaluate_models` in ``out_dir``: ``eval.md``, ``eval.csv``, ``eval.json``,
+``eval_errors.png`` (bar chart of e per group and model) and ``eval_pareto.png`` (latency vs e).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ado_warp.state import NX, ROLL, X, YAW, Z
+from ado_warp.terrain_classes import CLASSES
+
+__all__ = [
+    "LAMBDA",
+    "HORIZON",
+    "RELIEF_BINS",
+    "ROUGH",
+    "MODELS",
+    "WindowSet",
+    "discount_weights",
+    "discounted_error",
+    "position_error",
+    "rotation_error",
+    "euler_to_quaternion",
+    "trajectory_errors",
+    "course_infos",
+    "collect_windows",
+    "grid_terrain",
+    "replay",
+    "rollout_latency",
+    "group_stats",
+    "evaluate_models",
+    "write_outputs",
+    "markdown_table",
+    "comparison_table",
+    "paired_difference",
+    "compare_models",
+    "pareto_targets",
+    "plot_errors",
+    "plot_pareto",
+    "library_entries",
+]
+
+LAMBDA = 0.9
+"""Discount factor lambda of the open-loop error (per model step of 0.15 s: step 30 weighs 0.047)."""
+HORIZON = 30
+"""Window length N [model steps], the MPPI horizon H (4.5 s at 0.15 s)."""
+RELIEF_BINS = (("flat", 0.0, 0.05), ("moderate", 0.05, 0.3), ("steep", 0.3, math.inf))
+"""Relief groups (name, lower bound [m] inclusive, upper bound [m] exclusive) of a course."""
+ROUGH = {"class": ("rock",), "relief": ("steep",)}
+"""The rough groups: rock windows, and windows on steep-relief courses."""
+MODELS = ("m1", "m2", "m3")
+"""Models evaluated by default."""
+LATENCY_REPEATS = 7
+"""Timed rollouts per model (after a compile/warm-up run); the median is reported."""
+MODEL_BGR = {"m1": (200, 120, 30), "m2": (40, 150, 250), "m3": (60, 60, 200)}
+"""Plot colour of each model (B, G, R)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# the error
+
+
+def discount_weights(n: int, lam: float = LAMBDA) -> np.ndarray:
+    """Weights ``(1 - lam) / (1 - lam^n) * lam^(j - 1)``, j = 1..n, shape (n,); they sum to 1.
+
+    ``lam = 1`` gives the plain mean (the limit of the formula).
+    """
+    if n < 1:
+        raise ValueError(f"n = {n}: need at least one step")
+    if not 0.0 < lam <= 1.0:
+        raise ValueError(f"lam = {lam}: the discount must lie in (0, 1]")
+    if lam == 1.0:
+        return np.full(n, 1.0 / n)
+    return (1.0 - lam) / (1.0 - lam**n) * lam ** np.arange(n, dtype=np.float64)
+
+
+def discounted_error(step_errors, lam: float = LAMBDA) -> np.ndarray:
+    """The paper's discounted error over the last axis: step errors (..., N) -> e (...)."""
+    err = np.asarray(step_errors, dtype=np.float64)
+    return err @ discount_weights(err.shape[-1], lam)
+
+
+def euler_to_quaternion(roll, pitch, yaw) -> np.ndarray:
+    """Unit quaternions (w, x, y, z), shape (..., 4), of ZYX Euler angles [rad] (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    r, p, y = (0.5 * np.asarray(a, dtype=np.float64) for a in (roll, pitch, yaw))
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack(
+        [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy],
+        axis=-1,
+    )
+
+
+def rotation_error(pred_rpy, true_rpy) -> np.ndarray:
+    """Geodesic angle [rad] between two orientations given as (roll, pitch, yaw) [rad], shape (..., 3) -> (...).
+
+    For unit quaternions q1, q2 (sign-aligned) ``|q1 - q2| = 2 sin(a/4)`` and ``|q1 + q2| = 2 cos(a/4)``,
+    so ``a = 4 atan2(|q1 - q2|, |q1 + q2|)``, exact also for small angles; a in [0, pi].
+    """
+    p, t = np.asarray(pred_rpy, dtype=np.float64), np.asarray(true_rpy, dtype=np.float64)
+    q1 = euler_to_quaternion(p[..., 0], p[..., 1], p[..., 2])
+    q2 = euler_to_quaternion(t[..., 0], t[..., 1], t[..., 2])
+    s = np.where(np.sum(q1 * q2, axis=-1, keepdims=True) < 0.0, -1.0, 1.0)
+    q2 = s * q2
+    return 4.0 * np.arctan2(np.linalg.norm(q1 - q2, axis=-1), np.linalg.norm(q1 + q2, axis=-1))
+
+
+def position_error(pred_xyz, true_xyz) -> np.ndarray:
+    """Euclidean distance [m] of positions (..., 3) -> (...)."""
+    d = np.asarray(pred_xyz, dtype=np.float64) - np.asarray(true_xyz, dtype=np.float64)
+    return np.linalg.norm(d, axis=-1)
+
+
+def trajectory_errors(pred, truth, lam: float = LAMBDA) -> dict[str, np.ndarray]:
+    """Errors of predicted trajectories against the truth, both (W, N, NX) in the state layout.
+
+    Returns:
+        ``e`` (W,) the discounted error, ``e_pos`` / ``e_rot`` (W,) its position [m] and rotation
+        [rad] parts (discounted the same way, so ``e = e_pos + e_rot``), ``pos`` / ``rot`` (W, N)
+        the step errors. Non-finite predictions give inf.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    truth = np.asarray(truth, dtype=np.float64)
+    pos = position_error(pred[..., X : Z + 1], truth[..., X : Z + 1])
+    rot = rotation_error(pred[..., ROLL : YAW + 1], truth[..., ROLL : YAW + 1])
+    bad = ~np.isfinite(pos) | ~np.isfinite(rot)
+    pos = np.where(bad, np.inf, pos)
+    rot = np.where(bad, np.inf, rot)
+    e_pos, e_rot = discounted_error(pos, lam), discounted_error(rot, lam)
+    return {"e": e_pos + e_rot, "e_pos": e_pos, "e_rot": e_rot, "pos": pos, "rot": rot}
+
+
+# ----------------------------------------------------------------------------------------------
+# windows and their courses
+
+
+def _relief_bin(relief: float) -> str:
+    for name, lo, hi in RELIEF_BINS:
+        if lo <= relief < hi:
+            return name
+    return RELIEF_BINS[-1][0]
+
+
+def _read_episode_meta(path: Path) -> list[dict]:
+    """The ``/episode`` JSON records of one run file, in episode order."""
+    from mcap.reader import make_reader
+
+    out = []
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/episode"]):
+            out.append(json.loads(message.data))
+    return sorted(out, key=lambda e: int(e["episode"]))
+
+
+def course_infos(data: dict, data_dir: str | Path | None = None) -> list[dict]:
+    """Per episode of a split: course id, kind, dominant class, relief [m] and relief group.
+
+    The relief comes from the course meta of the episode record in the run file (``data_dir``
+    given and the file readable), else from the height span of the episode's grid.
+
+    Args:
+        data: a split from :func:`ado_warp.dataset.load_split`.
+        data_dir: the data-set folder that ``data["episode_file"]`` is relative to.
+
+    Returns:
+        One dict per episode: ``course``, ``kind`` ("terrain", "mixed", "verti_bench" or
+        "other"), ``dominant`` (class name or None), ``relief`` [m], ``relief_group``,
+        ``relief_source`` ("meta" or "grid").
+    """
+    metas: dict[str, list[dict]] = {}
+    infos = []
+    for e, course in enumerate(data["episode_course"].tolist()):
+        meta = None
+        if data_dir is not None:
+            f = str(data["episode_file"][e])
+            if f not in metas:
+                p = Path(data_dir) / f
+                try:
+                    metas[f] = _read_episode_meta(p) if p.is_file() else []
+                except (OSError, ValueError, KeyError):
+                    metas[f] = []
+            idx = int(data["episode_index"][e])
+            recs = metas[f]
+            if idx < len(recs):
+                meta = recs[idx].get("course_meta")
+        meta = meta or {}
+        gen = meta.get("generator", "")
+        kind = {"make_terrain_course": "terrain", "make_mixed_course": "mixed", "load_verti_bench": "verti_bench"}.get(gen)
+        if kind is None:
+            kind = "terrain" if course.startswith("terrain-") else "mixed" if course.startswith("mixed") else (
+                "verti_bench" if course.startswith("verti-bench") else "other")
+        relief, source = None, "meta"
+        if "relief" in meta:
+            relief = float(meta["relief"])
+        elif "source_relief" in meta and "scale_z" in meta:
+            relief = float(meta["source_relief"]) * float(meta["scale_z"])
+        if relief is None:
+            h = data["grids"][e][0]
+            relief, source = float(np.nanmax(h) - np.nanmin(h)), "grid"
+        dominant = meta.get("label") if kind == "terrain" else None
+        infos.append({"course": course, "kind": kind, "dominant": dominant, "relief": relief,
+                      "relief_group": _relief_bin(relief), "relief_source": source})
+    return infos
+
+
+@dataclass
+class WindowSet:
+    """Windows of a split as arrays, with their course grids.
+
+    Attributes:
+        x0: true start states, shape (W, NX), float32.
+        controls: recorded commands, shape (W, N, NU), float32.
+        truth: recorded states after each command, shape (W, N, NX), float32.
+        label: class index under the body at the window start, shape (W,).
+        episode: episode id, shape (W,).
+        grid: index into ``grids`` of each window's course grid, shape (W,).
+        grids: distinct course grids (heights [m] (ny, nx), origin (x, y) [m], resolution [m]).
+        groups: group type -> group name per window, e.g. ``groups["class"][i] = "rock"``.
+        infos: per-episode course info (:func:`course_infos`).
+    """
+
+    x0: np.ndarray
+    controls: np.ndarray
+    truth: np.ndarray
+    label: np.ndarray
+    episode: np.ndarray
+    grid: np.ndarray
+    grids: list
+    groups: dict[str, np.ndarray] = field(default_factory=dict)
+    infos: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.x0)
+
+
+def _grid_key(grid) -> tuple:
+    h, o, r = grid
+    return (h.shape, float(o[0]), float(o[1]), float(r), hash(np.ascontiguousarray(h).tobytes()))
+
+
+def collect_windows(
+    data: dict,
+    *,
+    data_dir: str | Path | None = None,
+    length: int = HORIZON,
+    stride: int = 1,
+    max_windows: int | None = None,
+) -> WindowSet:
+    """All ``length``-step windows of a split (every ``stride`` records), optionally thinned evenly.
+
+    Args:
+        data: a split from :func:`ado_warp.dataset.load_split`.
+        data_dir: its folder (for the course meta of :func:`course_infos`).
+        length: window length N [steps].
+        stride: records between window starts within an episode.
+        max_windows: keep at most this many windows, evenly spaced over the split (deterministic).
+
+    Raises:
+        ValueError: no window of that length in the split.
+    """
+    from ado_warp.dataset import windows
+
+    ws = list(windows(data, length, stride=stride))
+    if not ws:
+        raise ValueError(f"no {length}-step window in the split (episodes too short)")
+    if max_windows is not None and len(ws) > max_windows:
+        keep = np.unique(np.linspace(0, len(ws) - 1, max_windows).round().astype(int))
+        ws = [ws[i] for i in keep]
+    infos = course_infos(data, data_dir)
+    grids, key_of, grid_idx = [], {}, []
+    for w in ws:
+        g = data["grids"][w.episode]
+        k = _grid_key(g)
+        if k not in key_of:
+            key_of[k] = len(grids)
+            grids.append(g)
+        grid_idx.append(key_of[k])
+    label = np.array([w.label for w in ws], np.int32)
+    episode = np.array([w.episode for w in ws], np.int64)
+    cls = np.array([CLASSES[i].name for i in label])
+    relief = np.array([infos[e]["relief_group"] for e in episode])
+    kind = np.array([infos[e]["kind"] for e in episode])
+    rough = np.isin(cls, ROUGH["class"]) | np.isin(relief, ROUGH["relief"])
+    groups = {
+        "all": np.full(len(ws), "all"),
+        "class": cls,
+        "relief": relief,
+        "kind": kind,
+        "rough": np.where(rough, "rough", "not rough"),
+        "flat concrete": np.where((cls == "concrete") & (relief == "flat"), "flat concrete", ""),
+    }
+    return WindowSet(
+        x0=np.stack([w.start_state for w in ws]).astype(np.float32),
+        controls=np.stack([w.commands for w in ws]).astype(np.float32),
+        truth=np.stack([w.states for w in ws]).astype(np.float32),
+        label=label,
+        episode=episode,
+        grid=np.array(grid_idx, np.int64),
+        grids=grids,
+        groups=groups,
+        infos=infos,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# replay and latency on the Warp models
+
+
+def grid_terrain(grid, vehicle, *, device=None):
+    """A :class:`ado_warp.terrain.TerrainMap` holding a whole course grid at its own resolution.
+
+    The map is square with the grid's longer side (a non-square grid is padded by repeating its
+    edge cells, which the border-clamped lookup does anyway), its cell [0, 0] at the grid origin,
+    so every lookup equals the course's own bilinear lookup.
+
+    Args:
+        grid: (heights [m] (ny, nx), origin (x, y) [m], resolution [m]).
+        vehicle: a :class:`ado_warp.config.VehicleConfig`.
+        device: Warp device.
+    """
+    from ado_warp.config import MapConfig
+    from ado_warp.terrain import TerrainMap
+
+    h, origin, res = grid
+    h = np.asarray(h, np.float32)
+    n = max(h.shape)
+    if h.shape != (n, n):
+        h = np.pad(h, ((0, n - h.shape[0]), (0, n - h.shape[1])), mode="edge")
+    # size a little under n cells, so round(size / res) is n whatever the float rounding
+    m = TerrainMap(MapConfig(size=(n - 0.25) * float(res), resolution=float(res)), vehicle, device=device)
+    if m.n != n:
+        raise ValueError(f"grid of {n} cells at {res} m gave a {m.n}-cell map")
+    m.set_heights(h, origin=np.asarray(origin, np.float64))
+    return m
+
+
+def _model(name: str, vehicle, dt: float, device, weights):
+    """The Warp model: ``make_model`` (shipped weights) or the registry class with ``weights``."""
+    from ado_warp.models import REGISTRY, make_model
+
+    if weights is None or name == "m1":
+        return make_model(name, vehicle, dt=dt, device=device)
+    return REGISTRY[name](vehicle, dt=dt, device=device, weights=weights)
+
+
+def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False) -> np.ndarray:
+    """Roll the model out over every window (its own start state, commands and course grid).
+
+    Args:
+        model: a Warp dynamics model (:class:`ado_warp.models.base.DynamicsModel`).
+        ws: the windows.
+        vehicle: the vehicle config (for the terrain maps).
+        device: Warp device.
+        progress: show a progress bar over windows.
+
+    Returns:
+        Predicted states (W, N, NX), float32.
+    """
+    import warp as wp
+    from tqdm import tqdm
+
+    d = wp.get_device(device)
+    w, n = ws.controls.shape[:2]
+    x0 = wp.array(ws.x0, dtype=wp.float32, device=d)
+    u = wp.array(ws.controls, dtype=wp.float32, device=d)
+    out = wp.zeros((w, n, NX), dtype=wp.float32, device=d)
+    bar = tqdm(total=w, desc=f"replay {model.name}", unit="win", disable=not progress, dynamic_ncols=True, leave=False)
+    for g in range(len(ws.grids)):
+        rows = np.flatnonzero(ws.grid == g)
+        if len(rows) == 0:
+            continue
+        terrain = grid_terrain(ws.grids[g], vehicle, device=d)
+        for i in rows:
+            i = int(i)
+            model.rollout(x0[i], u[i : i + 1], terrain, out[i : i + 1])
+        bar.update(len(rows))
+    bar.close()
+    return out.numpy()
+
+
+def rollout_latency(
+    model, terrain, x0: np.ndarray, *, samples: int = 2000, horizon: int = HORIZON, repeats: int = LATENCY_REPEATS,
+    device=None, seed: int = 0,
+) -> dict:
+    """Median wall time of one ``samples x horizon`` rollout, after a warm-up (compile) run.
+
+    On CUDA the rollout is captured once in a CUDA graph and each timed run is
+    ``wp.capture_launch`` + ``wp.synchronize_device``; on the CPU each timed run is the rollout
+    call + synchronize.
+
+    Args:
+        model: a Warp dynamics model.
+        terrain: the map it reads.
+        x0: start state (NX,).
+        samples: K.
+        horizon: H [steps].
+        repeats: timed runs (median reported).
+        device: Warp device.
+        seed: seed of the random controls (uniform within speed [-1, 2] m/s, steer [-0.5, 0.5] rad).
+
+    Returns:
+        ``median_ms``, ``min_ms``, ``times_ms`` (list), ``first_call_s`` (the warm-up, incl. compile),
+        ``samples``, ``horizon``, ``graph`` (whether a CUDA graph was timed), ``device``.
+    """
+    import warp as wp
+
+    d = wp.get_device(device)
+    rng = np.random.default_rng(seed)
+    u = np.stack([rng.uniform(-1.0, 2.0, (samples, horizon)), rng.uniform(-0.5, 0.5, (samples, horizon))], -1)
+    u_wp = wp.array(u.astype(np.float32), dtype=wp.float32, device=d)
+    x_wp = wp.array(np.asarray(x0, np.float32), dtype=wp.float32, device=d)
+    out = wp.zeros((samples, horizon, NX), dtype=wp.float32, device=d)
+    t0 = time.perf_counter()
+    model.rollout(x_wp, u_wp, terrain, out)
+    wp.synchronize_device(d)
+    first = time.perf_counter() - t0
+    graph = None
+    if d.is_cuda:
+        with wp.ScopedCapture(device=d) as cap:
+            model.rollout(x_wp, u_wp, terrain, out)
+        graph = cap.graph
+    times = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        if graph is not None:
+            wp.capture_launch(graph)
+        else:
+            model.rollout(x_wp, u_wp, terrain, out)
+        wp.synchronize_device(d)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {
+        "median_ms": float(np.median(times)),
+        "min_ms": float(np.min(times)),
+        "times_ms": [round(t, 4) for t in times],
+        "first_call_s": round(first, 3),
+        "samples": int(samples),
+        "horizon": int(horizon),
+        "graph": graph is not None,
+        "device": str(d),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# statistics and outputs
+
+
+def group_stats(errors: dict[str, np.ndarray], ws: WindowSet) -> list[dict]:
+    """Mean and variance of e (and its parts) per group: one dict per (group type, group).
+
+    The variance is the population variance over the group's windows (ddof = 0).
+    """
+    rows = []
+    for gtype, names in ws.groups.items():
+        order = [c.name for c in CLASSES] if gtype == "class" else [b[0] for b in RELIEF_BINS] if gtype == "relief" else sorted(set(names.tolist()))
+        for g in order:
+            if not g:
+                continue
+            m = names == g
+            if not m.any():
+                continue
+            e = errors["e"][m]
+            rows.append({
+                "group_type": gtype,
+                "group": g,
+                "rough": bool(g == "rough" or (gtype in ROUGH and g in ROUGH[gtype])),
+                "n": int(m.sum()),
+                "e_mean": float(np.mean(e)),
+                "e_var": float(np.var(e)),
+                "e_pos_mean": float(np.mean(errors["e_pos"][m])),
+                "e_rot_mean": float(np.mean(errors["e_rot"][m])),
+                "e_median": float(np.median(e)),
+            })
+    return rows
+
+
+COMPARE_GROUPS = (("all", "all"), ("rough", "rough"), ("class", "rock"), ("relief", "steep"), ("flat concrete", "flat concrete"),
+                  ("relief", "flat"), ("class", "concrete"))
+"""Groups whose model pairs get a paired, episode-clustered bootstrap interval (:func:`paired_difference`)."""
+BOOTSTRAP = 2000
+"""Bootstrap resamples of :func:`paired_difference`."""
+
+
+def paired_difference(e_a, e_b, clusters, *, n_boot: int = BOOTSTRAP, seed: int = 0, level: float = 0.95) -> dict:
+    """Mean of ``e_a - e_b`` over windows with a bootstrap interval that resamples whole episodes.
+
+    Windows of one episode overlap (stride 1), so they are not independent: the bootstrap draws
+    episodes with replacement and takes the window-weighted mean difference of each draw.
+
+    Args:
+        e_a, e_b: errors of two models on the same windows, shape (W,).
+        clusters: episode id of each window, shape (W,).
+        n_boot: resamples.
+        seed: seed of the resampling.
+        level: interval coverage.
+
+    Returns:
+        ``diff`` (mean difference), ``lo`` / ``hi`` (the interval), ``rel`` (diff / mean of e_a),
+        ``episodes`` (clusters).
+    """
+    d = np.asarray(e_a, np.float64) - np.asarray(e_b, np.float64)
+    ids, inv = np.unique(np.asarray(clusters), return_inverse=True)
+    sums = np.bincount(inv, weights=d, minlength=len(ids))
+    counts = np.bincount(inv, minlength=len(ids)).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(ids), (n_boot, len(ids)))
+    boot = sums[idx].sum(1) / np.maximum(counts[idx].sum(1), 1.0)
+    a = (1.0 - level) / 2.0
+    mean_a = float(np.mean(e_a))
+    return {"diff": float(d.mean()), "lo": float(np.quantile(boot, a)), "hi": float(np.quantile(boot, 1.0 - a)),
+            "rel": float(d.mean() / mean_a) if mean_a > 0 else float("nan"), "episodes": int(len(ids))}
+
+
+def compare_models(errors: dict[str, np.ndarray], ws: WindowSet, models: Sequence[str]) -> list[dict]:
+    """Paired differences e(a) - e(b) for every pair of models (a before b) on :data:`COMPARE_GROUPS`."""
+    out = []
+    for gtype, g in COMPARE_GROUPS:
+        m = ws.groups[gtype] == g
+        if not m.any():
+            continue
+        for i, a in enumerate(models):
+            for b in models[i + 1 :]:
+                r = paired_difference(errors[a][m], errors[b][m], ws.episode[m])
+                out.append({"group_type": gtype, "group": g, "a": a, "b": b, "n": int(m.sum()), **r})
+    return out
+
+
+def _cmp(report: dict, gtype: str, g: str, a: str, b: str) -> dict | None:
+    for c in report.get("comparisons", []):
+        if c["group_type"] == gtype and c["group"] == g and c["a"] == a and c["b"] == b:
+            return c
+    return None
+
+
+def pareto_targets(report: dict) -> list[dict]:
+    """The library's targets checked on a report of M1, M2 and M3.
+
+    * on each rough group (rough, class rock, relief steep): e(M3) < e(M2) < e(M1) with both
+      paired 95% intervals above zero ("clear margin");
+    * on flat concrete: M2 within noise of M3 (the interval of e(M2) - e(M3) contains 0) or better;
+    * latency M1 < M2 < M3.
+
+    Returns:
+        One dict per target: ``target``, ``holds``, ``detail``.
+    """
+    ms = report["models"]
+    if not all(m in ms for m in ("m1", "m2", "m3")):
+        return []
+    out = []
+
+    def fmt(c):
+        return f"{c['diff']:+.3f} [{c['lo']:+.3f}, {c['hi']:+.3f}]"
+
+    for gtype, g in (("rough", "rough"), ("class", "rock"), ("relief", "steep")):
+        c12, c23 = _cmp(report, gtype, g, "m1", "m2"), _cmp(report, gtype, g, "m2", "m3")
+        if not (c12 and c23):
+            continue
+        rows = [_row(report, m, gtype, g)["e_mean"] for m in ("m1", "m2", "m3")]
+        holds = c12["lo"] > 0 and c23["lo"] > 0
+        label = g if gtype == "rough" else f"{gtype} {g}"
+        out.append({"target": f"{label}: e(M3) < e(M2) < e(M1), clear margins", "holds": bool(holds),
+                    "detail": f"e = {rows[0]:.3f} / {rows[1]:.3f} / {rows[2]:.3f}; e(M1)-e(M2) {fmt(c12)}, e(M2)-e(M3) {fmt(c23)} (95% CI)"})
+    c = _cmp(report, "flat concrete", "flat concrete", "m2", "m3")
+    if c:
+        rows = [_row(report, m, "flat concrete", "flat concrete")["e_mean"] for m in ("m2", "m3")]
+        out.append({"target": "flat concrete: e(M2) within noise of e(M3)", "holds": bool(c["lo"] <= 0.0),
+                    "detail": f"e = {rows[0]:.3f} (M2) / {rows[1]:.3f} (M3); e(M2)-e(M3) {fmt(c)} (95% CI)"})
+    lat = [ms[m]["latency"]["median_ms"] for m in ("m1", "m2", "m3")]
+    out.append({"target": "latency M1 < M2 < M3", "holds": bool(lat[0] < lat[1] < lat[2]),
+                "detail": " / ".join(f"{v:.2f} ms" for v in lat) + f" ({ms['m1']['latency']['device']})"})
+    return out
+
+
+def evaluate_models(
+    data_dir: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    models: Sequence[str] = MODELS,
+    split: str = "test",
+    device: str = "cpu",
+    samples: int = 2000,
+    horizon: int = HORIZON,
+    lam: float = LAMBDA,
+    stride: int = 1,
+    max_windows: int | None = None,
+    weights: dict | None = None,
+    latency_repeats: int = LATENCY_REPEATS,
+    progress: bool = True,
+    cfg=None,
+) -> dict:
+    """Evaluate models on a split: errors per group, latency; optionally write the outputs.
+
+    Args:
+        data_dir: data set (:mod:`ado_warp.dataset` layout).
+        out_dir: where to write the table and plots (:func:`write_outputs`); None: write nothing.
+        models: registry names.
+        split: "train", "val" or "test".
+        device: Warp device ("cpu", "cuda:0").
+        samples: K of the latency rollout.
+        horizon: window length N and latency horizon H [steps].
+        lam: discount factor.
+        stride: records between window starts.
+        max_windows: evaluate at most this many windows (evenly spaced).
+        weights: {model name: weights path or array dict} instead of the shipped weights.
+        latency_repeats: timed latency rollouts per model.
+        progress: progress bars.
+        cfg: settings (:class:`ado_warp.config.Config`, default: the defaults); its vehicle and
+            ``mppi.dt`` are used, and ``dt`` must be the data set's step.
+
+    Returns:
+        A JSON-able report: ``settings``, ``models`` {name: {``latency``, ``groups`` (rows of
+        :func:`group_stats`), ``sequential``, ``weights``}}, ``rough_groups``.
+    """
+    import warp as wp
+
+    from ado_warp.config import Config
+    from ado_warp.dataset import load_split
+
+    cfg = cfg if cfg is not None else Config()
+    data = load_split(data_dir, split)
+    dt = float(data["dt"])
+    if abs(dt - cfg.mppi.dt) > 1e-9:
+        raise ValueError(f"data set step dt = {dt} s, but the models run at mppi.dt = {cfg.mppi.dt} s")
+    ws = collect_windows(data, data_dir=data_dir, length=horizon, stride=stride, max_windows=max_windows)
+    d = wp.get_device(device)
+    report = {
+        "settings": {
+            "data_dir": Path(data_dir).name,
+            "split": split,
+            "windows": len(ws),
+            "window_length": horizon,
+            "stride": stride,
+            "lambda": lam,
+            "dt": dt,
+            "device": str(d),
+            "device_name": d.name if d.is_cuda else platform.processor() or platform.machine(),
+            "latency_samples": samples,
+            "latency_horizon": horizon,
+            "latency_repeats": latency_repeats,
+            "date": _dt.date.today().isoformat(),
+            "rough": {k: list(v) for k, v in ROUGH.items()},
+            "relief_bins_m": [[n, lo, None if math.isinf(hi) else hi] for n, lo, hi in RELIEF_BINS],
+            "courses": sorted({i["course"] for i in ws.infos}),
+        },
+        "models": {},
+    }
+    lat_terrain = grid_terrain(ws.grids[0], cfg.vehicle, device=d)
+    per_window = {}
+    for name in models:
+        w = (weights or {}).get(name)
+        model = _model(name, cfg.vehicle, dt, d, w)
+        t0 = time.perf_counter()
+        pred = replay(model, ws, cfg.vehicle, device=d, progress=progress)
+        replay_s = time.perf_counter() - t0
+        errs = trajectory_errors(pred, ws.truth, lam)
+        per_window[name] = errs["e"]
+        lat = rollout_latency(model, lat_terrain, ws.x0[0], samples=samples, horizon=horizon, repeats=latency_repeats, device=d)
+        src = getattr(model, "weights_source", None)
+        report["models"][name] = {
+            "sequential": bool(model.sequential),
+            "weights": Path(src).name if src and src != "<arrays>" else src,
+            "latency": lat,
+            "replay_s": round(replay_s, 2),
+            "groups": group_stats(errs, ws),
+        }
+    report["comparisons"] = compare_models(per_window, ws, list(models))
+    report["targets"] = pareto_targets(report)
+    if out_dir is not None:
+        report["files"] = write_outputs(report, out_dir)
+    return report
+
+
+def _row(report: dict, model: str, gtype: str, group: str) -> dict | None:
+    for r in report["models"][model]["groups"]:
+        if r["group_type"] == gtype and r["group"] == group:
+            return r
+    return None
+
+
+def _group_keys(report: dict) -> list[tuple[str, str]]:
+    keys = []
+    first = next(iter(report["models"].values()))
+    for r in first["groups"]:
+        k = (r["group_type"], r["group"])
+        if k not in keys:
+            keys.append(k)
+    return keys
+
+
+def markdown_table(report: dict) -> str:
+    """The evaluation as a markdown table: per group, per model ``e mean`` and ``variance``; latency last."""
+    models = list(report["models"])
+    s = report["settings"]
+    head = "| group | windows | " + " | ".join(f"{m.upper()} e | {m.upper()} var" for m in models) + " |"
+    sep = "|---|---:|" + "---:|---:|" * len(models)
+    lines = [head, sep]
+    for gtype, g in _group_keys(report):
+        rows = [_row(report, m, gtype, g) for m in models]
+        n = next(r["n"] for r in rows if r)
+        label = g if gtype in ("all", "rough", "flat concrete") else f"{gtype}: {g}"
+        if any(r and r["rough"] for r in rows) and g != "rough":
+            label += " (rough)"
+        cells = " | ".join(f"{r['e_mean']:.3f} | {r['e_var']:.4f}" if r else "- | -" for r in rows)
+        lines.append(f"| {label} | {n} | {cells} |")
+    lat = " | ".join(f"{report['models'][m]['latency']['median_ms']:.2f} ms | " for m in models)
+    lines.append(f"| rollout latency K={s['latency_samples']}, H={s['latency_horizon']} ({s['device']}) | | {lat}|")
+    return "\n".join(lines)
+
+
+def comparison_table(report: dict) -> str:
+    """Markdown table of the paired differences (:func:`compare_models`) and the target checks."""
+    lines = ["| group | pair | e(a) - e(b) | 95% CI (episode bootstrap) | relative to e(a) |", "|---|---|---:|---|---:|"]
+    for c in report.get("comparisons", []):
+        label = c["group"] if c["group_type"] in ("all", "rough", "flat concrete") else f"{c['group_type']}: {c['group']}"
+        lines.append(f"| {label} | {c['a'].upper()} - {c['b'].upper()} | {c['diff']:+.3f} | [{c['lo']:+.3f}, {c['hi']:+.3f}] | "
+                     f"{100 * c['rel']:+.0f}% |")
+    if report.get("targets"):
+        lines += ["", "| target | holds | detail |", "|---|---|---|"]
+        lines += [f"| {t['target']} | {'yes' if t['holds'] else 'NO'} | {t['detail']} |" for t in report["targets"]]
+    return "\n".join(lines)
+
+
+def write_outputs(report: dict, out_dir: str | Path) -> dict:
+    """Write ``eval.md``, ``eval.csv``, ``eval.json``, ``eval_errors.png`` and ``eval_pareto.png``.
+
+    Returns:
+        {kind: path} of the files written.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    s = report["settings"]
+    files = {"markdown": out / "eval.md", "csv": out / "eval.csv", "json": out / "eval.json",
+             "errors_png": out / "eval_errors.png", "pareto_png": out / "eval_pareto.png"}
+    bins = ", ".join(f"{n} [{lo}, {'inf' if hi is None else hi}) m" for n, lo, hi in s["relief_bins_m"])
+    intro = (
+        f"# Model library evaluation\n\n"
+        f"Open-loop discounted error e = (1-lam)/(1-lam^N) sum_j lam^(j-1) (e_pos_j + e_rot_j), "
+        f"lam = {s['lambda']}, N = {s['window_length']} steps of {s['dt']} s, over {s['windows']} windows "
+        f"(stride {s['stride']}) of the {s['split']} split of `{s['data_dir']}`; e_pos: 3-D position error [m], "
+        f"e_rot: geodesic rotation error [rad]; variance over windows (ddof 0). Groups: class under the body "
+        f"at the window start; course relief ({bins}); "
+        f"rough = class {'/'.join(s['rough']['class'])} or relief {'/'.join(s['rough']['relief'])}. "
+        f"Latency: median of {s['latency_repeats']} rollouts of K = {s['latency_samples']}, H = {s['latency_horizon']} "
+        f"on {s['device']} ({s['device_name']}), {s['date']}.\n\n"
+    )
+    files["markdown"].write_text(intro + markdown_table(report) + "\n\n## Paired differences and targets\n\n"
+                                 + comparison_table(report) + "\n")
+    with open(files["csv"], "w", newline="") as f:
+        wr = csv.writer(f)
+        wr.writerow(["model", "group_type", "group", "rough", "windows", "e_mean", "e_var", "e_pos_mean", "e_rot_mean",
+                     "e_median", "latency_ms", "device"])
+        for m, r in report["models"].items():
+            for g in r["groups"]:
+                wr.writerow([m, g["group_type"], g["group"], int(g["rough"]), g["n"], f"{g['e_mean']:.6f}", f"{g['e_var']:.6f}",
+                             f"{g['e_pos_mean']:.6f}", f"{g['e_rot_mean']:.6f}", f"{g['e_median']:.6f}",
+                             f"{r['latency']['median_ms']:.4f}", r["latency"]["device"]])
+    files["json"].write_text(json.dumps(report, indent=1, default=str))
+    plot_errors(report, files["errors_png"])
+    plot_pareto(report, files["pareto_png"])
+    return {k: str(v) for k, v in files.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# plots (OpenCV)
+
+def _cv():
+    import cv2
+
+    return cv2
+
+
+def _text(img, text, org, scale=0.45, color=(0, 0, 0), thickness=1):
+    cv2 = _cv()
+    cv2.putText(img, text, (int(org[0]), int(org[1])), cv2.FONT_HERSHEY_SIMPLEX, scale, color, thickness, cv2.LINE_AA)
+
+
+def _text_width(text: str, scale: float = 0.45) -> int:
+    cv2 = _cv()
+    return cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+
+
+def _nice_step(span: float, ticks: int = 5) -> float:
+    raw = span / max(ticks, 1)
+    mag = 10 ** math.floor(math.log10(raw)) if raw > 0 else 1.0
+    for m in (1, 2, 2.5, 5, 10):
+        if raw <= m * mag:
+            return m * mag
+    return 10 * mag
+
+
+def plot_errors(report: dict, path: str | Path) -> Path:
+    """Bar chart of e (mean, with a +-1 std whisker) per group (classes, relief groups, rough, flat concrete) and model."""
+    cv2 = _cv()
+    models = list(report["models"])
+    keys = [k for k in _group_keys(report) if k[0] in ("class", "relief", "rough", "flat concrete", "all")]
+    vals = {(m, k): _row(report, m, *k) for m in models for k in keys}
+    top = max((r["e_mean"] + math.sqrt(r["e_var"]) for r in vals.values() if r and math.isfinite(r["e_mean"])), default=1.0)
+    top = top if top > 0 else 1.0
+    bar_w, gap, left, right, ytop, ybot = 16, 22, 70, 20, 60, 110
+    group_w = bar_w * len(models) + gap
+    w = left + right + group_w * len(keys)
+    h = 520
+    img = np.full((h, w, 3), 255, np.uint8)
+    plot_h = h - ytop - ybot
+    step = _nice_step(top)
+    ymax = math.ceil(top / step) * step
+
+    def ypx(v):
+        return int(round(ytop + plot_h * (1.0 - min(v, ymax) / ymax)))
+
+    v = 0.0
+    while v <= ymax + 1e-12:
+        y = ypx(v)
+        cv2.line(img, (left, y), (w - right, y), (225, 225, 225), 1)
+        _text(img, f"{v:g}", (left - 8 - _text_width(f"{v:g}", 0.4), y + 4), 0.4)
+        v += step
+    cv2.line(img, (left, ytop), (left, h - ybot), (0, 0, 0), 1)
+    cv2.line(img, (left, h - ybot), (w - right, h - ybot), (0, 0, 0), 1)
+    for gi, k in enumerate(keys):
+        x0 = left + gap // 2 + gi * group_w
+        for mi, m in enumerate(models):
+            r = vals[(m, k)]
+            if not r or not math.isfinite(r["e_mean"]):
+                continue
+            xa = x0 + mi * bar_w
+            cv2.rectangle(img, (xa, ypx(r["e_mean"])), (xa + bar_w - 2, h - ybot), MODEL_BGR.get(m, (120, 120, 120)), -1)
+            sd = math.sqrt(r["e_var"])
+            xc = xa + bar_w // 2 - 1
+            cv2.line(img, (xc, ypx(r["e_mean"] + sd)), (xc, ypx(max(r["e_mean"] - sd, 0.0))), (30, 30, 30), 1)
+        label = k[1] if k[0] != "relief" else f"{k[1]} relief"
+        rough = any(vals[(m, k)] and vals[(m, k)]["rough"] for m in models)
+        color = (0, 0, 170) if rough else (0, 0, 0)
+        # labels written at 45 degrees are not possible with putText: draw them on a rotated strip
+        strip = np.full((24, 150, 3), 255, np.uint8)
+        _text(strip, label, (148 - _text_width(label, 0.42), 16), 0.42, color)
+        rot = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
+        xs = x0 + (group_w - gap) // 2 - 12
+        ys = h - ybot + 4
+        hh = min(rot.shape[0], h - ys)
+        ww = min(rot.shape[1], w - xs)
+        region = img[ys : ys + hh, xs : xs + ww]
+        sub = rot[rot.shape[0] - hh :, :ww]
+        img[ys : ys + hh, xs : xs + ww] = np.minimum(region, sub)
+    s = report["settings"]
+    _text(img, f"open-loop error e (lam {s['lambda']}, N {s['window_length']}) per group, {s['split']} split; "
+               f"whisker: +-1 std; red labels: rough", (left, 22), 0.5)
+    lx = left
+    for m in models:
+        cv2.rectangle(img, (lx, 34), (lx + 14, 48), MODEL_BGR.get(m, (120, 120, 120)), -1)
+        _text(img, m.upper(), (lx + 18, 47), 0.45)
+        lx += 70
+    _text(img, "e", (10, ytop + plot_h // 2), 0.5)
+    path = Path(path)
+    cv2.imwrite(str(path), img)
+    return path
+
+
+def plot_pareto(report: dict, path: str | Path) -> Path:
+    """Latency (log scale) vs e per model, for all windows and for the rough ones; the Pareto front joined."""
+    cv2 = _cv()
+    models = list(report["models"])
+    w, h, left, right, ytop, ybot = 760, 480, 80, 210, 50, 60
+    img = np.full((h, w, 3), 255, np.uint8)
+    series = {"all": (0, 0, 0), "rough": (0, 0, 200), "flat concrete": (0, 140, 0)}
+    pts = {}
+    for sname in series:
+        for m in models:
+            gtype = "all" if sname == "all" else sname
+            r = _row(report, m, gtype, sname)
+            if r and math.isfinite(r["e_mean"]):
+                pts[(sname, m)] = (max(report["models"][m]["latency"]["median_ms"], 1e-4), r["e_mean"])
+    if not pts:
+        cv2.imwrite(str(path), img)
+        return Path(path)
+    lats = [p[0] for p in pts.values()]
+    errs = [p[1] for p in pts.values()]
+    lx0, lx1 = math.floor(math.log10(min(lats))), math.ceil(math.log10(max(lats)))
+    if lx1 == lx0:
+        lx1 += 1
+    emax = max(errs) * 1.1 if max(errs) > 0 else 1.0
+    step = _nice_step(emax)
+    emax = math.ceil(emax / step) * step
+    pw, ph = w - left - right, h - ytop - ybot
+
+    def px(lat, e):
+        return (int(round(left + pw * (math.log10(lat) - lx0) / (lx1 - lx0))), int(round(ytop + ph * (1.0 - e / emax))))
+
+    for dec in range(lx0, lx1 + 1):
+        x, _ = px(10.0**dec, 0.0)
+        cv2.line(img, (x, ytop), (x, h - ybot), (225, 225, 225), 1)
+        lab = f"{10.0 ** dec:g}"
+        _text(img, lab, (x - _text_width(lab, 0.4) // 2, h - ybot + 18), 0.4)
+    v = 0.0
+    while v <= emax + 1e-12:
+        _, y = px(10.0**lx0, v)
+        cv2.line(img, (left, y), (left + pw, y), (225, 225, 225), 1)
+        _text(img, f"{v:g}", (left - 8 - _text_width(f"{v:g}", 0.4), y + 4), 0.4)
+        v += step
+    cv2.rectangle(img, (left, ytop), (left + pw, h - ybot), (0, 0, 0), 1)
+    for sname, color in series.items():
+        sp = sorted((pts[(sname, m)], m) for m in models if (sname, m) in pts)
+        front, best = [], math.inf
+        for (lat, e), m in sp:  # by latency: a point is on the front if it beats every faster one
+            if e < best:
+                front.append((lat, e))
+                best = e
+        for a, b in zip(front[:-1], front[1:]):
+            cv2.line(img, px(*a), px(*b), color, 1, cv2.LINE_AA)
+        for (lat, e), m in sp:
+            c = px(lat, e)
+            cv2.circle(img, c, 6, MODEL_BGR.get(m, color), -1, cv2.LINE_AA)
+            cv2.circle(img, c, 6, color, 1, cv2.LINE_AA)
+            _text(img, m.upper(), (c[0] + 8, c[1] - 6), 0.42, color)
+    s = report["settings"]
+    _text(img, f"latency vs open-loop error (K {s['latency_samples']}, H {s['latency_horizon']}, {s['device']})", (left, 24), 0.5)
+    _text(img, "rollout latency [ms], log scale", (left + pw // 2 - 110, h - 18), 0.45)
+    _text(img, "e", (20, ytop + ph // 2), 0.5)
+    ly = ytop + 10
+    for sname, color in series.items():
+        cv2.line(img, (left + pw + 15, ly), (left + pw + 40, ly), color, 2)
+        _text(img, f"{sname} windows", (left + pw + 46, ly + 5), 0.42, color)
+        ly += 22
+    _text(img, "lines: Pareto front", (left + pw + 15, ly + 8), 0.4)
+    path = Path(path)
+    cv2.imwrite(str(path), img)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# the library listing (no torch)
+
+
+def library_entries(weights_dir: str | Path | None = None) -> list[dict]:
+    """The model library as listed by ``ado-warp models``, read from the weights manifests.
+
+    For each registered model: name, ``sequential``, parameter count, weights file and size,
+    the validation error stored at training (``meta["val"]["e"]``) and the measured latency and
+    test error recorded in ``library.json`` beside the weights (written by ``eval-models
+    --record``), where present.
+
+    Args:
+        weights_dir: folder of the weights files (default: the shipped ``ado_warp/models/weights``).
+    """
+    from ado_warp.models import REGISTRY
+    from ado_warp.models.weights import MANIFEST_KEY
+
+    from ado_warp.models.m2 import DEFAULT_WEIGHTS
+
+    wdir = Path(weights_dir) if weights_dir is not None else DEFAULT_WEIGHTS.parent
+    recorded = {}
+    lib = wdir / "library.json"
+    if lib.is_file():
+        try:
+            recorded = json.loads(lib.read_text()).get("models", {})
+        except ValueError:
+            recorded = {}
+    out = []
+    for name, cls in REGISTRY.items():
+        entry = {"name": name, "sequential": bool(cls.sequential), "params": 0, "weights": None, "size_bytes": None,
+                 "val_e": None, "test_e": None, "latency_ms": None, "latency_device": None}
+        path = wdir / f"{name}.npz"
+        if name != "m1":
+            if path.is_file():
+                entry["weights"] = path.name
+                entry["size_bytes"] = path.stat().st_size
+                try:
+                    with np.load(path, allow_pickle=False) as z:
+                        manifest = json.loads(str(z[MANIFEST_KEY][()]))
+                    entry["params"] = int(sum(int(np.prod(s)) for n, s in manifest["arrays"].items() if not n.startswith("norm.")))
+                    entry["val_e"] = manifest.get("meta", {}).get("val", {}).get("e")
+                except (OSError, ValueError, KeyError):
+                    entry["weights"] = f"{path.name} (unreadable)"
+            else:
+                entry["weights"] = f"{path.name} (missing)"
+        rec = recorded.get(name, {})
+        entry["latency_ms"] = rec.get("latency_ms")
+        entry["latency_device"] = rec.get("device")
+        entry["test_e"] = rec.get("test_e")
+        out.append(entry)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the record of an evaluation beside the weights, and the model cards
+
+LIBRARY_FILE = "library.json"
+"""Evaluation record beside the weights files (latency, test errors, weights digests)."""
+MODEL_TITLES = {
+    "m1": "M1: SE(3) bicycle with wheel-contact plane fit",
+    "m2": "M2: kinematic bicycle + learned residual MLP",
+    "m3": "M3: map-conditioned network with a conv terrain encoder",
+}
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _manifest(path: Path) -> dict:
+    from ado_warp.models.weights import MANIFEST_KEY
+
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z[MANIFEST_KEY][()]))
+
+
+def record_library(report: dict, weights_dir: str | Path, *, command: str = "") -> Path:
+    """Write ``library.json`` beside the weights: per model its latency, test errors per group
+    and the SHA-256 of the weights file evaluated (so a card only shows evaluations of its own file).
+
+    Args:
+        report: an :func:`evaluate_models` report of the weights in ``weights_dir``.
+        weights_dir: the weights folder.
+        command: the command that produced the report.
+    """
+    wdir = Path(weights_dir)
+    s = report["settings"]
+    lib = {"settings": {k: s[k] for k in ("data_dir", "split", "windows", "window_length", "stride", "lambda", "dt", "device",
+                                          "device_name", "latency_samples", "latency_horizon", "latency_repeats", "date",
+                                          "rough", "relief_bins_m")},
+           "command": command, "table": markdown_table(report), "comparisons": comparison_table(report),
+           "targets": report.get("targets", []), "models": {}}
+    for name, r in report["models"].items():
+        entry = {
+            "latency_ms": round(r["latency"]["median_ms"], 4),
+            "device": r["latency"]["device"],
+            "sequential": r["sequential"],
+            "test_e": _row(report, name, "all", "all")["e_mean"],
+            "groups": r["groups"],
+        }
+        f = wdir / f"{name}.npz"
+        if name != "m1" and f.is_file():
+            entry["weights_sha256"] = _sha256(f)
+        lib["models"][name] = entry
+    path = wdir / LIBRARY_FILE
+    path.write_text(json.dumps(lib, indent=1) + "\n")
+    return path
+
+
+def _fmt_s(seconds: float) -> str:
+    return f"{seconds:.0f} s ({seconds / 60:.1f} min)" if seconds >= 60 else f"{seconds:.1f} s"
+
+
+def _arch_lines(arch: dict) -> list[str]:
+    out = []
+    for layer in arch["layers"]:
+        if layer["type"] == "dense":
+            out.append(f"- `{layer['name']}`: dense {layer['in']} -> {layer['out']}, {layer['act']}")
+        else:
+            out.append(f"- `{layer['name']}`: conv2d {layer['in']} -> {layer['out']} channels, {layer['kernel']}x{layer['kernel']}, "
+                       f"stride {layer['stride']}, padding {layer['padding']}, input {layer['in_hw'][0]}x{layer['in_hw'][1]}, {layer['act']}")
+    return out
+
+
+def model_card(name: str, weights_dir: str | Path) -> str:
+    """The markdown model card of a learned model from its weights manifest and ``library.json``."""
+    wdir = Path(weights_dir)
+    path = wdir / f"{name}.npz"
+    man = _manifest(path)
+    meta = man.get("meta", {})
+    arch = man["arch"]
+    lib_path = wdir / LIBRARY_FILE
+    lib = json.loads(lib_path.read_text()) if lib_path.is_file() else {}
+    rec = lib.get("models", {}).get(name, {})
+    evaluated = rec.get("weights_sha256") == _sha256(path)
+    st = meta.get("settings", {})
+    data = meta.get("data", {})
+    params = int(sum(int(np.prod(s)) for n, s in man["arrays"].items() if not n.startswith("norm.")))
+    lines = [f"# {MODEL_TITLES.get(name, name)} (`{name}`): model card", ""]
+    lines += [
+        f"- Weights: `{path.name}`, {path.stat().st_size:,} bytes, {params:,} parameters "
+        f"(+ {sum(int(np.prod(s)) for n, s in man['arrays'].items() if n.startswith('norm.'))} normalisation constants), "
+        f"format `{man['format']}` v{man['version']}; SHA-256 `{_sha256(path)[:16]}...`.",
+        f"- Trained: {meta.get('date', '?')}, {_fmt_s(meta.get('train_seconds', 0.0))} on a CPU with {meta.get('software', {}).get('threads', '?')} "
+        f"torch threads (torch {meta.get('software', {}).get('torch', '?')}, Python {meta.get('software', {}).get('python', '?')}), seed {st.get('seed', '?')}"
+        + (", **small smoke-test mode**" if meta.get("small") else "") + ".",
+        f"- Command (from the repository root): `{meta.get('command', '?')}`",
+        "",
+        "## Data",
+        "",
+        f"Data set `{data.get('dir', '?')}` made by `{data.get('gen_data_command', '?')}` ({'see ado_warp/dataset.py'}): "
+        "single-class terrain courses of every class at reliefs 0-0.5 m, procedural mixed courses and scaled Verti-Bench "
+        "worlds, driven by smooth random commands and by MPPI with M1, split by course.",
+        "",
+        "| split | records | episodes | courses |",
+        "|---|---:|---:|---:|",
+    ]
+    for s, d in data.get("splits", {}).items():
+        lines.append(f"| {s} | {d.get('records', '?')} | {d.get('episodes', '?')} | {d.get('courses', '?')} |")
+    used = data.get("sizes_used", {})
+    lines += [
+        "",
+        f"Used: {used.get('train_records', '?')} train records ({used.get('train_windows', '?')} {st.get('horizon', '?')}-step windows), "
+        f"{used.get('val_records', '?')} val records ({used.get('val_windows', '?')} windows, stride {st.get('val_stride', '?')}) "
+        "for model selection; the test split only for the evaluation below.",
+        "",
+        "## Architecture",
+        "",
+        f"Inputs: {', '.join(f'`{i}`' for i in dict.fromkeys(arch['inputs']))}; outputs: {', '.join(f'`{o}`' for o in arch['outputs'])}; "
+        f"model step dt = {arch['dt']} s." + (f" Terrain patch: {arch['patch']}." if "patch" in arch else ""),
+        "",
+        *_arch_lines(arch),
+        "",
+        "Normalisation: " + "; ".join(f"`norm.{k}` ({v})" for k, v in man.get("normalisation", {}).items()) + ".",
+        "",
+        "## Training",
+        "",
+    ]
+    stages = meta.get("stages", {})
+    stage_doc = {
+        "m2_step": ("per-step residual regression (MSE in out_scale units)", "m2_step"),
+        "m2_rollout": (f"fine-tuning through the {st.get('horizon', '?')}-step torch rollout, loss = discounted e", "m2_roll"),
+        "m3_autoencoder": ("terrain autoencoder on the training patches (reconstruction MSE)", "ae"),
+        "m3_step": ("encoder + head on per-step targets (MSE in out_std units)", "m3_step"),
+        "m3_rollout": (f"fine-tuning through the {st.get('horizon', '?')}-step torch rollout, loss = discounted e", "m3_roll"),
+    }
+    lines += ["| stage | what | epochs run (max) | batch | lr | best epoch | best val | time |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for sname, h in stages.items():
+        what, prefix = stage_doc.get(sname, (sname, sname))
+        best = h.get("best_val_e", h.get("best_val"))
+        lines.append(
+            f"| {sname} | {what} | {len(h.get('epochs', []))} ({st.get(prefix + '_epochs', '?')}) | {st.get(prefix + '_batch', '?')} | "
+            f"{st.get(prefix + '_lr', '?')} | {h.get('best_epoch', '?')} | {best:.4f} | {_fmt_s(h.get('seconds', 0.0))} |"
+        )
+    lines += [
+        "",
+        f"AdamW (weight decay {st.get('weight_decay')}), cosine learning-rate decay, early stopping after {st.get('patience')} epochs "
+        f"without val improvement, gradient-norm clip {st.get('grad_clip')} in the rollout stages, lam = {st.get('lam')} in the rollout loss. "
+        "Every stage keeps its best val epoch (epoch 0 = the network it started from).",
+        "",
+        "## Validation errors",
+        "",
+    ]
+    val = meta.get("val", {})
+    lines.append(
+        f"Discounted open-loop error on {val.get('windows', '?')} val windows (torch mirror rollout, lam {st.get('lam')}, "
+        f"N {st.get('horizon')}): e = {val.get('e', float('nan')):.4f} (std {val.get('e_std', float('nan')):.4f}); "
+        f"per-step val loss {val.get('step_loss', float('nan')):.4f}"
+        + (f"; autoencoder val loss {val['autoencoder_loss']:.4f}" if "autoencoder_loss" in val else "") + "."
+    )
+    lines += ["", "## Test-split evaluation (Warp runtime path)", ""]
+    if evaluated:
+        ls = lib["settings"]
+        lines += [
+            f"`{lib.get('command', '')}` on {ls['date']}: {ls['windows']} windows of {ls['window_length']} steps (stride {ls['stride']}) of "
+            f"the {ls['split']} split, lam = {ls['lambda']}; e per group, mean and variance over windows, all models of the library for "
+            f"comparison; latency: median of {ls['latency_repeats']} rollouts of K = {ls['latency_samples']}, "
+            f"H = {ls['latency_horizon']} on {ls['device']} ({ls['device_name']}). Rough: class {'/'.join(ls['rough']['class'])} "
+            f"or course relief {'/'.join(ls['rough']['relief'])}.",
+            "",
+            lib["table"],
+            "",
+            "Paired differences between models on the same windows (95% intervals from a bootstrap over episodes, "
+            "since overlapping windows of one episode are not independent) and the library's targets:",
+            "",
+            lib.get("comparisons", ""),
+            "",
+            f"This model's rollout latency: **{rec['latency_ms']:.2f} ms** (K = {ls['latency_samples']}, H = {ls['latency_horizon']}, "
+            f"{rec['device']}).",
+        ]
+    else:
+        lines.append("Not evaluated yet for this weights file: run `python scripts/eval_models.py --out runs/eval --record`.")
+    lines += [
+        "",
+        "## Use and limits",
+        "",
+        "Trained on simulated data (the MuJoCo crawler of `ado_warp.world`) at dt = "
+        f"{arch['dt']} s with the default vehicle; valid for that vehicle and step only (the loader checks dt and the "
+        "architecture). Speeds -1..2 m/s, steering within the limit, reliefs up to about 0.7 m.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_model_cards(weights_dir: str | Path, models: Sequence[str] = ("m2", "m3")) -> list[Path]:
+    """Write ``<model>.md`` beside each existing ``<model>.npz`` (see :func:`model_card`)."""
+    wdir = Path(weights_dir)
+    out = []
+    for name in models:
+        if (wdir / f"{name}.npz").is_file():
+            p = wdir / f"{name}.md"
+            p.write_text(model_card(name, wdir))
+            out.append(p)
+    return out
