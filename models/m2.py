@@ -64,7 +64,7 @@ ACTIVATION = "tanh"
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m2.npz"
 """Shipped weights, written by :data:`TRAIN_SCRIPT`."""
-TRAIN_SCRIPT = "scripts/train_m2.py"
+TRAIN_SCRIPT = "scripts/train_models.py --models m2"
 """The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
 
 IMPLS = ("fused-scalar", "fused-tile", "layers-scalar", "layers-tile")

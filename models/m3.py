@@ -57,7 +57,7 @@ PATCH = {"rows": 15, "cols": 15, "resolution": 0.08, "ahead": 0.3}
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m3.npz"
 """Shipped weights, written by :data:`TRAIN_SCRIPT`."""
-TRAIN_SCRIPT = "scripts/train_m3.py"
+TRAIN_SCRIPT = "scripts/train_models.py --models m3"
 """The script that trains M3 and writes :data:`DEFAULT_WEIGHTS`."""
 
 IMPLS = ("scalar", "tile", "tile-dense")
