@@ -31,20 +31,22 @@ def _models(args) -> int:
     from ado_warp.evaluation import library_entries
 
     rows = library_entries(args.weights_dir)
-    head = ("model", "rollout", "params", "weights", "size", "val e", "test e", "latency")
+    head = ("model", "rollout", "params", "weights", "size", "val e", "test e", "test e rough", "latency")
     table = [head]
     for r in rows:
         size = f"{r['size_bytes'] / 1024:.1f} KiB" if r["size_bytes"] is not None else "-"
         lat = f"{r['latency_ms']:.2f} ms ({r['latency_device']})" if r["latency_ms"] is not None else "not recorded"
         table.append((
             r["name"], "sequential" if r["sequential"] else "parallel", f"{r['params']:,}", r["weights"] or "none (no weights)",
-            size, f"{r['val_e']:.3f}" if r["val_e"] is not None else "-", f"{r['test_e']:.3f}" if r["test_e"] is not None else "-", lat,
+            size, *(f"{r[k]:.3f}" if r[k] is not None else "-" for k in ("val_e", "test_e", "test_e_rough")), lat,
         ))  # fmt: skip
     widths = [max(len(str(row[i])) for row in table) for i in range(len(head))]
     for j, row in enumerate(table):
         print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip())
         if j == 0:
             print("  ".join("-" * w for w in widths))
+    print("val e: discounted open-loop error (lam 0.9, 30 steps) on the val split at training; test e / test e rough: "
+          "all / rough test windows and latency: one K x 30 rollout, as recorded by `ado-warp eval-models --record`.")
     return 0
 
 

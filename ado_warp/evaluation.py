@@ -672,7 +672,7 @@ def evaluate_models(
             "lambda": lam,
             "dt": dt,
             "device": str(d),
-            "device_name": d.name if d.is_cuda else platform.processor() or platform.machine(),
+            "device_name": d.name if d.is_cuda else _cpu_name(),
             "latency_samples": samples,
             "latency_horizon": horizon,
             "latency_repeats": latency_repeats,
@@ -707,6 +707,21 @@ def evaluate_models(
     if out_dir is not None:
         report["files"] = write_outputs(report, out_dir)
     return report
+
+
+def _cpu_name() -> str:
+    """The CPU model and core count (from /proc/cpuinfo where present)."""
+    import os
+
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} cores"
 
 
 def _row(report: dict, model: str, gtype: str, group: str) -> dict | None:
@@ -835,10 +850,10 @@ def plot_errors(report: dict, path: str | Path) -> Path:
     vals = {(m, k): _row(report, m, *k) for m in models for k in keys}
     top = max((r["e_mean"] + math.sqrt(r["e_var"]) for r in vals.values() if r and math.isfinite(r["e_mean"])), default=1.0)
     top = top if top > 0 else 1.0
-    bar_w, gap, left, right, ytop, ybot = 16, 22, 70, 20, 60, 110
+    bar_w, gap, left, right, ytop, ybot = 16, 22, 70, 20, 60, 150
     group_w = bar_w * len(models) + gap
     w = left + right + group_w * len(keys)
-    h = 520
+    h = 560
     img = np.full((h, w, 3), 255, np.uint8)
     plot_h = h - ytop - ybot
     step = _nice_step(top)
@@ -869,16 +884,17 @@ def plot_errors(report: dict, path: str | Path) -> Path:
         label = k[1] if k[0] != "relief" else f"{k[1]} relief"
         rough = any(vals[(m, k)] and vals[(m, k)]["rough"] for m in models)
         color = (0, 0, 170) if rough else (0, 0, 0)
-        # labels written at 45 degrees are not possible with putText: draw them on a rotated strip
-        strip = np.full((24, 150, 3), 255, np.uint8)
-        _text(strip, label, (148 - _text_width(label, 0.42), 16), 0.42, color)
+        # putText draws horizontally only: draw the label on a strip, rotate it a quarter turn
+        # (it then reads bottom to top, ending just under the axis) and paste it under the group
+        strip = np.full((24, 140, 3), 255, np.uint8)
+        _text(strip, label, (138 - _text_width(label, 0.42), 16), 0.42, color)
         rot = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
         xs = x0 + (group_w - gap) // 2 - 12
         ys = h - ybot + 4
         hh = min(rot.shape[0], h - ys)
         ww = min(rot.shape[1], w - xs)
         region = img[ys : ys + hh, xs : xs + ww]
-        sub = rot[rot.shape[0] - hh :, :ww]
+        sub = rot[:hh, :ww]
         img[ys : ys + hh, xs : xs + ww] = np.minimum(region, sub)
     s = report["settings"]
     _text(img, f"open-loop error e (lam {s['lambda']}, N {s['window_length']}) per group, {s['split']} split; "
@@ -996,7 +1012,7 @@ def library_entries(weights_dir: str | Path | None = None) -> list[dict]:
     out = []
     for name, cls in REGISTRY.items():
         entry = {"name": name, "sequential": bool(cls.sequential), "params": 0, "weights": None, "size_bytes": None,
-                 "val_e": None, "test_e": None, "latency_ms": None, "latency_device": None}
+                 "val_e": None, "test_e": None, "test_e_rough": None, "latency_ms": None, "latency_device": None}
         path = wdir / f"{name}.npz"
         if name != "m1":
             if path.is_file():
@@ -1015,6 +1031,7 @@ def library_entries(weights_dir: str | Path | None = None) -> list[dict]:
         entry["latency_ms"] = rec.get("latency_ms")
         entry["latency_device"] = rec.get("device")
         entry["test_e"] = rec.get("test_e")
+        entry["test_e_rough"] = rec.get("test_e_rough")
         out.append(entry)
     return out
 
@@ -1066,6 +1083,7 @@ def record_library(report: dict, weights_dir: str | Path, *, command: str = "") 
             "device": r["latency"]["device"],
             "sequential": r["sequential"],
             "test_e": _row(report, name, "all", "all")["e_mean"],
+            "test_e_rough": (_row(report, name, "rough", "rough") or {}).get("e_mean"),
             "groups": r["groups"],
         }
         f = wdir / f"{name}.npz"
@@ -1118,7 +1136,7 @@ def model_card(name: str, weights_dir: str | Path) -> str:
         "",
         "## Data",
         "",
-        f"Data set `{data.get('dir', '?')}` made by `{data.get('gen_data_command', '?')}` ({'see ado_warp/dataset.py'}): "
+        f"Data set `{data.get('dir', '?')}` made by `{data.get('gen_data_command', '?')}` (see `ado_warp/dataset.py`): "
         "single-class terrain courses of every class at reliefs 0-0.5 m, procedural mixed courses and scaled Verti-Bench "
         "worlds, driven by smooth random commands and by MPPI with M1, split by course.",
         "",
@@ -1128,9 +1146,11 @@ def model_card(name: str, weights_dir: str | Path) -> str:
     for s, d in data.get("splits", {}).items():
         lines.append(f"| {s} | {d.get('records', '?')} | {d.get('episodes', '?')} | {d.get('courses', '?')} |")
     used = data.get("sizes_used", {})
+    mirror = (f" and their left-right mirror images ({used.get('train_records_used', '?')} records)" if used.get("mirrored") else "")
     lines += [
         "",
-        f"Used: {used.get('train_records', '?')} train records ({used.get('train_windows', '?')} {st.get('horizon', '?')}-step windows), "
+        f"Used: {used.get('train_records', '?')} train records{mirror}, {used.get('train_windows', '?')} {st.get('horizon', '?')}-step "
+        "training windows, "
         f"{used.get('val_records', '?')} val records ({used.get('val_windows', '?')} windows, stride {st.get('val_stride', '?')}) "
         "for model selection; the test split only for the evaluation below.",
         "",

@@ -9,7 +9,8 @@ Examples (from the repository root)::
 Writes ``<out>/m2.npz`` and ``<out>/m3.npz`` (the :mod:`ado_warp.models.weights` format, training
 metadata in the manifest) and the model cards ``<out>/m2.md`` / ``m3.md``; the cards get their
 test-split section from ``python scripts/eval_models.py --record``. CPU only; seeded and
-deterministic for a fixed ``--threads``.
+deterministic for a fixed ``--threads``. Measured on a 2-core CPU with the 40k / 10k record data
+set: M2 3.4 min, M3 7.2 min, 10.7 min in all; ``--small`` a few seconds.
 """
 
 from __future__ import annotations
