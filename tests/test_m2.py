@@ -168,7 +168,7 @@ def test_weights_missing_file(tmp_path):
 
 
 def test_default_weights_absent_names_the_training_script(tmp_path, monkeypatch):
-    monkeypatch.setattr(m2mod, "DEFAULT_WEIGHTS", tmp_path / "m2.npz")
+    monkeypatch.setattr(m2mod.M2, "DEFAULT_WEIGHTS", tmp_path / "m2.npz")
     with pytest.raises(FileNotFoundError, match=r"scripts/train_models\.py --models m2"):
         M2(VEH, dt=DT, device="cpu")
 

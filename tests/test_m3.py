@@ -172,7 +172,7 @@ def test_m3_weights_round_trip_and_autoencoder(tmp_path, rng, device):
 
 
 def test_m3_weights_errors(tmp_path, rng, monkeypatch):
-    monkeypatch.setattr(m3mod, "DEFAULT_WEIGHTS", tmp_path / "m3.npz")
+    monkeypatch.setattr(m3mod.M3, "DEFAULT_WEIGHTS", tmp_path / "m3.npz")
     with pytest.raises(FileNotFoundError, match=r"scripts/train_models\.py --models m3"):
         M3(VEH, dt=DT, device="cpu")
     bad = tmp_path / "bad.npz"
