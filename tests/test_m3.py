@@ -10,8 +10,9 @@ from ado_warp.models import m3 as m3mod
 from ado_warp.models.m2 import m2_arch
 from ado_warp.models.m3 import IMPLS, PATCH, m3_arch, macs_per_step, random_m3_arrays
 from ado_warp.models.weights import WeightsError, load_weights, save_weights
-from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.state import NX, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
+from rollout_helpers import random_controls, start_state, warp_rollout
 
 VEH = VehicleConfig()
 DT = 0.15
@@ -30,23 +31,6 @@ def random_terrain(rng, device, *, holes=True):
         h[62:70, 55:75] = np.nan
     m.set_heights(h.astype(np.float32))
     return m
-
-
-def random_controls(rng, k, h):
-    return np.stack([rng.uniform(-0.8, 2.0, (k, h)), rng.uniform(-0.7, 0.7, (k, h))], -1).astype(np.float32)
-
-
-def start_state():
-    x0 = np.zeros(NX, np.float32)
-    x0[[X, Y, Z, ROLL, PITCH, YAW, VX, VY, WZ]] = [0.1, -0.2, 0.15, 0.03, -0.02, 0.4, 0.6, 0.05, 0.1]
-    return x0
-
-
-def warp_rollout(model, x0, controls, terrain, device):
-    out = wp.zeros((controls.shape[0], controls.shape[1], NX), dtype=wp.float32, device=device)
-    model.rollout(wp.array(x0, dtype=wp.float32, device=device), wp.array(controls, dtype=wp.float32, device=device), terrain, out)
-    return out.numpy()
-
 
 def torch_net(arrays):
     pytest.importorskip("torch")
