@@ -13,7 +13,9 @@ import pytest
 import warp as wp
 
 from ado_warp.models import make_model
+from ado_warp.models.m2 import IMPLS as M2_IMPLS
 from ado_warp.models.m2 import random_m2_arrays
+from ado_warp.models.m3 import IMPLS as M3_IMPLS
 from ado_warp.models.m3 import random_m3_arrays
 from ado_warp.state import NX
 
@@ -30,9 +32,11 @@ RANDOM_WEIGHTS = {"m2": random_m2_arrays, "m3": random_m3_arrays}
 PEER_ATOL = 5e-3
 
 
-def build(name, device):
+def build(name, device, impl="auto"):
     cfg, terrain, controls, x0 = make_scene(device)
     opts = {"weights": RANDOM_WEIGHTS[name](np.random.default_rng(0), scale=0.3)} if name in RANDOM_WEIGHTS else {}
+    if impl != "auto":
+        opts["impl"] = impl
     model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, **opts)
     return cfg, terrain, controls, x0, model, opts.get("weights")
 
@@ -50,9 +54,17 @@ def torch_peer(name, arrays, cfg, terrain, tdev):
     return lambda x0, u: nets.m3_rollout(net, x0, u, tt, cfg.vehicle)
 
 
-@pytest.mark.parametrize("name", ["m1", "m2", "m3"])
-def test_rollout_warp(benchmark, device, name):
-    cfg, terrain, controls, x0, model, _ = build(name, device)
+# every implementation of the learned models on CUDA (which one "auto" picks is decided from these);
+# on CPU the default one only (the tile paths exist for CUDA)
+WARP_CASES = [("m1", "auto"), ("m2", "auto"), ("m3", "auto")] + [
+    ("m2", impl) for impl in M2_IMPLS] + [("m3", impl) for impl in M3_IMPLS]
+
+
+@pytest.mark.parametrize(("name", "impl"), WARP_CASES, ids=[f"{n}-{i}" for n, i in WARP_CASES])
+def test_rollout_warp(benchmark, device, name, impl):
+    if impl != "auto" and not wp.get_device(device).is_cuda:
+        pytest.skip("explicit implementations are timed on CUDA; CPU times the default one")
+    cfg, terrain, controls, x0, model, _ = build(name, device, impl)
     wx, wc = wp.array(x0, device=device), wp.array(controls, device=device)
     out = wp.zeros((K_FULL, H_FULL, NX), dtype=wp.float32, device=device)
     t = time.perf_counter()
@@ -65,7 +77,8 @@ def test_rollout_warp(benchmark, device, name):
         run = lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device))  # noqa: E731
     else:
         run = lambda: (model.rollout(wx, wc, terrain, out), wp.synchronize_device(device))  # noqa: E731
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl="warp",
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name,
+                                impl="warp-" + getattr(model, "impl", "kernel"),
                                 graph=wp.get_device(device).is_cuda, first_call_s=compile_s)
     benchmark(run)
 

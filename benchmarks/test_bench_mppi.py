@@ -1,4 +1,4 @@
-"""Latency of one full MPPI cycle with M1 at K = 2000, H = 30.
+"""Latency of one full MPPI cycle with each library model at K = 2000, H = 30.
 
 Run: ``pytest benchmarks/test_bench_mppi.py --benchmark-json=bench.json``. On CUDA the cycle is one
 captured graph; the time includes the state copy-in and the command read-back.
@@ -7,9 +7,10 @@ captured graph; the time includes the state copy-in and the command read-back.
 import time
 
 import numpy as np
+import pytest
 
 from ado_warp.config import make_config
-from ado_warp.models import M1
+from ado_warp.models import make_model
 from ado_warp.planner import MPPIPlanner
 from ado_warp.state import NX, Z
 from ado_warp.terrain import TerrainMap
@@ -31,15 +32,20 @@ def make_scene(device, K=K_FULL, H=H_FULL, seed=0):
     return cfg, terrain, controls, x0
 
 
-def test_mppi_cycle_m1(benchmark, device):
+@pytest.mark.parametrize("name", ["m1", "m2", "m3"])
+def test_mppi_cycle(benchmark, device, name):
     """One full cycle: state copy-in, graph launch (sample, rollout, critics, weights, update), command read-back."""
     cfg, terrain, _, x0 = make_scene(device)
-    model = M1(cfg.vehicle, dt=cfg.mppi.dt, device=device)
+    model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device)
     t = time.perf_counter()
     planner = MPPIPlanner(cfg, model, terrain)
     planner.set_path([[0.0, 0.0], [6.0, 0.5]])
     planner.step(x0)
     compile_s = time.perf_counter() - t
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model="m1", impl="warp", compile_s=compile_s,
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name,
+                                impl="warp-" + getattr(model, "impl", "kernel"), compile_s=compile_s,
                                 graph=planner.use_graph)
-    benchmark(lambda: planner.step(x0))
+    if device == "cpu" and name != "m1":  # seconds per cycle: a few rounds
+        benchmark.pedantic(lambda: planner.step(x0), rounds=3, warmup_rounds=0)
+    else:
+        benchmark(lambda: planner.step(x0))
