@@ -220,14 +220,16 @@ def data_courses(
     seed: int = 0,
     small: bool = False,
     verti_bench: str | Path | None = None,
-    n_mixed: int = 6,
-    n_verti_bench: int = 18,
+    n_seeds: int = 2,
+    n_mixed: int = 12,
+    n_verti_bench: int = 36,
     reliefs: Sequence[float] | None = None,
 ) -> list[CourseSpec]:
     """The courses of a data set.
 
-    * one :func:`make_terrain_course` per terrain class and relief (``reliefs``, default
-      ``DEFAULT_RELIEFS``; 8 m, 0.05 m cells; course seed ``seed``);
+    * ``n_seeds`` :func:`make_terrain_course` per terrain class and relief (``reliefs``, default
+      ``DEFAULT_RELIEFS``; 8 m, 0.05 m cells; course seeds ``seed, seed + 1, ..``), so every
+      class has several courses in each split;
     * ``n_mixed`` mixed courses, seeds ``100 * seed + 1 ..`` (never seed 0, the default course);
     * ``n_verti_bench`` Verti-Bench worlds spread evenly over the sorted world folders under
       ``verti_bench`` (skipped when None or absent), scaled to 8 m and at most
@@ -239,6 +241,7 @@ def data_courses(
         seed: base seed of the courses.
         small: the small set (tests, smoke runs).
         verti_bench: Verti-Bench data root (holding ``worlds/``) or its ``worlds`` folder.
+        n_seeds: courses (seeds) per terrain class and relief (the small set: 1).
         n_mixed: number of mixed courses.
         n_verti_bench: number of Verti-Bench worlds (at most all of them).
         reliefs: relief bounds [m] of the single-class courses.
@@ -249,14 +252,17 @@ def data_courses(
     specs = []
     size = 5.0 if small else 8.0
     rel = tuple(SMALL_RELIEFS if small else (reliefs if reliefs is not None else DEFAULT_RELIEFS))
+    if n_seeds < 1:
+        raise ValueError(f"n_seeds = {n_seeds}: need at least 1 course per class and relief")
     for c in CLASSES:
         for r in rel:
-            cid = f"terrain-{c.name}-r{float(r):.2f}-s{int(seed)}"
-            specs.append(
-                CourseSpec(
-                    cid, f"terrain:{c.name}", "terrain", {"label": c.name, "relief": float(r), "seed": int(seed), "size": size}
+            for cs in range(int(seed), int(seed) + (1 if small else int(n_seeds))):
+                cid = f"terrain-{c.name}-r{float(r):.2f}-s{cs}"
+                specs.append(
+                    CourseSpec(
+                        cid, f"terrain:{c.name}", "terrain", {"label": c.name, "relief": float(r), "seed": cs, "size": size}
+                    )
                 )
-            )
     if small:
         return specs
     for i in range(n_mixed):

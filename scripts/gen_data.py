@@ -5,10 +5,10 @@ Examples::
     python scripts/gen_data.py --out data                 # the full set (resumes if interrupted)
     python scripts/gen_data.py --out ds_small --small     # a few hundred samples, seconds
 
-The defaults (60 courses: 36 single-class, 6 mixed, 18 Verti-Bench worlds; 2 runs of 500 steps
-each) give 60,000 records (40k / 10k / 10k over train / val / test), about 57 MB of MCAP, in
-about 3 minutes with 2 worker processes on a 2-core CPU (measured: 167 s of generation, 173 s
-with the read-back). ``--small`` writes 288 records in about 3 s.
+The defaults (120 courses: 72 single-class (6 classes x 6 reliefs x 2 seeds), 12 mixed, 36
+Verti-Bench worlds; 2 runs of 500 steps each) give 120,000 records (82k / 19k / 19k over train /
+val / test), about 113 MB of MCAP, in about 6 minutes with 2 worker processes on a 2-core CPU
+(measured: 332 s). ``--small`` writes 288 records in about 3 s.
 
 Prints the runs written and skipped, then the records per split and per terrain class (class
 under the body), and writes the same as ``summary.json`` into the output folder.

@@ -216,6 +216,14 @@ def test_data_courses_cover_every_class_and_the_relief_range():
     assert {s.params["label"] for s in terrain} == {c.name for c in CLASSES}
     assert min(s.params["relief"] for s in terrain) == 0.0 and max(s.params["relief"] for s in terrain) == 0.5
     assert all(s.params["seed"] != 0 for s in specs if s.kind == "mixed")  # seed 0 is the default course
+    # several courses (seeds) per class and relief, all distinct
+    per = {}
+    for s in terrain:
+        per.setdefault((s.params["label"], s.params["relief"]), set()).add(s.params["seed"])
+    assert all(v == {0, 1} for v in per.values()) and len({s.id for s in specs}) == len(specs)
+    assert len(data_courses(seed=3, n_seeds=3, n_mixed=0, verti_bench=None)) == 3 * len(terrain) // 2
+    with pytest.raises(ValueError, match="n_seeds = 0"):
+        data_courses(n_seeds=0)
     assert len(data_courses(small=True)) == 3 * NUM_CLASSES
 
 
