@@ -3,14 +3,15 @@
 
 Examples (from the repository root)::
 
-    python scripts/train_models.py --data data_gen_out          # the shipped weights -> models/weights
+    python scripts/train_models.py --data data                  # the shipped weights -> models/weights
     python scripts/train_models.py --data ds_small --small --out runs/w_small   # smoke run, seconds
 
 Writes ``<out>/m2.npz`` and ``<out>/m3.npz`` (the :mod:`ado_warp.models.weights` format, training
 metadata in the manifest) and the model cards ``<out>/m2.md`` / ``m3.md``; the cards get their
 test-split section from ``python scripts/eval_models.py --record``. CPU only; seeded and
-deterministic for a fixed ``--threads``. Measured on a 2-core CPU with the 40k / 10k record data
-set: M2 3.4 min, M3 7.2 min, 10.7 min in all; ``--small`` a few seconds.
+deterministic for a fixed ``--threads``. Measured on a 2-core CPU with the 82k / 19k record
+data set of ``scripts/gen_data.py``'s defaults: M2 6.3 min, M3 10 min, 16.4 min in all; ``--small``
+a few seconds.
 """
 
 from __future__ import annotations

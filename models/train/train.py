@@ -32,9 +32,10 @@ the val loss; autoencoder: the val reconstruction loss; rollout stages: the val 
 e of an exponential moving average of the weights, the pre-fine-tuning network included), with
 early stopping after ``patience`` epochs without improvement.
 
-Measured with the defaults on the 40k / 10k record data set, 2 torch threads of a 2-core CPU:
-M2 about 3.5 min (per-step 9 s, rollout 15 epochs of 13 s), M3 about 7 min (patches and
-autoencoder 35 s, per-step 60 s, rollout 9 epochs of 37 s); ``small`` mode about 2 s for both.
+Measured with the defaults on the 82k / 19k record data set (``scripts/gen_data.py`` defaults),
+2 torch threads of a 2-core CPU: M2 about 6.3 min (per-step 25 s, rollout 25 epochs of 14 s), M3
+about 10 min (patches and autoencoder 70 s, per-step 140 s, rollout 10 epochs of 39 s); ``small``
+mode about 2 s for both.
 """
 
 from __future__ import annotations
@@ -123,10 +124,10 @@ class TrainSettings:
     m2_step_epochs: int = 40
     m2_step_batch: int = 256
     m2_step_lr: float = 2e-3
-    m2_roll_epochs: int = 15
+    m2_roll_epochs: int = 25
     m2_roll_batch: int = 64
     m2_roll_lr: float = 5e-4
-    m2_roll_stride: int = 4
+    m2_roll_stride: int = 8
     ae_epochs: int = 15
     ae_batch: int = 256
     ae_lr: float = 2e-3
@@ -137,7 +138,7 @@ class TrainSettings:
     m3_roll_epochs: int = 10
     m3_roll_batch: int = 64
     m3_roll_lr: float = 3e-4
-    m3_roll_stride: int = 2
+    m3_roll_stride: int = 4
     grad_clip: float = 1.0
     weight_decay: float = 1e-4
     ema: float = 0.99
