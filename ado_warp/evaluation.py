@@ -383,8 +383,15 @@ def _model(name: str, vehicle, dt: float, device, weights):
     return REGISTRY[name](vehicle, dt=dt, device=device, weights=weights)
 
 
+REPLAY_CHUNK = 1024
+"""Windows per batched rollout in :func:`replay` (one start state per row)."""
+
+
 def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False) -> np.ndarray:
     """Roll the model out over every window (its own start state, commands and course grid).
+
+    The windows of one course grid run as batched rollouts of up to :data:`REPLAY_CHUNK` rows,
+    each row from its own start state (the (K, NX) form of ``x0`` of the model interface).
 
     Args:
         model: a Warp dynamics model (:class:`ado_warp.models.base.DynamicsModel`).
@@ -401,22 +408,23 @@ def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False
 
     d = wp.get_device(device)
     w, n = ws.controls.shape[:2]
-    x0 = wp.array(ws.x0, dtype=wp.float32, device=d)
-    u = wp.array(ws.controls, dtype=wp.float32, device=d)
-    out = wp.zeros((w, n, NX), dtype=wp.float32, device=d)
+    pred = np.zeros((w, n, NX), np.float32)
     bar = tqdm(total=w, desc=f"replay {model.name}", unit="win", disable=not progress, dynamic_ncols=True, leave=False)
     for g in range(len(ws.grids)):
         rows = np.flatnonzero(ws.grid == g)
         if len(rows) == 0:
             continue
         terrain = grid_terrain(ws.grids[g], vehicle, device=d)
-        for i in rows:
-            i = int(i)
-            model.rollout(x0[i], u[i : i + 1], terrain, out[i : i + 1])
-        bar.update(len(rows))
+        for i in range(0, len(rows), REPLAY_CHUNK):
+            r = rows[i : i + REPLAY_CHUNK]
+            x0 = wp.array(ws.x0[r], dtype=wp.float32, device=d)
+            u = wp.array(ws.controls[r], dtype=wp.float32, device=d)
+            out = wp.zeros((len(r), n, NX), dtype=wp.float32, device=d)
+            model.rollout(x0, u, terrain, out)
+            pred[r] = out.numpy()
+            bar.update(len(r))
     bar.close()
-    return out.numpy()
-
+    return pred
 
 def rollout_latency(
     model, terrain, x0: np.ndarray, *, samples: int = 2000, horizon: int = HORIZON, repeats: int = LATENCY_REPEATS,

@@ -43,14 +43,18 @@ def bicycle_planar_kernel(
     geom: VehicleGeom,
     dt: float,
     # In:
-    x0: wp.array(dtype=wp.float32),
+    x0: wp.array2d(dtype=wp.float32),
     controls: wp.array3d(dtype=wp.float32),
     # Out:
     states_out: wp.array3d(dtype=wp.float32),
 ):
-    """Planar bicycle rollout of one sample: x, y, yaw, vx, vy, wz of states_out[k, t] (K, H, NX)."""
+    """Planar bicycle rollout of one sample: x, y, yaw, vx, vy, wz of states_out[k, t] (K, H, NX).
+
+    x0 (1 or K, NX): one initial state for all samples, or one per sample.
+    """
     k = wp.tid()
-    pose = wp.vec3(x0[X], x0[Y], x0[YAW])
+    j = wp.min(k, x0.shape[0] - 1)
+    pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
     for t in range(controls.shape[1]):
         steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
         rates = bicycle_rates(controls[k, t, SPEED], steer, geom.wheelbase)
@@ -70,16 +74,16 @@ def terrain_pose_kernel(
     # In:
     heights: wp.array2d(dtype=wp.float32),
     meta: wp.array(dtype=MapMeta),
-    x0: wp.array(dtype=wp.float32),
+    x0: wp.array2d(dtype=wp.float32),
     # Out:
     states_out: wp.array3d(dtype=wp.float32),
 ):
     """z, roll, pitch of states_out[k, t] from the plane fit at its (x, y, yaw); one thread each.
 
-    Unknown cells fall back to the ground height under the initial state.
+    Unknown cells fall back to the ground height under the sample's initial state (x0 (1 or K, NX)).
     """
     k, t = wp.tid()
-    fallback = x0[Z] - geom.ride_height
+    fallback = x0[wp.min(k, x0.shape[0] - 1), Z] - geom.ride_height
     fit = plane_fit(heights, meta[0], geom, states_out[k, t, X], states_out[k, t, Y], states_out[k, t, YAW], fallback)
     states_out[k, t, Z] = fit[0]
     states_out[k, t, ROLL] = fit[1]

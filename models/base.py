@@ -7,6 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import warp as wp
 
+from ado_warp.kernels.layout import NX
 from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.models.weights import resolve_weights
 
@@ -26,18 +27,34 @@ class DynamicsModel(Protocol):
     sequential: bool
 
     def rollout(self, x0: wp.array, controls: wp.array, terrain, out: wp.array) -> None:
-        """Roll out K control sequences from one initial state; only launches kernels.
+        """Roll out K control sequences; only launches kernels.
 
         No host synchronisation and no allocation, so the call can be captured in a CUDA graph.
 
         Args:
-            x0: initial state in the :mod:`ado_warp.state` layout, shape (NX,), float32.
+            x0: initial state in the :mod:`ado_warp.state` layout, float32: shape (NX,) (or
+                (1, NX)) for one state shared by all K samples, or (K, NX) for one per sample
+                (counterfactual replay of many windows in one call); see :func:`start_states`.
             controls: (speed [m/s], steer [rad]) per sample and step, shape (K, H, NU), float32.
             terrain: an object with ``heights`` (n, n) float32 [m] (NaN = unknown) and ``meta``
                 (one-element MapMeta array), e.g. :class:`ado_warp.terrain.TerrainMap`.
             out: predicted states after each step, shape (K, H, NX), float32.
         """
         ...
+
+
+def start_states(x0: wp.array, k: int) -> wp.array:
+    """The initial states of a rollout as the (1 or K, NX) array the kernels read.
+
+    A (NX,) array becomes a (1, NX) view (no copy, so a captured graph sees later writes to it).
+
+    Raises:
+        ValueError: x0 is not (NX,), (1, NX) or (K, NX) float32, naming its shape.
+    """
+    shape = tuple(x0.shape)
+    if x0.dtype != wp.float32 or not (shape == (NX,) or (len(shape) == 2 and shape[1] == NX and shape[0] in (1, k))):
+        raise ValueError(f"x0 has shape {shape} and dtype {wp.types.type_repr(x0.dtype)}: need float32 of shape ({NX},), (1, {NX}) or (K={k}, {NX})")
+    return x0.reshape((1, NX)) if len(shape) == 1 else x0
 
 
 class LearnedModel:

@@ -6,6 +6,7 @@ import warp as wp
 
 from ado_warp.kernels import bicycle as bk
 from ado_warp.kernels.terrain import vehicle_geom
+from ado_warp.models.base import start_states
 
 
 class M1:
@@ -27,6 +28,7 @@ class M1:
     def rollout(self, x0: wp.array, controls: wp.array, terrain, out: wp.array) -> None:
         """See :meth:`ado_warp.models.base.DynamicsModel.rollout`."""
         k, h = controls.shape[0], controls.shape[1]
+        x0 = start_states(x0, k)
         wp.launch(bk.bicycle_planar_kernel, dim=k, inputs=[self.geom, self.dt, x0, controls], outputs=[out], device=self.device)
         wp.launch(
             bk.terrain_pose_kernel,

@@ -46,7 +46,7 @@ from ado_warp.kernels import nn
 from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
-from ado_warp.models.base import LearnedModel
+from ado_warp.models.base import LearnedModel, start_states
 
 wp.set_module_options({"enable_backward": False})
 
@@ -165,7 +165,7 @@ def m2_features_kernel(
     geom: VehicleGeom,
     t: int,
     # In:
-    x0: wp.array(dtype=wp.float32),
+    x0: wp.array2d(dtype=wp.float32),
     controls: wp.array3d(dtype=wp.float32),
     states: wp.array3d(dtype=wp.float32),
     in_mean: wp.array(dtype=wp.float32),
@@ -175,9 +175,10 @@ def m2_features_kernel(
 ):
     """Normalised features (K, 10) of step t from states[k, t - 1] (x0 for t = 0) and controls[k, t]."""
     k = wp.tid()
-    vel = wp.vec3(x0[VX], x0[VY], x0[WZ])
-    roll = x0[ROLL]
-    pitch = x0[PITCH]
+    j = wp.min(k, x0.shape[0] - 1)
+    vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
+    roll = x0[j, ROLL]
+    pitch = x0[j, PITCH]
     if t > 0:
         vel = wp.vec3(states[k, t - 1, VX], states[k, t - 1, VY], states[k, t - 1, WZ])
         roll = states[k, t - 1, ROLL]
@@ -197,7 +198,7 @@ def m2_integrate_kernel(
     # In:
     heights: wp.array2d(dtype=wp.float32),
     meta: wp.array(dtype=MapMeta),
-    x0: wp.array(dtype=wp.float32),
+    x0: wp.array2d(dtype=wp.float32),
     controls: wp.array3d(dtype=wp.float32),
     residual: wp.array2d(dtype=wp.float32),
     out_scale: wp.array(dtype=wp.float32),
@@ -206,14 +207,15 @@ def m2_integrate_kernel(
 ):
     """Rates = prior + residual, planar integration and plane fit: writes states_out[k, t]."""
     k = wp.tid()
-    pose = wp.vec3(x0[X], x0[Y], x0[YAW])
+    j = wp.min(k, x0.shape[0] - 1)
+    pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
     if t > 0:
         pose = wp.vec3(states_out[k, t - 1, X], states_out[k, t - 1, Y], states_out[k, t - 1, YAW])
     steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
     r = wp.vec3(residual[k, 0], residual[k, 1], residual[k, 2])
     rates = m2_rates(geom, controls[k, t, SPEED], steer, r, out_scale)
     pose = integrate_planar(pose, rates, dt)
-    m2_write_row(geom, heights, meta[0], x0[Z] - geom.ride_height, pose, rates, k, t, states_out)
+    m2_write_row(geom, heights, meta[0], x0[j, Z] - geom.ride_height, pose, rates, k, t, states_out)
 
 
 # --------------------------------------------------------------------------- fused path
@@ -246,7 +248,7 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         # In:
         heights: wp.array2d(dtype=wp.float32),
         meta: wp.array(dtype=MapMeta),
-        x0: wp.array(dtype=wp.float32),
+        x0: wp.array2d(dtype=wp.float32),
         controls: wp.array3d(dtype=wp.float32),
         w0: wp.array2d(dtype=wp.float32),
         b0: wp.array1d(dtype=wp.float32),
@@ -265,10 +267,11 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         live = tid < n
         k = wp.min(tid, n - 1)  # padding threads of the last block compute sample n - 1, write nothing
         m = meta[0]
-        fallback = x0[Z] - geom.ride_height
-        pose = wp.vec3(x0[X], x0[Y], x0[YAW])
-        vel = wp.vec3(x0[VX], x0[VY], x0[WZ])
-        att = wp.vec2(x0[ROLL], x0[PITCH])
+        j = wp.min(k, x0.shape[0] - 1)
+        fallback = x0[j, Z] - geom.ride_height
+        pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
+        vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
+        att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
         if wp.static(tile):
             t_w0 = wp.tile_load(w0, shape=(hidden, N_FEATURES), storage="shared")
             t_w1 = wp.tile_load(w1, shape=(hidden, hidden), storage="shared")
@@ -355,6 +358,7 @@ class M2(LearnedModel):
         per (model, K) may be in flight at a time: the scratch buffers are shared.
         """
         k, h = controls.shape[0], controls.shape[1]
+        x0 = start_states(x0, k)
         p, d = self.params, self.device
         if self.impl.startswith("fused"):
             n = (k + FUSED_BLOCK - 1) // FUSED_BLOCK * FUSED_BLOCK

@@ -39,7 +39,7 @@ import warp as wp
 from ado_warp.kernels import nn
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear
-from ado_warp.models.base import LearnedModel
+from ado_warp.models.base import LearnedModel, start_states
 
 wp.set_module_options({"enable_backward": False})
 
@@ -147,7 +147,7 @@ def m3_inputs_kernel(
     # In:
     heights: wp.array2d(dtype=wp.float32),
     meta: wp.array(dtype=MapMeta),
-    x0: wp.array(dtype=wp.float32),
+    x0: wp.array2d(dtype=wp.float32),
     controls: wp.array3d(dtype=wp.float32),
     states: wp.array3d(dtype=wp.float32),
     in_mean: wp.array(dtype=wp.float32),
@@ -159,16 +159,17 @@ def m3_inputs_kernel(
 ):
     """Patch cell c of sample k (dim (K, rows cols)) at step t's start pose; cell 0 also writes features.
 
-    The pose is states[k, t - 1] (x0 for t = 0). patch_out (K, rows cols) holds the relative,
-    scaled heights; feat_out (K, 9) the normalised :data:`FEATURES`.
+    The pose is states[k, t - 1] (at t = 0 x0[k], or x0[0] for one shared start). patch_out
+    (K, rows cols) holds the relative, scaled heights; feat_out (K, 9) the normalised :data:`FEATURES`.
     """
     k, c = wp.tid()
-    x = x0[X]
-    y = x0[Y]
-    z = x0[Z]
-    roll = x0[ROLL]
-    pitch = x0[PITCH]
-    yaw = x0[YAW]
+    j = wp.min(k, x0.shape[0] - 1)
+    x = x0[j, X]
+    y = x0[j, Y]
+    z = x0[j, Z]
+    roll = x0[j, ROLL]
+    pitch = x0[j, PITCH]
+    yaw = x0[j, YAW]
     if t > 0:
         x = states[k, t - 1, X]
         y = states[k, t - 1, Y]
@@ -184,9 +185,9 @@ def m3_inputs_kernel(
     hk = height_bilinear(heights, meta[0], x + cy * fwd - sy * left, y + sy * fwd + cy * left, ground)
     patch_out[k, c] = (hk[0] - ground) / patch_scale[0]
     if c == 0:
-        vx = x0[VX]
-        vy = x0[VY]
-        wz = x0[WZ]
+        vx = x0[j, VX]
+        vy = x0[j, VY]
+        wz = x0[j, WZ]
         if t > 0:
             vx = states[k, t - 1, VX]
             vy = states[k, t - 1, VY]
@@ -204,7 +205,7 @@ def m3_integrate_kernel(
     # Params:
     t: int,
     # In:
-    x0: wp.array(dtype=wp.float32),
+    x0: wp.array2d(dtype=wp.float32),
     head_out: wp.array2d(dtype=wp.float32),
     out_mean: wp.array(dtype=wp.float32),
     out_std: wp.array(dtype=wp.float32),
@@ -213,7 +214,8 @@ def m3_integrate_kernel(
 ):
     """De-normalise the head output and integrate: states_out[k, t] from states_out[k, t - 1] (x0 at t = 0)."""
     k = wp.tid()
-    s = vec6(x0[X], x0[Y], x0[Z], x0[ROLL], x0[PITCH], x0[YAW])
+    j = wp.min(k, x0.shape[0] - 1)
+    s = vec6(x0[j, X], x0[j, Y], x0[j, Z], x0[j, ROLL], x0[j, PITCH], x0[j, YAW])
     if t > 0:
         for i in range(6):
             s[i] = states_out[k, t - 1, i]
@@ -305,6 +307,7 @@ class M3(LearnedModel):
         flight at a time: the scratch buffers are shared.
         """
         k, h = controls.shape[0], controls.shape[1]
+        x0 = start_states(x0, k)
         self.prepare(k)
         bufs, p, d = self._bufs[k], self.params, self.device
         n_patch = self.patch.rows * self.patch.cols

@@ -10,7 +10,7 @@ open-loop error e over 30-step windows (mean and variance), and the latency of o
 rollout. Writes ``eval.md``, ``eval.csv``, ``eval.json``, ``eval_errors.png`` and
 ``eval_pareto.png`` into ``--out``; ``--record`` also writes ``library.json`` and the model cards
 beside the weights evaluated. Same as ``ado-warp eval-models``. On a 2-core CPU the 8,885 test
-windows and the latency runs take about 3 minutes.
+windows (batched per course) and the latency runs take about 30 s.
 """
 
 from __future__ import annotations

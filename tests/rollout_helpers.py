@@ -3,7 +3,9 @@
 import numpy as np
 import warp as wp
 
+from ado_warp.config import MapConfig, VehicleConfig
 from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.terrain import TerrainMap
 
 
 def random_controls(rng, k, h):
@@ -23,3 +25,15 @@ def warp_rollout(model, x0, controls, terrain, device):
     out = wp.zeros((controls.shape[0], controls.shape[1], NX), dtype=wp.float32, device=device)
     model.rollout(wp.array(x0, dtype=wp.float32, device=device), wp.array(controls, dtype=wp.float32, device=device), terrain, out)
     return out.numpy()
+
+
+def random_terrain(rng, device, *, holes=True):
+    """Rough random relief (+-0.1 m) on a 6.4 m map at 0.05 m, with a patch of unknown cells."""
+    m = TerrainMap(MapConfig(size=6.4, resolution=0.05), VehicleConfig(), centre=(0.0, 0.0), device=device)
+    n = m.n
+    gx, gy = np.meshgrid(np.arange(n) * 0.05, np.arange(n) * 0.05)
+    h = 0.08 * np.sin(2.1 * gx) * np.cos(1.7 * gy + 0.3) + 0.03 * rng.standard_normal((n, n))
+    if holes:
+        h[62:70, 55:75] = np.nan
+    m.set_heights(h.astype(np.float32))
+    return m

@@ -15,7 +15,7 @@ from ado_warp.models.weights import WeightsError, load_weights, save_weights
 from ado_warp.planner import MPPIPlanner
 from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
-from rollout_helpers import random_controls, start_state, warp_rollout
+from rollout_helpers import random_controls, random_terrain, start_state, warp_rollout
 
 VEH = VehicleConfig()
 DT = 0.15
@@ -23,18 +23,6 @@ DT = 0.15
 # stays ~1e-6 m; 1e-4 leaves room without hiding a wrong index or sign (those are O(0.01..1))
 ATOL = 1e-4
 
-
-def random_terrain(rng, device, *, holes=True):
-    """Smooth random relief (+-0.1 m) on a 6.4 m map at 0.05 m, with unknown patches."""
-    m = TerrainMap(MapConfig(size=6.4, resolution=0.05), VEH, centre=(0.0, 0.0), device=device)
-    n = m.n
-    gx, gy = np.meshgrid(np.arange(n) * 0.05, np.arange(n) * 0.05)
-    h = 0.08 * np.sin(1.3 * gx + 0.4) * np.cos(0.9 * gy) + 0.02 * rng.standard_normal((n, n))
-    if holes:
-        h[60:75, 60:90] = np.nan  # a hole the rollouts drive over
-        h[:10, :] = np.nan
-    m.set_heights(h.astype(np.float32))
-    return m
 
 def torch_rollout(arrays, x0, controls, terrain):
     torch = pytest.importorskip("torch")

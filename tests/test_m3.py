@@ -12,7 +12,7 @@ from ado_warp.models.m3 import IMPLS, PATCH, m3_arch, macs_per_step, random_m3_a
 from ado_warp.models.weights import WeightsError, load_weights, save_weights
 from ado_warp.state import NX, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
-from rollout_helpers import random_controls, start_state, warp_rollout
+from rollout_helpers import random_controls, random_terrain, start_state, warp_rollout
 
 VEH = VehicleConfig()
 DT = 0.15
@@ -20,17 +20,6 @@ DT = 0.15
 # observed differences ~1e-6, a wrong index or sign would be O(0.01..1)
 ATOL = 1e-4
 
-
-def random_terrain(rng, device, *, holes=True):
-    """Rough random relief (+-0.1 m) on a 6.4 m map at 0.05 m, with unknown patches."""
-    m = TerrainMap(MapConfig(size=6.4, resolution=0.05), VEH, centre=(0.0, 0.0), device=device)
-    n = m.n
-    gx, gy = np.meshgrid(np.arange(n) * 0.05, np.arange(n) * 0.05)
-    h = 0.08 * np.sin(2.1 * gx) * np.cos(1.7 * gy + 0.3) + 0.03 * rng.standard_normal((n, n))
-    if holes:
-        h[62:70, 55:75] = np.nan
-    m.set_heights(h.astype(np.float32))
-    return m
 
 def torch_net(arrays):
     pytest.importorskip("torch")
