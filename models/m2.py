@@ -8,11 +8,16 @@ Per step t of sample k (each step needs step t-1's output: Sequential Time Depen
    :func:`ado_warp.kernels.bicycle.bicycle_rates` of (speed_cmd, steer_cmd);
 2. normalised ``(f - norm.in_mean) / norm.in_std``; the MLP of :func:`m2_arch` (dense layers,
    tanh hidden, linear output) gives the normalised residual ``r``;
-3. body rates = prior + ``norm.out_scale * r`` (so zero last-layer weights and bias give M1);
+3. body rates = prior + ``norm.out_scale[0:3] * r[0:3]``;
 4. x, y, yaw by :func:`~ado_warp.kernels.bicycle.integrate_planar` (the midpoint rule of M1),
    z, roll, pitch by the wheel-contact plane fit at the new pose exactly as M1 (unknown cells fall
-   back to the ground height under x0);
+   back to the ground height under x0), and roll, pitch corrected by the chassis attitude relative
+   to that plane, ``norm.out_scale[3:5] * r[3:5]`` (the suspension's roll in turns and pitch under
+   acceleration, which the plane cannot show; the next step's features read the corrected
+   attitude, so it also carries that response from step to step);
 5. the full state row (x, y, z, roll, pitch, yaw, vx, vy, wz = the rates) into ``out[k, t]``.
+
+Zero last-layer weights and bias give M1 exactly (every state component).
 
 Two rollout structures compute this (``impl``), both only launch kernels on preallocated
 buffers, so a rollout can be captured in a CUDA graph:
@@ -52,8 +57,9 @@ wp.set_module_options({"enable_backward": False})
 
 FEATURES = ("vx", "vy", "wz", "sin_roll", "sin_pitch", "speed_cmd", "steer_cmd", "prior_vx", "prior_vy", "prior_wz")
 """MLP inputs, in order (velocities [m/s, rad/s], commands [m/s, rad], prior rates [m/s, rad/s])."""
-OUTPUTS = ("dvx", "dvy", "dwz")
-"""MLP outputs: residual body rates added to the prior [m/s, m/s, rad/s] (after ``out_scale``)."""
+OUTPUTS = ("dvx", "dvy", "dwz", "droll", "dpitch")
+"""MLP outputs (after ``out_scale``): residual body rates added to the prior [m/s, m/s, rad/s], and
+the chassis attitude relative to the wheel-contact plane (suspension roll and pitch) [rad]."""
 N_FEATURES = len(FEATURES)
 N_OUTPUTS = len(OUTPUTS)
 
@@ -77,8 +83,8 @@ FUSED_BLOCK = 32
 def m2_arch(dt: float) -> dict:
     """The M2 architecture for a model step ``dt`` [s] (what :func:`load_weights` checks).
 
-    Layers ``fc0`` 10 -> 64 tanh, ``fc1`` 64 -> 64 tanh, ``fc2`` 64 -> 3 linear (4,928 MAC per
-    sample-step); normalisation ``in_mean``/``in_std`` (10,), ``out_scale`` (3,).
+    Layers ``fc0`` 10 -> 64 tanh, ``fc1`` 64 -> 64 tanh, ``fc2`` 64 -> 5 linear (5,056 MAC per
+    sample-step); normalisation ``in_mean``/``in_std`` (10,), ``out_scale`` (5,).
     """
     return {
         "model": "m2",
@@ -96,6 +102,7 @@ def m2_arch(dt: float) -> dict:
 
 
 vec_feat = wp.types.vector(length=N_FEATURES, dtype=wp.float32)
+vec_out = wp.types.vector(length=N_OUTPUTS, dtype=wp.float32)
 
 
 @wp.func
@@ -122,10 +129,10 @@ def m2_rates(
     geom: VehicleGeom,
     speed: float,
     steer: float,
-    residual: wp.vec3,
+    residual: vec_out,
     out_scale: wp.array(dtype=wp.float32),
 ) -> wp.vec3:
-    """Body rates (vx, vy, wz) = bicycle prior + out_scale * residual."""
+    """Body rates (vx, vy, wz) = bicycle prior + out_scale * residual[0:3]."""
     prior = bicycle_rates(speed, steer, geom.wheelbase)
     return wp.vec3(prior[0] + out_scale[0] * residual[0], prior[1] + out_scale[1] * residual[1], prior[2] + out_scale[2] * residual[2])
 
@@ -138,22 +145,28 @@ def m2_write_row(
     fallback: float,
     pose: wp.vec3,
     rates: wp.vec3,
+    residual: vec_out,
+    out_scale: wp.array(dtype=wp.float32),
     k: int,
     t: int,
     states_out: wp.array3d(dtype=wp.float32),
 ) -> wp.vec2:
-    """Plane fit at ``pose`` and write state row ``[k, t]``; returns the new (roll, pitch) [rad]."""
+    """Plane fit at ``pose`` plus the chassis attitude residual; writes state row ``[k, t]`` when
+    ``k >= 0``; returns the new (roll, pitch) [rad]."""
     fit = plane_fit(heights, meta, geom, pose[0], pose[1], pose[2], fallback)
+    att = wp.vec2(fit[1] + out_scale[3] * residual[3], fit[2] + out_scale[4] * residual[4])
+    if k < 0:
+        return att
     states_out[k, t, X] = pose[0]
     states_out[k, t, Y] = pose[1]
     states_out[k, t, Z] = fit[0]
-    states_out[k, t, ROLL] = fit[1]
-    states_out[k, t, PITCH] = fit[2]
+    states_out[k, t, ROLL] = att[0]
+    states_out[k, t, PITCH] = att[1]
     states_out[k, t, YAW] = pose[2]
     states_out[k, t, VX] = rates[0]
     states_out[k, t, VY] = rates[1]
     states_out[k, t, WZ] = rates[2]
-    return wp.vec2(fit[1], fit[2])
+    return att
 
 
 # --------------------------------------------------------------------------- layer-by-layer path
@@ -212,10 +225,12 @@ def m2_integrate_kernel(
     if t > 0:
         pose = wp.vec3(states_out[k, t - 1, X], states_out[k, t - 1, Y], states_out[k, t - 1, YAW])
     steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-    r = wp.vec3(residual[k, 0], residual[k, 1], residual[k, 2])
+    r = vec_out()
+    for i in range(N_OUTPUTS):
+        r[i] = residual[k, i]
     rates = m2_rates(geom, controls[k, t, SPEED], steer, r, out_scale)
     pose = integrate_planar(pose, rates, dt)
-    m2_write_row(geom, heights, meta[0], x0[j, Z] - geom.ride_height, pose, rates, k, t, states_out)
+    m2_write_row(geom, heights, meta[0], x0[j, Z] - geom.ride_height, pose, rates, r, out_scale, k, t, states_out)
 
 
 # --------------------------------------------------------------------------- fused path
@@ -291,17 +306,17 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
                 z1 = wp.tile_map(wp.static(fn), z1 + wp.tile_broadcast(t_b1, shape=z1.shape))
                 o = wp.tile_matmul(t_w2, z1)
                 r = wp.untile(o + wp.tile_broadcast(t_b2, shape=o.shape))
-                residual = wp.vec3(r[0], r[1], r[2])
+                residual = vec_out()
+                for i in range(N_OUTPUTS):
+                    residual[i] = r[i]
             else:
-                r = fc2(fc1(fc0(f, w0, b0), w1, b1), w2, b2)
-                residual = wp.vec3(r[0], r[1], r[2])
+                residual = fc2(fc1(fc0(f, w0, b0), w1, b1), w2, b2)
             vel = m2_rates(geom, speed, steer, residual, out_scale)
             pose = integrate_planar(pose, vel, dt)
-            if live:
-                att = m2_write_row(geom, heights, m, fallback, pose, vel, k, t, states_out)
-            else:
-                fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)
-                att = wp.vec2(fit[1], fit[2])
+            row = k
+            if not live:
+                row = -1  # padding thread: same arithmetic, nothing written
+            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, out_scale, row, t, states_out)
 
     return m2_rollout
 

@@ -21,7 +21,7 @@ Per step t of sample k, from the previous predicted state s (x0 for t = 0) and c
    the previous yaw; z, roll, pitch, yaw add their deltas; vx, vy, wz are the predicted rates.
 
 Cost: 22,472 MAC (conv 3,528 + 10,368, embedding 2,304, head 6,272) and 225 bilinear lookups per
-sample-step, against 4,928 MAC and 4 lookups for M2, so M3 is clearly the expensive model.
+sample-step, against 5,056 MAC and 4 lookups for M2, so M3 is clearly the expensive model.
 
 Rollout structure: per step, one batched launch per stage over all K samples: patch + features
 (K x 225 threads), conv0, conv1, embedding, head x 3, integrate: 8 H launches per rollout, on

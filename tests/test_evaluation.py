@@ -189,7 +189,7 @@ def test_evaluate_models_small_end_to_end(small_data, random_weights, tmp_path):
     assert "rollout latency" in cards[0].read_text()
     entries = {e["name"]: e for e in library_entries(random_weights)}
     assert entries["m1"]["params"] == 0 and entries["m1"]["weights"] is None
-    assert entries["m2"]["params"] == 10 * 64 + 64 + 64 * 64 + 64 + 64 * 3 + 3  # 5,059
+    assert entries["m2"]["params"] == 10 * 64 + 64 + 64 * 64 + 64 + 64 * 5 + 5  # 5,189
     assert entries["m2"]["val_e"] == 0.5 and entries["m3"]["latency_ms"] > 0
 
 

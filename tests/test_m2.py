@@ -40,13 +40,16 @@ def test_m2_matches_torch_reference(device, rng, impl, horizon):
     arrays = random_m2_arrays(rng, scale=2.0)
     arrays["norm.in_mean"] = rng.normal(0, 0.3, 10).astype(np.float32)
     arrays["norm.in_std"] = rng.uniform(0.5, 2.0, 10).astype(np.float32)
-    arrays["norm.out_scale"] = np.array([0.3, 0.1, 0.5], np.float32)
+    arrays["norm.out_scale"] = np.array([0.3, 0.1, 0.5, 0.05, 0.05], np.float32)
     controls = random_controls(rng, 24, horizon)
     x0 = start_state()
     got = warp_rollout(M2(VEH, dt=DT, device=device, weights=arrays, impl=impl), x0, controls, terrain, device)
     ref = torch_rollout(arrays, x0, controls, terrain)
-    # the residual is large (|r| up to ~0.5 m/s): M2 is far from M1 here, so this tests the MLP path
-    assert np.abs(got[..., VX] - warp_rollout(M1(VEH, dt=DT, device=device), x0, controls, terrain, device)[..., VX]).max() > 0.05
+    # the residual is large (|r| up to ~0.5 m/s, attitude up to ~0.1 rad): M2 is far from M1 here,
+    # so this tests the MLP path of the rates and of the attitude
+    m1 = warp_rollout(M1(VEH, dt=DT, device=device), x0, controls, terrain, device)
+    assert np.abs(got[..., VX] - m1[..., VX]).max() > 0.05
+    assert np.abs(got[:, -1, ROLL] - m1[:, -1, ROLL]).max() > 0.01 and np.abs(got[:, -1, PITCH] - m1[:, -1, PITCH]).max() > 0.01
     np.testing.assert_allclose(got, ref, atol=ATOL)
 
 

@@ -40,8 +40,8 @@ def test_m3_cost_is_in_budget_and_above_m2():
     # conv0 8*7*7*(1*9) = 3528, conv1 16*3*3*(8*9) = 10368, fc 144*16 = 2304,
     # head 25*64 + 64*64 + 64*9 = 1600 + 4096 + 576 = 6272  ->  22472 MAC per sample-step
     assert macs_per_step(m3_arch(DT)) == 22472
-    # M2: 10*64 + 64*64 + 64*3 = 640 + 4096 + 192 = 4928
-    assert macs_per_step(m2_arch(DT)) == 4928
+    # M2: 10*64 + 64*64 + 64*5 = 640 + 4096 + 320 = 5056
+    assert macs_per_step(m2_arch(DT)) == 5056
     assert REGISTRY["m3"] is M3 and M3.sequential
 
 

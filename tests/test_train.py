@@ -132,10 +132,10 @@ def test_mosaic_patches_equal_the_course_grid_patches(small_data):
 
 
 def test_small_mode_uses_few_records_and_counts_parameters(trained):
-    # M2: fc0 10*64+64 = 704, fc1 64*64+64 = 4160, fc2 64*3+3 = 195 -> 5059
+    # M2: fc0 10*64+64 = 704, fc1 64*64+64 = 4160, fc2 64*5+5 = 325 -> 5189
     # M3: conv0 8*1*9+8 = 80, conv1 16*8*9+16 = 1168, fc 144*16+16 = 2320, head 25*64+64 = 1664,
     #     64*64+64 = 4160, 64*9+9 = 585 -> 9977
-    for name, arch, params in (("m2", m2_arch(DT), 5059), ("m3", m3_arch(DT), 9977)):
+    for name, arch, params in (("m2", m2_arch(DT), 5189), ("m3", m3_arch(DT), 9977)):
         meta = load_weights(trained / f"{name}.npz", arch).meta
         assert meta["params"] == params
         assert meta["data"]["sizes_used"]["train_records"] <= 300 and meta["settings"]["horizon"] == 8

@@ -56,7 +56,8 @@ class Normalisation(nn.Module):
 
 
 class ResidualMLP(nn.Module):
-    """M2's residual MLP: raw features (N, 10) -> residual body rates (N, 3) [m/s, m/s, rad/s].
+    """M2's residual MLP: raw features (N, 10) -> residual (N, 5): body rates [m/s, m/s, rad/s]
+    and the chassis roll, pitch relative to the terrain plane [rad].
 
     ``forward`` normalises with ``norm.in_mean``/``norm.in_std``, runs ``fc0`` (tanh), ``fc1``
     (tanh), ``fc2`` (linear) and scales by ``norm.out_scale``, exactly as the Warp kernels.
@@ -77,7 +78,7 @@ class ResidualMLP(nn.Module):
         self.norm = Normalisation(self.arch["normalisation"])
 
     def mlp(self, xn: torch.Tensor) -> torch.Tensor:
-        """The network on normalised features (N, 10) -> normalised residual (N, 3)."""
+        """The network on normalised features (N, 10) -> normalised residual (N, 5)."""
         for name, act in zip(self._names, self._acts):
             xn = act(getattr(self, name)(xn))
         return xn
@@ -386,10 +387,11 @@ def m2_step(net: ResidualMLP, state: torch.Tensor, control: torch.Tensor, terrai
         fallback: ground height [m] for unknown cells (K,), the Warp model uses x0's z - ride_height.
     """
     speed, steer = control[:, SPEED], _clamped_steer(control, vehicle)
-    rates = bicycle_rates(speed, steer, vehicle.wheelbase) + net(m2_features(state, control, vehicle))
+    r = net(m2_features(state, control, vehicle))
+    rates = bicycle_rates(speed, steer, vehicle.wheelbase) + r[:, :3]
     x, y, yaw = integrate_planar(state[:, X], state[:, Y], state[:, YAW], rates, net.dt)
     z, roll, pitch, _, _ = plane_fit(terrain, vehicle, x, y, yaw, fallback)
-    return torch.stack([x, y, z, roll, pitch, yaw, rates[:, 0], rates[:, 1], rates[:, 2]], dim=1)
+    return torch.stack([x, y, z, roll + r[:, 3], pitch + r[:, 4], yaw, rates[:, 0], rates[:, 1], rates[:, 2]], dim=1)
 
 
 def m2_rollout(net: ResidualMLP, x0: torch.Tensor, controls: torch.Tensor, terrain: TorchTerrain, vehicle) -> torch.Tensor:
@@ -415,10 +417,13 @@ def m2_rollout(net: ResidualMLP, x0: torch.Tensor, controls: torch.Tensor, terra
     return torch.stack(out, dim=1)
 
 
-def m2_residual_targets(states: torch.Tensor, controls: torch.Tensor, next_states: torch.Tensor, vehicle) -> torch.Tensor:
-    """Training targets of the residual: next body rates minus the bicycle prior of the control, (N, 3)."""
+def m2_residual_targets(
+    states: torch.Tensor, controls: torch.Tensor, next_states: torch.Tensor, vehicle, plane_attitude: torch.Tensor
+) -> torch.Tensor:
+    """Training targets of the residual, (N, 5): next body rates minus the bicycle prior of the
+    control, and next roll, pitch minus ``plane_attitude`` (N, 2), the plane fit's at the next pose."""
     prior = bicycle_rates(controls[:, SPEED], _clamped_steer(controls, vehicle), vehicle.wheelbase)
-    return next_states[:, VX : WZ + 1] - prior
+    return torch.cat([next_states[:, VX : WZ + 1] - prior, next_states[:, ROLL : PITCH + 1] - plane_attitude], dim=1)
 
 
 # --------------------------------------------------------------------------- M3 rollout

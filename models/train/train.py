@@ -6,7 +6,8 @@ selection; the test split is left to :mod:`ado_warp.evaluation`).
 Stages (each shows a tqdm bar over its epochs):
 
 * **M2** (:class:`~ado_warp.models.train.nets.ResidualMLP`): ``m2_step``, per-step regression
-  of the residual to the bicycle prior (:func:`~ado_warp.models.train.nets.m2_residual_targets`,
+  of the residual to the bicycle prior and to the terrain plane's attitude at the next pose
+  (:func:`~ado_warp.models.train.nets.m2_residual_targets`,
   MSE in units of ``norm.out_scale``, the targets' std); then ``m2_rollout``, fine-tuning through
   :func:`~ado_warp.models.train.nets.m2_rollout` on ``horizon``-step windows with the paper's
   discounted open-loop error as the loss (:func:`rollout_loss`).
@@ -65,6 +66,7 @@ from ado_warp.models.train.nets import (
     m3_patch,
     m3_rollout,
     m3_targets,
+    plane_fit,
 )
 from ado_warp.state import NX, PITCH, ROLL, X, Y, YAW, Z
 
@@ -605,6 +607,19 @@ def _regression_stage(name, net, forward, inputs_train, y_train, inputs_val, y_v
 # M2
 
 
+def _plane_attitude(sd: StepData, terrains, vehicle) -> torch.Tensor:
+    """Roll and pitch [rad] of the wheel-contact plane at every record's next pose, (N, 2)
+    (unknown cells fall back to the ground under the record's start, as in a rollout)."""
+    out = torch.zeros(len(sd), 2)
+    with torch.no_grad():
+        for t in torch.unique(sd.terrain).tolist():
+            j = torch.nonzero(sd.terrain == t).flatten()
+            s, n = sd.states[j], sd.next_states[j]
+            _, roll, pitch, _, _ = plane_fit(terrains[t], vehicle, n[:, X], n[:, Y], n[:, YAW], s[:, Z] - vehicle.ride_height)
+            out[j] = torch.stack([roll, pitch], dim=1)
+    return out
+
+
 def train_m2(td: dict, settings: TrainSettings, vehicle, *, progress: bool = True) -> tuple[ResidualMLP, dict]:
     """Train M2's residual MLP: per-step residual regression, then rollout fine-tuning.
 
@@ -622,8 +637,9 @@ def train_m2(td: dict, settings: TrainSettings, vehicle, *, progress: bool = Tru
     net = ResidualMLP(td["dt"])
     tr, va = td["train"], td["val"]
     f_tr, f_va = m2_features(tr.states, tr.controls, vehicle), m2_features(va.states, va.controls, vehicle)
-    r_tr = m2_residual_targets(tr.states, tr.controls, tr.next_states, vehicle)
-    r_va = m2_residual_targets(va.states, va.controls, va.next_states, vehicle)
+    terrains = td["bank"].terrains
+    r_tr = m2_residual_targets(tr.states, tr.controls, tr.next_states, vehicle, _plane_attitude(tr, terrains, vehicle))
+    r_va = m2_residual_targets(va.states, va.controls, va.next_states, vehicle, _plane_attitude(va, terrains, vehicle))
     net.norm.in_mean.copy_(f_tr.mean(0))
     net.norm.in_std.copy_(_std(f_tr))
     net.norm.out_scale.copy_(_std(r_tr))
