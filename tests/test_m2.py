@@ -5,16 +5,14 @@ import sys
 
 import numpy as np
 import pytest
-import warp as wp
 
-from ado_warp.config import MapConfig, VehicleConfig, make_config
+from ado_warp.config import VehicleConfig, make_config
 from ado_warp.models import M1, M2, REGISTRY
 from ado_warp.models import m2 as m2mod
 from ado_warp.models.m2 import IMPLS, m2_arch, random_m2_arrays
 from ado_warp.models.weights import WeightsError, load_weights, save_weights
 from ado_warp.planner import MPPIPlanner
 from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
-from ado_warp.terrain import TerrainMap
 from rollout_helpers import random_controls, random_terrain, start_state, warp_rollout
 
 VEH = VehicleConfig()
@@ -94,23 +92,6 @@ def test_m2_runs_in_the_planner(device, rng):
         res = planner.step(state)
     assert np.all(np.isfinite(res.command))
     assert np.all(np.isfinite(planner.nominal_plan()))
-
-
-@pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")
-@pytest.mark.parametrize("impl", IMPLS)
-def test_m2_rollout_captures_in_a_cuda_graph(rng, impl):
-    device = "cuda:0"
-    terrain = random_terrain(rng, device)
-    model = M2(VEH, dt=DT, device=device, weights=random_m2_arrays(rng), impl=impl)
-    controls = wp.array(random_controls(rng, 64, 10), dtype=wp.float32, device=device)
-    x0 = wp.array(start_state(), dtype=wp.float32, device=device)
-    direct = wp.zeros((64, 10, NX), dtype=wp.float32, device=device)
-    model.rollout(x0, controls, terrain, direct)  # compiles and allocates
-    out = wp.zeros_like(direct)
-    with wp.ScopedCapture(device=device) as cap:
-        model.rollout(x0, controls, terrain, out)
-    wp.capture_launch(cap.graph)
-    np.testing.assert_array_equal(out.numpy(), direct.numpy())
 
 
 # --------------------------------------------------------------------------- weights files

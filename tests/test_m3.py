@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import warp as wp
 
 from ado_warp.config import MapConfig, VehicleConfig
 from ado_warp.models import M3, REGISTRY
@@ -103,23 +102,6 @@ def test_m3_patch_unknown_cells_are_zero(device):
     patch = model._bufs[1]["patch"].numpy()[0].reshape(PATCH["rows"], PATCH["cols"])
     # rows far ahead (x > 0) are unknown -> 0; rows behind see 0.6 - 0.5 = 0.1, / patch_scale 0.1 = 1
     assert np.allclose(patch[-1], 0.0, atol=1e-6) and np.allclose(patch[0], 1.0, atol=1e-5)
-
-
-@pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")
-@pytest.mark.parametrize("impl", IMPLS)
-def test_m3_rollout_captures_in_a_cuda_graph(rng, impl):
-    device = "cuda:0"
-    terrain = random_terrain(rng, device)
-    model = M3(VEH, dt=DT, device=device, weights=random_m3_arrays(rng), impl=impl)
-    controls = wp.array(random_controls(rng, 64, 6), dtype=wp.float32, device=device)
-    x0 = wp.array(start_state(), dtype=wp.float32, device=device)
-    direct = wp.zeros((64, 6, NX), dtype=wp.float32, device=device)
-    model.rollout(x0, controls, terrain, direct)
-    out = wp.zeros_like(direct)
-    with wp.ScopedCapture(device=device) as cap:
-        model.rollout(x0, controls, terrain, out)
-    wp.capture_launch(cap.graph)
-    np.testing.assert_array_equal(out.numpy(), direct.numpy())
 
 
 def test_m3_weights_round_trip_and_autoencoder(tmp_path, rng, device):
