@@ -20,3 +20,19 @@ def device(request):
 def rng():
     """A seeded NumPy generator, so every test is reproducible."""
     return np.random.default_rng(1234)
+
+
+SMALL_DATA_STEPS = 40
+"""Steps per run of :func:`small_data`: 18 courses x 1 run x 40 steps = 720 records, some of them
+40-step episodes, so 30-step windows exist."""
+
+
+@pytest.fixture(scope="session")
+def small_data(tmp_path_factory):
+    """A small generated data set (``generate(small=True)``), shared read-only by the training and
+    evaluation tests; its folder."""
+    from ado_warp.dataset import generate
+
+    out = tmp_path_factory.mktemp("smallset") / "data"
+    generate(out, small=True, runs_per_course=1, steps=SMALL_DATA_STEPS, progress=False)
+    return out

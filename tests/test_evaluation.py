@@ -96,17 +96,7 @@ def test_trajectory_errors_split_into_position_and_rotation():
 # ----------------------------------------------------------------------------------------------
 # end to end on a small generated data set
 
-SMALL_STEPS = 40  # 18 courses x 1 run x 40 steps: some 40-step episodes, so 30-step windows exist
 N_SMALL = 8  # window length of the library-call test (more windows than 30)
-
-
-@pytest.fixture(scope="module")
-def small_data(tmp_path_factory):
-    from ado_warp.dataset import generate
-
-    out = tmp_path_factory.mktemp("evalset") / "data"
-    generate(out, small=True, runs_per_course=1, steps=SMALL_STEPS, progress=False)
-    return out
 
 
 @pytest.fixture(scope="module")

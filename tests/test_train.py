@@ -23,7 +23,6 @@ from ado_warp.state import NX, PITCH, ROLL, X, Y, YAW, Z  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 VEH = VehicleConfig()
 DT = 0.15
-SMALL_STEPS = 40  # 18 courses x 1 run x 40 steps: 720 records, some 40-step episodes
 # torch float32 vs NumPy float64 of the same formula: ~1e-6
 TORCH_TOL = 1e-5
 
@@ -33,15 +32,6 @@ def _train_script():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-@pytest.fixture(scope="module")
-def small_data(tmp_path_factory):
-    from ado_warp.dataset import generate
-
-    out = tmp_path_factory.mktemp("trainset") / "data"
-    generate(out, small=True, runs_per_course=1, steps=SMALL_STEPS, progress=False)
-    return out
 
 
 @pytest.fixture(scope="module")
