@@ -426,6 +426,7 @@ def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False
     bar.close()
     return pred
 
+
 def rollout_latency(
     model, terrain, x0: np.ndarray, *, samples: int = 2000, horizon: int = HORIZON, repeats: int = LATENCY_REPEATS,
     device=None, seed: int = 0,

@@ -10,7 +10,7 @@ The body origin is the midpoint between the axles; with the rear and front axles
 
 import warp as wp
 
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
 
 wp.set_module_options({"enable_backward": False})
@@ -53,7 +53,7 @@ def bicycle_planar_kernel(
     x0 (1 or K, NX): one initial state for all samples, or one per sample.
     """
     k = wp.tid()
-    j = wp.min(k, x0.shape[0] - 1)
+    j = start_row(x0, k)
     pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
     for t in range(controls.shape[1]):
         steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
@@ -83,7 +83,7 @@ def terrain_pose_kernel(
     Unknown cells fall back to the ground height under the sample's initial state (x0 (1 or K, NX)).
     """
     k, t = wp.tid()
-    fallback = x0[wp.min(k, x0.shape[0] - 1), Z] - geom.ride_height
+    fallback = x0[start_row(x0, k), Z] - geom.ride_height
     fit = plane_fit(heights, meta[0], geom, states_out[k, t, X], states_out[k, t, Y], states_out[k, t, YAW], fallback)
     states_out[k, t, Z] = fit[0]
     states_out[k, t, ROLL] = fit[1]

@@ -18,3 +18,9 @@ NX = wp.constant(_s.NX)
 SPEED = wp.constant(_s.SPEED)
 STEER = wp.constant(_s.STEER)
 NU = wp.constant(_s.NU)
+
+
+@wp.func
+def start_row(x0: wp.array2d(dtype=wp.float32), k: int) -> int:
+    """Row of the start states ``x0`` (1 or K, NX) that sample k starts from: k, or 0 when shared."""
+    return wp.min(k, x0.shape[0] - 1)

@@ -53,7 +53,9 @@ def start_states(x0: wp.array, k: int) -> wp.array:
     """
     shape = tuple(x0.shape)
     if x0.dtype != wp.float32 or not (shape == (NX,) or (len(shape) == 2 and shape[1] == NX and shape[0] in (1, k))):
-        raise ValueError(f"x0 has shape {shape} and dtype {wp.types.type_repr(x0.dtype)}: need float32 of shape ({NX},), (1, {NX}) or (K={k}, {NX})")
+        raise ValueError(
+            f"x0 has shape {shape} and dtype {wp.types.type_repr(x0.dtype)}: need float32 of shape ({NX},), (1, {NX}) or (K={k}, {NX})"
+        )
     return x0.reshape((1, NX)) if len(shape) == 1 else x0
 
 

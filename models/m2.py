@@ -49,7 +49,7 @@ import warp as wp
 
 from ado_warp.kernels import nn
 from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
 from ado_warp.models.base import LearnedModel, start_states
 
@@ -188,7 +188,7 @@ def m2_features_kernel(
 ):
     """Normalised features (K, 10) of step t from states[k, t - 1] (x0 for t = 0) and controls[k, t]."""
     k = wp.tid()
-    j = wp.min(k, x0.shape[0] - 1)
+    j = start_row(x0, k)
     vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
     roll = x0[j, ROLL]
     pitch = x0[j, PITCH]
@@ -220,7 +220,7 @@ def m2_integrate_kernel(
 ):
     """Rates = prior + residual, planar integration and plane fit: writes states_out[k, t]."""
     k = wp.tid()
-    j = wp.min(k, x0.shape[0] - 1)
+    j = start_row(x0, k)
     pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
     if t > 0:
         pose = wp.vec3(states_out[k, t - 1, X], states_out[k, t - 1, Y], states_out[k, t - 1, YAW])
@@ -282,7 +282,7 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         live = tid < n
         k = wp.min(tid, n - 1)  # padding threads of the last block compute sample n - 1, write nothing
         m = meta[0]
-        j = wp.min(k, x0.shape[0] - 1)
+        j = start_row(x0, k)
         fallback = x0[j, Z] - geom.ride_height
         pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
         vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])

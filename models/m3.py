@@ -37,7 +37,7 @@ import numpy as np
 import warp as wp
 
 from ado_warp.kernels import nn
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear
 from ado_warp.models.base import LearnedModel, start_states
 
@@ -163,7 +163,7 @@ def m3_inputs_kernel(
     (K, rows cols) holds the relative, scaled heights; feat_out (K, 9) the normalised :data:`FEATURES`.
     """
     k, c = wp.tid()
-    j = wp.min(k, x0.shape[0] - 1)
+    j = start_row(x0, k)
     x = x0[j, X]
     y = x0[j, Y]
     z = x0[j, Z]
@@ -214,7 +214,7 @@ def m3_integrate_kernel(
 ):
     """De-normalise the head output and integrate: states_out[k, t] from states_out[k, t - 1] (x0 at t = 0)."""
     k = wp.tid()
-    j = wp.min(k, x0.shape[0] - 1)
+    j = start_row(x0, k)
     s = vec6(x0[j, X], x0[j, Y], x0[j, Z], x0[j, ROLL], x0[j, PITCH], x0[j, YAW])
     if t > 0:
         for i in range(6):
