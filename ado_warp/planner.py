@@ -196,12 +196,20 @@ class MPPIPlanner:
             outputs=[self.cost, self.critic],
             device=d,
         )
-        wp.launch(mk.softmax_weights_kernel, dim=1, inputs=[self.cfg.mppi.temperature, self.cost], outputs=[self.weights, self.stats], device=d)
-        wp.launch(
+        wp.launch_tiled(
+            mk.softmax_weights_kernel,
+            dim=1,
+            inputs=[self.cfg.mppi.temperature, self.cost],
+            outputs=[self.weights, self.stats],
+            block_dim=mk.REDUCE_BLOCK,
+            device=d,
+        )
+        wp.launch_tiled(
             mk.update_nominal_kernel,
-            dim=self.H,
+            dim=self.H + mk.N_CRITICS,
             inputs=[self.shift, self.weights, self.controls, self.critic],
             outputs=[self.nominal, self.command, self.critic_mean],
+            block_dim=mk.REDUCE_BLOCK,
             device=d,
         )
 

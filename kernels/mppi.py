@@ -227,6 +227,27 @@ def critics_kernel(
     critic_out[k, C_CONTROL] = c_control
 
 
+REDUCE_BLOCK = 256
+"""Threads of a block that reduces over the K samples (CUDA; CPU runs a block as one thread).
+
+Launch the reduction kernels with ``wp.launch_tiled(..., block_dim=REDUCE_BLOCK)``: each thread
+accumulates a fixed strided subset of the samples, then a tile reduction combines the threads. The
+order of the sums depends only on the block size, so the cycle is reproducible on a device.
+"""
+
+
+@wp.func
+def block_min(x: float) -> float:
+    """Minimum of ``x`` over the threads of the block, returned to every thread."""
+    return wp.tile_extract(wp.tile_min(wp.tile(x)), 0)
+
+
+@wp.func
+def block_sum(x: float) -> float:
+    """Sum of ``x`` over the threads of the block, returned to every thread."""
+    return wp.tile_extract(wp.tile_sum(wp.tile(x)), 0)
+
+
 @wp.kernel
 def softmax_weights_kernel(
     # Params:
@@ -237,29 +258,36 @@ def softmax_weights_kernel(
     weights_out: wp.array(dtype=wp.float32),
     stats_out: wp.array(dtype=wp.float32),
 ):
-    """w_k = exp(-(c_k - min c) / lambda) / sum_j exp(-(c_j - min c) / lambda), one thread.
+    """w_k = exp(-(c_k - min c) / lambda) / sum_j exp(-(c_j - min c) / lambda); one block.
 
-    Subtracting the minimum keeps every exponent <= 0 and the best sample's term at 1, so the sum
-    is in [1, K] for any cost scale. stats_out = (min cost, sum of terms, effective sample size).
-    One thread serves every device and keeps the sum order fixed (reproducible); K is a few thousand.
+    Launch: ``wp.launch_tiled(dim=1, block_dim=REDUCE_BLOCK)``. Subtracting the minimum keeps every
+    exponent <= 0 and the best sample's term at 1, so the sum is in [1, K] for any cost scale.
+    stats_out = (min cost, sum of terms, effective sample size). Each thread writes and rereads only
+    its own samples' weights, so the passes need no synchronisation beyond the block reductions.
     """
+    _block, lane = wp.tid()
+    nb = wp.block_dim()
     n = cost.shape[0]
-    cmin = float(1.0e30)
-    for i in range(n):
-        cmin = wp.min(cmin, cost[i])
-    total = float(0.0)
-    for i in range(n):
+    m = float(1.0e30)
+    for i in range(lane, n, nb):
+        m = wp.min(m, cost[i])
+    cmin = block_min(m)
+    s = float(0.0)
+    for i in range(lane, n, nb):
         w = wp.exp(-(cost[i] - cmin) / temperature)
         weights_out[i] = w
-        total += w
+        s += w
+    total = block_sum(s)
     sq = float(0.0)
-    for i in range(n):
+    for i in range(lane, n, nb):
         w = weights_out[i] / total
         weights_out[i] = w
         sq += w * w
-    stats_out[0] = cmin
-    stats_out[1] = total
-    stats_out[2] = 1.0 / sq
+    sq_total = block_sum(sq)
+    if lane == 0:
+        stats_out[0] = cmin
+        stats_out[1] = total
+        stats_out[2] = 1.0 / sq_total
 
 
 @wp.kernel
@@ -275,30 +303,43 @@ def update_nominal_kernel(
     command_out: wp.array(dtype=wp.float32),
     critic_mean_out: wp.array(dtype=wp.float32),
 ):
-    """Weighted control average, the command, and the warm start shifted by ``shift`` steps.
+    """Weighted control average, the command, the shifted warm start and the weighted critics.
 
-    One thread per step t computes u[t] and u[t + 1] = sum_k w_k controls[k, .]; the next cycle's
-    nominal is u at t + shift (linear interpolation; the control period is a fraction of the model
-    step), the last step held. Thread 0 also writes the command u[0] and the weighted per-critic
-    costs.
+    Launch: ``wp.launch_tiled(dim=H + N_CRITICS, block_dim=REDUCE_BLOCK)``. Block t < H computes
+    u[t] and u[t + 1] = sum_k w_k controls[k, .]; the next cycle's nominal is u at t + shift
+    (linear interpolation; the control period is a fraction of the model step), the last step held.
+    Block 0 also writes the command u[0]. Block H + c writes the weighted mean of critic c.
     """
-    t = wp.tid()
+    b, lane = wp.tid()
+    nb = wp.block_dim()
+    n = controls.shape[0]
     horizon = controls.shape[1]
-    t1 = wp.min(t + 1, horizon - 1)
-    u0 = wp.vec2(0.0, 0.0)
-    u1 = wp.vec2(0.0, 0.0)
-    for k in range(controls.shape[0]):
-        w = weights[k]
-        u0 += w * wp.vec2(controls[k, t, SPEED], controls[k, t, STEER])
-        u1 += w * wp.vec2(controls[k, t1, SPEED], controls[k, t1, STEER])
-    u = (1.0 - shift) * u0 + shift * u1
-    nominal_out[t, SPEED] = u[0]
-    nominal_out[t, STEER] = u[1]
-    if t == 0:
-        command_out[SPEED] = u0[0]
-        command_out[STEER] = u0[1]
-        for c in range(critic.shape[1]):
-            s = float(0.0)
-            for k in range(controls.shape[0]):
-                s += weights[k] * critic[k, c]
-            critic_mean_out[c] = s
+    if b < horizon:
+        t1 = wp.min(b + 1, horizon - 1)
+        v0 = float(0.0)
+        s0 = float(0.0)
+        v1 = float(0.0)
+        s1 = float(0.0)
+        for k in range(lane, n, nb):
+            w = weights[k]
+            v0 += w * controls[k, b, SPEED]
+            s0 += w * controls[k, b, STEER]
+            v1 += w * controls[k, t1, SPEED]
+            s1 += w * controls[k, t1, STEER]
+        u0 = wp.vec2(block_sum(v0), block_sum(s0))
+        u1 = wp.vec2(block_sum(v1), block_sum(s1))
+        if lane == 0:
+            u = (1.0 - shift) * u0 + shift * u1
+            nominal_out[b, SPEED] = u[0]
+            nominal_out[b, STEER] = u[1]
+            if b == 0:
+                command_out[SPEED] = u0[0]
+                command_out[STEER] = u0[1]
+    else:
+        c = b - horizon
+        acc = float(0.0)
+        for k in range(lane, n, nb):
+            acc += weights[k] * critic[k, c]
+        total = block_sum(acc)
+        if lane == 0:
+            critic_mean_out[c] = total

@@ -16,18 +16,30 @@ from ado_warp.state import NX, PITCH, ROLL, VX, X, Y, Z
 from ado_warp.terrain import TerrainMap
 
 
-def softmax_weights(cost, temperature, device):
+# block sizes of the reduction kernels under test: the planner's, one that leaves threads with
+# fewer samples than others, and one thread; on CPU, blocks wider than one thread run as
+# cooperative fibers (``wp.config.enable_cpu_blocks``)
+BLOCKS = [mk.REDUCE_BLOCK, 48, 1]
+
+
+@pytest.fixture
+def wide_cpu_blocks(monkeypatch):
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+
+
+def softmax_weights(cost, temperature, device, block_dim=mk.REDUCE_BLOCK):
     c = wp.array(np.asarray(cost, np.float32), device=device)
     w = wp.zeros(len(cost), dtype=wp.float32, device=device)
     stats = wp.zeros(3, dtype=wp.float32, device=device)
-    wp.launch(mk.softmax_weights_kernel, dim=1, inputs=[temperature, c], outputs=[w, stats], device=device)
+    wp.launch_tiled(mk.softmax_weights_kernel, dim=1, inputs=[temperature, c], outputs=[w, stats], block_dim=block_dim, device=device)
     return w.numpy(), stats.numpy()
 
 
+@pytest.mark.parametrize("block_dim", BLOCKS)
 @pytest.mark.parametrize("scale", [1.0, 1e3, 1e6])
-def test_weights_sum_to_one_and_match_float64_softmax(device, rng, scale):
+def test_weights_sum_to_one_and_match_float64_softmax(device, rng, scale, block_dim, wide_cpu_blocks):
     cost = rng.uniform(0, 10, 500) * scale
-    w, stats = softmax_weights(cost, 2.0 * scale, device)
+    w, stats = softmax_weights(cost, 2.0 * scale, device, block_dim)
     e = np.exp(-(cost - cost.min()) / (2.0 * scale))
     ref = e / e.sum()
     assert np.all(np.isfinite(w))
@@ -46,6 +58,26 @@ def test_weights_stable_for_huge_costs_and_tiny_temperature(device):
     ref = np.array([1.0, math.exp(-5), 0.0, math.exp(-1)])
     np.testing.assert_allclose(w, ref / ref.sum(), rtol=1e-5, atol=1e-12)
     assert stats[0] == pytest.approx(1e6)
+
+
+@pytest.mark.parametrize("block_dim", BLOCKS)
+@pytest.mark.parametrize(("K", "H", "shift"), [(500, 30, 0.1333), (7, 4, 0.0), (300, 1, 0.5)])
+def test_update_nominal_matches_float64_weighted_average(device, rng, K, H, shift, block_dim, wide_cpu_blocks):
+    w = rng.uniform(0, 1, K)
+    w /= w.sum()
+    controls = rng.normal(size=(K, H, 2))
+    critic = rng.uniform(0, 100, (K, mk.N_CRITICS))
+    nominal = wp.zeros((H, 2), dtype=wp.float32, device=device)
+    command = wp.zeros(2, dtype=wp.float32, device=device)
+    critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=device)
+    f32 = lambda a: wp.array(a.astype(np.float32), device=device)  # noqa: E731
+    wp.launch_tiled(mk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(critic)],
+                    outputs=[nominal, command, critic_mean], block_dim=block_dim, device=device)
+    u = np.einsum("k,khc->hc", w, controls)
+    u_next = np.concatenate([u[1:], u[-1:]])
+    np.testing.assert_allclose(nominal.numpy(), (1 - shift) * u + shift * u_next, atol=1e-5)
+    np.testing.assert_allclose(command.numpy(), u[0], atol=1e-5)
+    np.testing.assert_allclose(critic_mean.numpy(), w @ critic, rtol=1e-5)
 
 
 def critic_params(**over):
