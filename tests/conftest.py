@@ -17,6 +17,17 @@ def device(request):
 
 
 @pytest.fixture
+def wide_cpu_blocks(monkeypatch):
+    """Run CPU thread blocks at the width they are launched with (cooperative fibers), as on CUDA.
+
+    Warp runs a CPU block as one thread unless ``wp.config.enable_cpu_blocks`` is set; with it, the
+    tile and block-reduction kernels see their real thread counts on ``cpu`` too, so a result that
+    depends on how the block's threads share the work fails here and not first on a GPU.
+    """
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+
+
+@pytest.fixture
 def rng():
     """A seeded NumPy generator, so every test is reproducible."""
     return np.random.default_rng(1234)

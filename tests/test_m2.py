@@ -31,6 +31,7 @@ def torch_rollout(arrays, x0, controls, terrain):
         return m2_rollout(net, torch.from_numpy(x0), torch.from_numpy(controls), TorchTerrain.from_map(terrain), VEH).numpy()
 
 
+@pytest.mark.usefixtures("wide_cpu_blocks")
 @pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("horizon", [1, 8], ids=["step", "rollout"])
 def test_m2_matches_torch_reference(device, rng, impl, horizon):

@@ -44,6 +44,7 @@ def test_m3_cost_is_in_budget_and_above_m2():
     assert REGISTRY["m3"] is M3 and M3.sequential
 
 
+@pytest.mark.usefixtures("wide_cpu_blocks")
 @pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("horizon", [1, 8], ids=["step", "rollout"])
 def test_m3_matches_torch_reference(device, rng, impl, horizon):

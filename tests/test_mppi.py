@@ -17,14 +17,8 @@ from ado_warp.terrain import TerrainMap
 
 
 # block sizes of the reduction kernels under test: the planner's, one that leaves threads with
-# fewer samples than others, and one thread; on CPU, blocks wider than one thread run as
-# cooperative fibers (``wp.config.enable_cpu_blocks``)
+# fewer samples than others, and one thread (CPU blocks at full width: conftest.wide_cpu_blocks)
 BLOCKS = [mk.REDUCE_BLOCK, 48, 1]
-
-
-@pytest.fixture
-def wide_cpu_blocks(monkeypatch):
-    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
 
 
 def softmax_weights(cost, temperature, device, block_dim=mk.REDUCE_BLOCK):

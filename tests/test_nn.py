@@ -19,6 +19,7 @@ def _wp(a, device):
     return wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=wp.float32, device=device)
 
 
+@pytest.mark.usefixtures("wide_cpu_blocks")
 @pytest.mark.parametrize("tile", [False, True], ids=["scalar", "tile"])
 @pytest.mark.parametrize("n_in,n_out,act", [(10, 64, "tanh"), (64, 64, "elu"), (64, 3, "none"), (144, 16, "relu"), (25, 64, "elu")])
 def test_dense_matches_torch(device, rng, tile, n_in, n_out, act):
@@ -32,6 +33,7 @@ def test_dense_matches_torch(device, rng, tile, n_in, n_out, act):
     np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
 
 
+@pytest.mark.usefixtures("wide_cpu_blocks")
 @pytest.mark.parametrize("tile", [False, True], ids=["scalar", "tile"])
 def test_dense_reads_and_writes_column_slices(device, rng, tile):
     """The M3 head input is [embedding | features] in one array: layers work on column views."""
@@ -48,6 +50,7 @@ def test_dense_reads_and_writes_column_slices(device, rng, tile):
     np.testing.assert_array_equal(got[:, [0, 1, 7, 8]], 7.0)
 
 
+@pytest.mark.usefixtures("wide_cpu_blocks")
 @pytest.mark.parametrize("tile", [False, True], ids=["scalar", "tile"])
 @pytest.mark.parametrize(
     "c_in,hw,c_out,kernel,stride,padding,act",
