@@ -64,7 +64,10 @@ def test_m2_with_zero_residual_equals_m1(device, rng):
         m2 = warp_rollout(M2(VEH, dt=DT, device=device, weights=arrays, impl=impl), x0, controls, terrain, device)
         # same float32 operations in the same order: equal to round-off of the tile matmul (exact 0 here)
         np.testing.assert_allclose(m2[..., [X, Y, YAW]], m1[..., [X, Y, YAW]], atol=1e-6, err_msg=impl)
-        np.testing.assert_allclose(m2[..., [Z, ROLL, PITCH, VX, VY, WZ]], m1[..., [Z, ROLL, PITCH, VX, VY, WZ]], atol=1e-6, err_msg=impl)
+        # z, roll, pitch from the plane fit: on CUDA the compiler contracts multiply-adds (FMA) differently
+        # in the two kernels and the slopes of the random terrain amplify that round-off (seen: 1.4e-6 rad)
+        np.testing.assert_allclose(m2[..., [Z, ROLL, PITCH, VX, VY, WZ]], m1[..., [Z, ROLL, PITCH, VX, VY, WZ]],
+                                   atol=1e-6 if device == "cpu" else 1e-5, err_msg=impl)
 
 
 def test_m2_rollout_is_sequential_in_the_velocity(device, rng):
@@ -184,10 +187,11 @@ def test_weights_architecture_and_model_mismatch(tmp_path, rng):
         load_weights(path, m2_arch(DT))
 
 
-def test_runtime_path_never_imports_torch():
+def test_runtime_path_never_imports_torch(tmp_path):
     code = (
         "import sys; import ado_warp.models, ado_warp.models.m2, ado_warp.models.m3, ado_warp.models.weights; "
         "import ado_warp.kernels.nn; assert 'torch' not in sys.modules, 'torch imported'; "
         "assert 'ado_warp.models.train' not in sys.modules"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    # from an empty folder, so a source tree in the working directory cannot stand in for the install
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)

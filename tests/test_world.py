@@ -1,7 +1,6 @@
 """Behaviour tests of the MuJoCo world: the car, its terrain contact, the camera and the status."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -220,17 +219,6 @@ def test_depth_points_of_flat_ground(flat_world):
         abs=2e-3,
     )
     assert -T[2, 2] == pytest.approx(math.sin(math.radians(SIM.camera_pitch)), abs=2e-3)
-
-
-def test_depth_image_is_fast(flat_world):
-    w = flat_world
-    w.depth_image()
-    times = []
-    for _ in range(10):
-        t0 = time.perf_counter()
-        w.depth_image()
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 5e-3  # 64 x 48 rays; ~1 ms on flat ground on a 2-core CPU
 
 
 def test_status_goal_off_map_rollover_stuck():

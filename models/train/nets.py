@@ -437,7 +437,7 @@ def m3_patch(state: torch.Tensor, terrain: TorchTerrain, vehicle, patch: dict | 
     patch = patch or _m3.PATCH
     rows, cols = patch["rows"], patch["cols"]
     dev = state.device
-    res = torch.tensor(patch["resolution"], dtype=torch.float32, device=dev)
+    res = float(np.float32(patch["resolution"]))  # a Python scalar: no host-to-device copy (CUDA-graph safe)
     r = torch.arange(rows, dtype=torch.float32, device=dev)[:, None].expand(rows, cols)
     c = torch.arange(cols, dtype=torch.float32, device=dev)[None, :].expand(rows, cols)
     fwd = patch["ahead"] + (r - 0.5 * float(rows - 1)) * res
