@@ -31,14 +31,13 @@ buffers, so a rollout can be captured in a CUDA graph:
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
   each parallel over K x n_out threads; the generic layer-by-layer path.
 
-Measured on an NVIDIA H200 (K = 2000, H = 30, dt = 0.15 s, graph replay, median of 50): M1
-0.066 ms; M2 fused-scalar 1.64 ms (compile 2.3 s); fused-tile with cuBLASDx 0.99 ms (block 32)
-/ 0.96 ms (block 64) but 130-160 s of LTO compile per kernel; layers-scalar 1.71 ms in a graph
-(3.45 ms launched directly: 150 launches). The fused kernel is the default: as fast as the
-layered one in a graph, twice as fast without one (counterfactual replay, CPU), and no scratch
-buffers. Its scalar variant, because the tile one is 1.7x faster only with cuBLASDx
-(:data:`ado_warp.kernels.nn.MATHDX_GEMM`), whose compile a first start cannot afford; the tile
-variants on Warp's own tile GEMM were not timed on a GPU yet.
+Measured (K = 2000, H = 30, dt = 0.15 s, graph replay, medians; BENCHMARKS.md): on an NVIDIA
+H100 on 2026-12-15 with Warp's own tile GEMM, fused-tile 0.71 ms, layers-tile 1.13 ms,
+fused-scalar 1.68 ms, layers-scalar 1.70 ms; each compiles in a few seconds. So CUDA uses
+fused-tile (2.4x the scalar kernel) and the CPU fused-scalar (a CPU block is one thread, so the
+tile variant has nothing to share; the fused kernel is twice as fast as the layered one without a
+graph: counterfactual replay). With cuBLASDx (:data:`ado_warp.kernels.nn.MATHDX_GEMM`) fused-tile
+took 0.99 ms on an H200 after 130-160 s of LTO compile per kernel, so it stays off.
 """
 
 import functools
@@ -74,7 +73,7 @@ TRAIN_SCRIPT = "scripts/train_models.py --models m2"
 """The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
 
 IMPLS = ("fused-scalar", "fused-tile", "layers-scalar", "layers-tile")
-AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-scalar"}
+AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-tile"}
 """``impl="auto"`` per device type (from the K = 2000, H = 30 timings in the module docstring)."""
 FUSED_BLOCK = 32
 """Samples (threads) per block of the fused tile kernel."""

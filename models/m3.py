@@ -62,9 +62,10 @@ TRAIN_SCRIPT = "scripts/train_models.py --models m3"
 
 IMPLS = ("scalar", "tile", "tile-dense")
 """Layer paths: all scalar, all tile, or tile for the dense layers and scalar for the convolutions."""
-AUTO_IMPL = {"cpu": "scalar", "cuda": "scalar"}
-"""``impl="auto"`` per device type: scalar everywhere until the tile paths are timed on a GPU (their
-layers match torch there, but with cuBLASDx each tile kernel took 130-160 s to compile)."""
+AUTO_IMPL = {"cpu": "scalar", "cuda": "tile"}
+"""``impl="auto"`` per device type. K = 2000, H = 30 rollout on an NVIDIA H100 (2026-12-15, graph
+replay, Warp's own tile GEMM): tile 2.13 ms, tile-dense 3.98 ms, scalar 4.48 ms; on the CPU a block
+is one thread, so the scalar path."""
 
 
 def m3_arch(dt: float) -> dict:
