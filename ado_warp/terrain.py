@@ -52,7 +52,7 @@ class TerrainMap:
         self.variance = wp.full(shape, math.inf, dtype=wp.float32, device=d)
         self.features = wp.full((N_FEATURES, n, n), math.nan, dtype=wp.float32, device=d)
         self.responsibilities = wp.full((n_clusters, n, n), 1.0 / n_clusters, dtype=wp.float32, device=d)
-        self._sum = wp.zeros(shape, dtype=wp.float32, device=d)
+        self._sum = wp.zeros(shape, dtype=wp.int64, device=d)
         self._count = wp.zeros(shape, dtype=wp.int32, device=d)
         self._scratch = wp.zeros(shape, dtype=wp.float32, device=d)
         self._known = wp.zeros(1, dtype=wp.int32, device=d)

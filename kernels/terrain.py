@@ -174,16 +174,25 @@ def plane_fit_kernel(
     fit_out[i] = plane_fit(heights, meta[0], geom, p[0], p[1], p[2], fallback)
 
 
+Z_FIXED = wp.constant(1.0e-6)
+"""Unit of the per-cell height sums of :func:`accumulate_points_kernel` [m] (fixed point)."""
+
+
 @wp.kernel
 def accumulate_points_kernel(
     # In:
     points: wp.array(dtype=wp.vec3),
     meta: wp.array(dtype=MapMeta),
     # Out:
-    sum_out: wp.array2d(dtype=wp.float32),
+    sum_out: wp.array2d(dtype=wp.int64),
     count_out: wp.array2d(dtype=wp.int32),
 ):
-    """Bin world points into cells: sums of z [m] and counts (cells outside the window are dropped)."""
+    """Bin world points into cells: sums of z in :data:`Z_FIXED` units and counts.
+
+    Cells outside the window are dropped. The sums are integers, so the order in which the threads'
+    atomic adds land (which varies from run to run on CUDA) cannot change them: the map, and with it
+    the closed loop, is reproducible.
+    """
     i = wp.tid()
     p = points[i]
     if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])):
@@ -193,7 +202,7 @@ def accumulate_points_kernel(
     iy = int(wp.floor((p[1] - m.origin[1]) / m.resolution + 0.5))
     if ix < 0 or iy < 0 or ix >= m.nx or iy >= m.ny:
         return
-    wp.atomic_add(sum_out, iy, ix, p[2])
+    wp.atomic_add(sum_out, iy, ix, wp.int64(wp.round(p[2] / Z_FIXED)))
     wp.atomic_add(count_out, iy, ix, 1)
 
 
@@ -202,7 +211,7 @@ def fuse_cells_kernel(
     # Params:
     measurement_var: float,
     # In:
-    sums: wp.array2d(dtype=wp.float32),
+    sums: wp.array2d(dtype=wp.int64),
     counts: wp.array2d(dtype=wp.int32),
     # Out:
     heights_out: wp.array2d(dtype=wp.float32),
@@ -217,7 +226,7 @@ def fuse_cells_kernel(
     n = counts[iy, ix]
     if n == 0:
         return
-    z = sums[iy, ix] / float(n)
+    z = float(wp.float64(sums[iy, ix]) * wp.float64(Z_FIXED) / wp.float64(n))
     r = measurement_var / float(n)
     h = heights_out[iy, ix]
     v = variance_out[iy, ix]

@@ -195,6 +195,30 @@ def test_plane_fit_twist_and_unknown(device):
     assert r[1, 4] == 0.0 and r[1, 0] == pytest.approx(0.2 + GEOM_CFG.ride_height)
 
 
+def test_map_cell_means_match_float64_and_ignore_point_order(device, rng):
+    """Many returns per cell: each cell takes the float64 mean of its points (to the 1 um fixed
+    point of the sums), bit for bit the same whatever order the points (and the atomic adds) come in."""
+    cfg = MapConfig(size=1.0, resolution=0.1)
+    o = TerrainMap(cfg, VehicleConfig(), centre=(0.0, 0.0), device=device).origin
+    pts = np.column_stack([o[0] - 0.05 + rng.uniform(0, 1.0, 5000), o[1] - 0.05 + rng.uniform(0, 1.0, 5000),
+                           rng.uniform(-0.7, 0.7, 5000)]).astype(np.float32)
+    maps = []
+    for order in (np.arange(len(pts)), rng.permutation(len(pts))):
+        m = TerrainMap(cfg, VehicleConfig(), centre=(0.0, 0.0), device=device)
+        m.integrate_points(pts[order])
+        maps.append(m.heights_numpy())
+    np.testing.assert_array_equal(maps[0], maps[1])
+    p = pts.astype(np.float64)
+    ix = np.floor((p[:, 0] - o[0]) / cfg.resolution + 0.5).astype(int)
+    iy = np.floor((p[:, 1] - o[1]) / cfg.resolution + 0.5).astype(int)
+    ref = np.full((10, 10), np.nan)
+    for y in range(10):
+        for x in range(10):
+            sel = (ix == x) & (iy == y)
+            ref[y, x] = p[sel, 2].mean()
+    np.testing.assert_allclose(maps[0], ref, atol=2e-6)
+
+
 def test_map_integrates_points_and_recentres(device):
     cfg = MapConfig(size=1.0, resolution=0.1, recentre_cells=2)
     m = TerrainMap(cfg, VehicleConfig(), centre=(0.0, 0.0), device=device)
