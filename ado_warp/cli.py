@@ -30,6 +30,18 @@ def _sim(args) -> int:
 def _models(args) -> int:
     from ado_warp.evaluation import library_entries
 
+    if args.record_bench:
+        import shlex
+        from pathlib import Path
+
+        from ado_warp.evaluation import record_benchmark_latency, write_model_cards
+        from ado_warp.models.m2 import DEFAULT_WEIGHTS
+
+        target = Path(args.weights_dir) if args.weights_dir else DEFAULT_WEIGHTS.parent
+        cmd = "ado-warp models --record-bench " + shlex.quote(Path(args.record_bench).name)
+        print(f"recorded: {record_benchmark_latency(args.record_bench, target, command=cmd)}")
+        for p in write_model_cards(target):
+            print(f"card:     {p}")
     rows = library_entries(args.weights_dir)
     head = ("model", "rollout", "params", "weights", "size", "val e", "test e", "test e rough", "latency")
     table = [head]
@@ -119,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("models", help="list the model library (from the weights manifests and recorded evaluation)")
     m.add_argument("--weights-dir", default=None, help="weights folder (default: the shipped models/weights)")
+    m.add_argument("--record-bench", default=None, metavar="FILE",
+                   help="add the rollout latencies of a `pytest benchmarks --benchmark-json FILE` run to library.json and the cards")
     m.set_defaults(func=_models)
 
     e = sub.add_parser("eval-models", help="open-loop error per terrain group and rollout latency of every model (test split)")

@@ -1100,8 +1100,66 @@ def record_library(report: dict, weights_dir: str | Path, *, command: str = "") 
             entry["weights_sha256"] = _sha256(f)
         lib["models"][name] = entry
     path = wdir / LIBRARY_FILE
+    if path.is_file():  # rollout latencies imported from benchmark runs on other devices stay
+        lib["rollout_benchmarks"] = json.loads(path.read_text()).get("rollout_benchmarks", {})
     path.write_text(json.dumps(lib, indent=1) + "\n")
     return path
+
+
+BENCH_ROLLOUT = "test_rollout_warp"
+"""pytest-benchmark test (``benchmarks/test_bench_models.py``) whose ``impl="auto"`` cases give the
+per-device rollout latency of each model."""
+
+
+def record_benchmark_latency(bench_json: str | Path, weights_dir: str | Path, *, command: str = "") -> Path:
+    """Add the rollout latencies of a ``pytest benchmarks --benchmark-json`` run to ``library.json``.
+
+    Takes the ``test_rollout_warp[<device>-<model>-auto]`` medians (K = 2000, H = 30; CUDA: graph
+    replay) per device, so the model cards state the latency order on devices the evaluation did not
+    run on (e.g. a GPU machine). A later record of the same device name replaces the earlier one.
+
+    Raises:
+        ValueError: the file is not pytest-benchmark JSON or holds no ``auto`` rollout of any model.
+    """
+    path = Path(bench_json)
+    try:
+        data = json.loads(path.read_text())
+        benches = data["benchmarks"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"bench_json {str(path)!r} is not a pytest-benchmark JSON file: {e}") from e
+    found: dict[str, dict] = {}
+    for b in benches:
+        name, info = b.get("name", ""), b.get("extra_info", {})
+        if not name.startswith(BENCH_ROLLOUT + "[") or not name.endswith("-auto]"):
+            continue
+        dev = info.get("device_name") or info.get("device", "?")
+        rec = found.setdefault(dev, {"device": info.get("device"), "date": str(data.get("datetime", ""))[:10],
+                                     "K": info.get("K"), "H": info.get("H"), "graph": info.get("graph"),
+                                     "median_ms": {}, "impl": {}, "source": path.name, "command": command})
+        rec["median_ms"][info["model"]] = round(b["stats"]["median"] * 1e3, 4)
+        rec["impl"][info["model"]] = info.get("impl")
+    if not found:
+        raise ValueError(f"bench_json {str(path)!r} holds no {BENCH_ROLLOUT}[<device>-<model>-auto] benchmark")
+    wdir = Path(weights_dir)
+    lib_path = wdir / LIBRARY_FILE
+    lib = json.loads(lib_path.read_text()) if lib_path.is_file() else {}
+    lib.setdefault("rollout_benchmarks", {}).update(found)
+    lib_path.write_text(json.dumps(lib, indent=1) + "\n")
+    return lib_path
+
+
+def benchmark_latency_lines(lib: dict) -> list[str]:
+    """One line per device of ``library.json``'s imported rollout benchmarks, with the order check."""
+    out = []
+    for dev, r in sorted(lib.get("rollout_benchmarks", {}).items()):
+        ms = r["median_ms"]
+        names = [m for m in ("m1", "m2", "m3") if m in ms]
+        order = all(ms[a] < ms[b] for a, b in zip(names, names[1:]))
+        vals = " / ".join(f"{m.upper()} {ms[m]:.3f} ms ({r['impl'].get(m)})" for m in names)
+        out.append(f"- {dev} ({r['device']}, {r['date']}; K = {r['K']}, H = {r['H']}"
+                   f"{', CUDA graph replay' if r.get('graph') else ''}; pytest-benchmark median): {vals}; "
+                   f"{' < '.join(m.upper() for m in names)}: {'yes' if order else 'NO'}.")
+    return out
 
 
 def _fmt_s(seconds: float) -> str:
@@ -1227,6 +1285,10 @@ def model_card(name: str, weights_dir: str | Path) -> str:
             f"This model's rollout latency: **{rec['latency_ms']:.2f} ms** (K = {ls['latency_samples']}, H = {ls['latency_horizon']}, "
             f"{rec['device']}).",
         ]
+    bench = benchmark_latency_lines(lib)
+    if bench:
+        lines += ["", "Rollout latency of the library on other devices (`benchmarks/test_bench_models.py`, "
+                  "recorded with `ado-warp models --record-bench FILE`):", "", *bench]
     else:
         lines.append("Not evaluated yet for this weights file: run `python scripts/eval_models.py --out runs/eval --record`.")
     lines += [

@@ -17,6 +17,7 @@ from ado_warp.evaluation import (
     evaluate_models,
     grid_terrain,
     library_entries,
+    record_benchmark_latency,
     record_library,
     rotation_error,
     trajectory_errors,
@@ -173,10 +174,15 @@ def test_evaluate_models_small_end_to_end(small_data, random_weights, tmp_path):
         assert img is not None and img.shape[0] > 200 and img.shape[1] > 300 and img.std() > 5
 
     # the record beside the weights feeds the cards and `ado-warp models`
+    imported = {"GPU Y": {"device": "cuda:0", "date": "2026-12-15", "K": 2000, "H": 30, "graph": True,
+                          "median_ms": {"m1": 0.1, "m2": 0.2}, "impl": {"m1": "a", "m2": "b"}}}
+    (random_weights / "library.json").write_text(json.dumps({"rollout_benchmarks": imported}))
     record_library(rep, random_weights, command="test")
+    # the record keeps rollout latencies imported from benchmark runs (`ado-warp models --record-bench`)
+    assert json.loads((random_weights / "library.json").read_text())["rollout_benchmarks"] == imported
     cards = write_model_cards(random_weights)
     assert [c.name for c in cards] == ["m2.md", "m3.md"]
-    assert "rollout latency" in cards[0].read_text()
+    assert "rollout latency" in cards[0].read_text() and "GPU Y (cuda:0, 2026-12-15" in cards[0].read_text()
     entries = {e["name"]: e for e in library_entries(random_weights)}
     assert entries["m1"]["params"] == 0 and entries["m1"]["weights"] is None
     assert entries["m2"]["params"] == 10 * 64 + 64 + 64 * 64 + 64 + 64 * 5 + 5  # 5,189
@@ -195,6 +201,36 @@ def test_cli_eval_models_and_models(small_data, random_weights, tmp_path, capsys
     assert listing[0].split()[:3] == ["model", "rollout", "params"]
     body = {line.split()[0]: line for line in listing[2:]}
     assert "parallel" in body["m1"] and "sequential" in body["m3"] and "m2.npz" in body["m2"]
+
+
+def _bench_record(name, model, median_s, device_name="GPU X"):
+    return {"name": name, "stats": {"median": median_s},
+            "extra_info": {"device": "cuda:0", "device_name": device_name, "K": 2000, "H": 30, "model": model,
+                           "impl": f"warp-{model}-impl", "graph": True}}
+
+
+def test_record_bench_adds_device_latency_to_library_and_cards(random_weights, tmp_path, capsys):
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"datetime": "2026-12-15T01:38:17", "benchmarks": [
+        _bench_record("test_rollout_warp[cuda:0-m1-auto]", "m1", 62.6e-6),
+        _bench_record("test_rollout_warp[cuda:0-m2-auto]", "m2", 0.7183e-3),
+        _bench_record("test_rollout_warp[cuda:0-m3-auto]", "m3", 2.1625e-3),
+        _bench_record("test_rollout_warp[cuda:0-m2-fused-scalar]", "m2", 1.7e-3),  # not the auto path: ignored
+        _bench_record("test_rollout_torch[cuda:0-m2-eager]", "m2", 0.13),  # the peer: ignored
+    ]}))
+    assert cli_main(["models", "--weights-dir", str(random_weights), "--record-bench", str(bench)]) == 0
+    lib = json.loads((random_weights / "library.json").read_text())
+    rec = lib["rollout_benchmarks"]["GPU X"]
+    assert rec["median_ms"] == {"m1": 0.0626, "m2": 0.7183, "m3": 2.1625} and rec["date"] == "2026-12-15"
+    card = (random_weights / "m3.md").read_text()
+    assert "GPU X (cuda:0, 2026-12-15" in card and "M3 2.163 ms" in card and "M1 < M2 < M3: yes" in card
+    # bad input names the file
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json.*not a pytest-benchmark JSON"):
+        record_benchmark_latency(tmp_path / "bad.json", random_weights)
+    (tmp_path / "empty.json").write_text(json.dumps({"benchmarks": []}))
+    with pytest.raises(ValueError, match="holds no test_rollout_warp"):
+        record_benchmark_latency(tmp_path / "empty.json", random_weights)
 
 
 @pytest.mark.parametrize(
