@@ -1285,12 +1285,12 @@ def model_card(name: str, weights_dir: str | Path) -> str:
             f"This model's rollout latency: **{rec['latency_ms']:.2f} ms** (K = {ls['latency_samples']}, H = {ls['latency_horizon']}, "
             f"{rec['device']}).",
         ]
+    else:
+        lines.append("Not evaluated yet for this weights file: run `python scripts/eval_models.py --out runs/eval --record`.")
     bench = benchmark_latency_lines(lib)
     if bench:
         lines += ["", "Rollout latency of the library on other devices (`benchmarks/test_bench_models.py`, "
                   "recorded with `ado-warp models --record-bench FILE`):", "", *bench]
-    else:
-        lines.append("Not evaluated yet for this weights file: run `python scripts/eval_models.py --out runs/eval --record`.")
     lines += [
         "",
         "## Use and limits",

@@ -182,7 +182,13 @@ def test_evaluate_models_small_end_to_end(small_data, random_weights, tmp_path):
     assert json.loads((random_weights / "library.json").read_text())["rollout_benchmarks"] == imported
     cards = write_model_cards(random_weights)
     assert [c.name for c in cards] == ["m2.md", "m3.md"]
-    assert "rollout latency" in cards[0].read_text() and "GPU Y (cuda:0, 2026-12-15" in cards[0].read_text()
+    card = cards[0].read_text()
+    assert "rollout latency" in card and "GPU Y (cuda:0, 2026-12-15" in card and "Not evaluated yet" not in card
+    lib = json.loads((random_weights / "library.json").read_text())
+    del lib["rollout_benchmarks"]
+    (random_weights / "library.json").write_text(json.dumps(lib))
+    card = write_model_cards(random_weights)[0].read_text()
+    assert "rollout latency" in card and "other devices" not in card and "Not evaluated yet" not in card
     entries = {e["name"]: e for e in library_entries(random_weights)}
     assert entries["m1"]["params"] == 0 and entries["m1"]["weights"] is None
     assert entries["m2"]["params"] == 10 * 64 + 64 + 64 * 64 + 64 + 64 * 5 + 5  # 5,189
