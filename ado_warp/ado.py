@@ -1,41 +1,52 @@
 """Reactive Adaptive Dynamics Orchestration (paper Sec. IV-A): counterfactual replay of the recent
 driving through every model, competence learning and the per-cycle model choice.
 
-:class:`ReactiveADO` is a :class:`ado_warp.stack.ModelChooser`. Each control cycle
-(:meth:`ReactiveADO.choose`):
+:class:`ReactiveADO` is a :class:`ado_warp.stack.ModelChooser` with two calls per control cycle:
 
-1. **Counterfactual replay** of the models that are due (:meth:`ado_warp.orchestrator.Orchestrator.due`:
-   the active model every cycle, the others at ``ado.inactive_rate_hz``): the windows of
-   ``ado.window_steps`` model steps that end by the last record of the stack's
-   :class:`~ado_warp.history.History` and that this model has not yet been scored on (oldest
-   first; at most :attr:`ReactiveADO.max_windows`), all of one model in one ``rollout`` launch
-   (one start state per window), on the planner's current map; the discounted errors e by
-   :func:`ado_warp.kernels.competence.discounted_errors`; then
-   :meth:`~ado_warp.orchestrator.Orchestrator.update` (windows that do not fit or read a
-   flagged record are NaN there: skipped and counted). A model whose replay raises, or returns
-   non-finite states for a valid window, is logged and excluded for this cycle and its errors are
-   dropped: E and V stay as they were.
-2. **Selection**: :meth:`~ado_warp.orchestrator.Orchestrator.select` (J = alpha E + beta V +
-   gamma C, argmin, tie, overrun and exclusion rules).
+* :meth:`ReactiveADO.choose`, on the cycle's critical path (before the MPPI cycle): fold in the
+  replay errors that have come back (:meth:`~ado_warp.orchestrator.Orchestrator.update`) and
+  select (:meth:`~ado_warp.orchestrator.Orchestrator.select`: J = alpha E + beta V + gamma C,
+  argmin, tie, hysteresis, overrun and exclusion rules). Host NumPy only: no device work and no
+  synchronisation.
+* :meth:`ReactiveADO.after_cycle`, once the command is out (the stack calls it after the MPPI
+  cycle and the history append): the **counterfactual replay** of the models that are due
+  (:meth:`~ado_warp.orchestrator.Orchestrator.due`: the active model every cycle, the others at
+  ``ado.inactive_rate_hz``). The ``max_windows`` latest windows of ``ado.window_steps`` model steps
+  that end by the last record of the stack's :class:`~ado_warp.history.History` are gathered once
+  (one launch, shared by every model), and each due model replays them from the recorded start
+  states with the recorded commands on the planner's map
+  (:class:`ado_warp.replay.WindowScorer`: one ``rollout`` launch for all windows of a model, then
+  the discounted errors e). Of these, the windows the model has not been scored on yet (oldest
+  first) update its competence; windows that do not fit or read a flagged record are NaN there
+  (skipped and counted). A model whose replay raises, or returns non-finite states for a valid
+  window, is logged and excluded for the next selection, and its errors are dropped: E and V stay
+  as they were.
 
-The replays use model instances of their own (``replay_models``), never the planner's, so their
-scratch buffers and the planner's captured graphs stay apart. On CPU they run synchronously in
-:meth:`~ReactiveADO.choose`; on CUDA on a second Warp stream: the cycle only enqueues them (after
-the inputs are copied: windows gathered and the map snapshotted, which the main stream waits for
-on the device), and the next cycle reads the errors back (the replays of a few windows take far
-less than one control period). The CUDA path is written for the second stream but untested here.
+**Where the replays run.** On CPU synchronously inside :meth:`~ReactiveADO.after_cycle`. On CUDA
+on a second Warp stream, as captured graphs (one that snapshots the map and gathers the windows,
+one per model that replays and scores them and copies e to pinned host memory): the call only
+launches the graphs, and a later :meth:`~ReactiveADO.choose` reads the errors once the graphs'
+event has completed (queried, never waited for). While one batch is in flight no new one is
+launched (its models stay due), so the control cycle never waits for the replays. The main
+stream waits (on the device only) for the window gather and the map snapshot before its next
+history append and map update.
+
+**Timing.** A record of cycle c is appended after cycle c + 1's command, replayed right after,
+and its error reaches the selection at cycle c + 2 at the earliest: 40 ms at 50 Hz, against
+windows of 4.5 s.
 
 **Timings** (for the effective inference time, the paper's Table II): :attr:`ReactiveADO.own_time`
-is this cycle's orchestrator work [s] (history read, selection, bookkeeping) and
-:attr:`ReactiveADO.replay_time` the counterfactual work [s] (rollouts and errors; on CUDA the host
-time to enqueue them).
+is the critical-path orchestrator work of the cycle [s] (collect and select), :attr:`ReactiveADO.launch_time`
+the host work after the command [s] (due models, window bookkeeping, launches) and
+:attr:`ReactiveADO.replay_time` the counterfactual compute [s] (CPU: the replays' wall time; CUDA:
+the GPU time of the last batch collected, from timing events).
 
 **C.** With ``ado.latency_profile = "measured"`` call :meth:`ReactiveADO.calibrate` at start-up
 (every model's planner cycle timed on this device, the warm start restored afterwards); the
 stack's ``observe`` then updates the active model's C every cycle. With a profile C is its figure.
 
-Imports: numpy, warp, the orchestrator, the history, the kernels and the metrics (the stack's
-planner comes in through the stack object).
+Imports: numpy, warp, the orchestrator, the history, the replay scorer and the kernels layout (the
+stack's planner comes in through the stack object).
 """
 
 from __future__ import annotations
@@ -49,11 +60,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ado_warp.history import TIME_TOL
-from ado_warp.kernels import competence as ck
-from ado_warp.kernels.layout import NX
-from ado_warp.metrics import discount_weights
-from ado_warp.orchestrator import MEASURED, Orchestrator
+from ado_warp.history import TIME_TOL, Windows
+from ado_warp.kernels.layout import NU, NX
+from ado_warp.orchestrator import Orchestrator
+from ado_warp.replay import WindowScorer
 
 __all__ = ["CALIBRATION_CYCLES", "ReactiveADO", "ReplayResult"]
 
@@ -103,8 +113,8 @@ class ReactiveADO:
             with the model interface, one per library name (separate instances from the planner's).
         fixed: None (choose by J) or a model name that is always chosen; the replays of that model
             alone still run (the competence of a fixed-model run, e.g. ``--ado off``).
-        max_windows: the most windows replayed per model and cycle (default: the records of one
-            inactive-model period plus 8).
+        max_windows: windows gathered and replayed per launch (default: the records of one
+            inactive-model period plus 8, so an inactive model's new windows fit one launch).
         replay_terrain: the map the replays read (an object with ``heights`` and ``meta``, like
             :class:`~ado_warp.terrain.TerrainMap`); default the planner's map (what the robot knows).
 
@@ -131,30 +141,81 @@ class ReactiveADO:
         if isinstance(max_windows, bool) or not isinstance(max_windows, (int, np.integer)) or max_windows < 1:
             raise ValueError(f"max_windows = {max_windows!r}: expected an integer >= 1")
         self.max_windows = int(max_windows)
-        self.device = stack.history.device
-        self._weights = wp.array(discount_weights(self.n_steps, cfg.ado.lam), dtype=wp.float64, device=self.device)
-        self._last_t0 = {n: -math.inf for n in names}
+        h = stack.history
+        self.device = h.device
+        w, n, dev = self.max_windows, self.n_steps, self.device
+        self.scorers = {name: WindowScorer(models[name], w, n, cfg.ado.lam, device=dev) for name in names}
+        self._windows = Windows(
+            x0=wp.zeros((w, NX), dtype=wp.float32, device=dev),
+            controls=wp.zeros((w, n, NU), dtype=wp.float32, device=dev),
+            truth=wp.zeros((w, n, NX), dtype=wp.float32, device=dev),
+            xi=wp.zeros((w, h.xi_dim), dtype=wp.float32, device=dev),
+            t0=wp.zeros(w, dtype=wp.float64, device=dev),
+            valid=wp.zeros(w, dtype=wp.int32, device=dev),
+            has_xi=wp.zeros(w, dtype=wp.int32, device=dev),
+        )
+        self._last_t0 = {name: -math.inf for name in names}
         self.own_time = 0.0
+        self.launch_time = 0.0
         self.replay_time = 0.0
         self.results: list[ReplayResult] = []
         self.reason = ""
         self.active_errors: list[float] = []
         self.replay_failures = 0
-        self._async = self.device.is_cuda
+        self.launches = 0
+        self.deferred = 0
+        self._async = dev.is_cuda
+        self._inflight: list[tuple[str, int, bool, str]] = []
+        self._sync_results: list[ReplayResult] = []
+        m = len(names)
+        self._at_select = (np.full(m, math.nan), np.full(m, math.nan), np.full(m, math.nan), np.full(m, math.nan))
         if self._async:
-            self.stream = wp.Stream(self.device)
+            self.stream = wp.Stream(dev)
             self._snapshot = _MapSnapshot(self.terrain)
-            self._inputs_done = wp.Event(self.device)
-            self._done = wp.Event(self.device)
-            w, n = self.max_windows, self.n_steps
-            self._bufs = {}
-            for name in names:
-                self._bufs[name] = {
-                    "pred": wp.empty((w, n, NX), dtype=wp.float32, device=self.device),
-                    "e": wp.empty(w, dtype=wp.float64, device=self.device),
-                    "windows": None,
-                }
-            self._inflight: list[tuple[str, int, bool]] = []
+            self._inputs_done = wp.Event(dev)
+            self._start = wp.Event(dev, enable_timing=True)
+            self._done = wp.Event(dev, enable_timing=True)
+            self._valid_h = wp.zeros(w, dtype=wp.int32, device="cpu", pinned=True)
+            self._e_h = {name: wp.zeros(w, dtype=wp.float64, device="cpu", pinned=True) for name in names}
+            self._graphs: dict[str, object] = {}
+            self._capture()
+
+    # ------------------------------------------------------------------------------------------
+    def _gather(self) -> None:
+        """Snapshot the map (CUDA) and gather the latest windows (ending at the last record when the launch runs)."""
+        if self._async:
+            self._snapshot.copy_from(self.terrain)
+        self.stack.history.windows(self.n_steps, self.dt, self.max_windows, out=self._windows, check=False)
+
+    def _replay(self, name: str, rows: int):
+        win = self._windows
+        a = self.max_windows - rows
+        terrain = self._snapshot if self._async else self.terrain
+        return self.scorers[name].run(win.x0[a:], win.controls[a:], terrain, win.truth[a:])
+
+    def _capture(self) -> None:
+        """Capture the gather graph and one replay graph per model on the second stream (CUDA).
+
+        Each part runs once outside the capture first (module loads), on whatever the history holds.
+        """
+        with wp.ScopedStream(self.stream):
+            self._gather()
+            for name in self.models:
+                self._replay(name, self.max_windows)
+            wp.synchronize_stream(self.stream)
+            wp.capture_begin(stream=self.stream)
+            try:
+                self._gather()
+                wp.copy(self._valid_h, self._windows.valid)
+            finally:
+                self._graphs[""] = wp.capture_end(stream=self.stream)
+            for name in self.models:
+                wp.capture_begin(stream=self.stream)
+                try:
+                    _, e = self._replay(name, self.max_windows)
+                    wp.copy(self._e_h[name], e)
+                finally:
+                    self._graphs[name] = wp.capture_end(stream=self.stream)
 
     # ------------------------------------------------------------------------------------------
     def calibrate(self, state, cycles: int = CALIBRATION_CYCLES) -> dict[str, float]:
@@ -190,142 +251,150 @@ class ReactiveADO:
         self.orch.exclude(model, why)
 
     # ------------------------------------------------------------------------------------------
-    def _new_windows(self, name: str) -> tuple[int, float]:
-        """(count, end): windows of ``name`` not yet scored that end by the last record."""
-        h = self.stack.history
-        if h.size < 2:
-            return 0, math.nan
-        times = h.times()
-        end = float(times[-1])
-        starts = times[times + self.n_steps * self.dt <= end + TIME_TOL]
-        new = starts[starts > self._last_t0[name] + TIME_TOL]
-        if len(new) == 0:
-            return 0, end
-        count = min(len(new), self.max_windows)
-        self._last_t0[name] = float(new[-1])
-        return count, end
+    def _new_rows(self, name: str, t0: np.ndarray) -> int:
+        """How many of the latest windows (start times ``t0``, oldest first) ``name`` has not been scored on."""
+        new = int((t0 > self._last_t0[name] + TIME_TOL).sum())
+        if new:
+            self._last_t0[name] = float(t0[-1])
+        return new
 
-    def _score(self, name: str, count: int, pred_h: np.ndarray, valid_h: np.ndarray, e_h: np.ndarray,
-               active: bool) -> ReplayResult:
-        """Check a replay's predictions and fold its errors into the competence (host side)."""
-        bad = (valid_h == 1) & ~np.isfinite(pred_h.reshape(len(pred_h), -1)).all(axis=1)
+    def _latest_starts(self) -> np.ndarray:
+        """Start times [s] of the windows the next gather returns (host mirror of the history), oldest first."""
+        h = self.stack.history
+        times = h.times()
+        last = int(np.searchsorted(times, times[-1] - self.n_steps * self.dt + TIME_TOL, side="right")) - 1
+        idx = last - np.arange(self.max_windows)[::-1]
+        return times[idx[idx >= 0]]
+
+    def _score(self, name: str, rows: int, e_h: np.ndarray, valid_h: np.ndarray, active: bool) -> ReplayResult:
+        """Check a replay's errors (the newest ``rows`` windows) and fold them into the competence.
+
+        A valid window with a non-finite error means the model returned non-finite states: the
+        result names why and nothing is folded in (the model is excluded at the next selection)."""
+        e_h, valid_h = e_h[-rows:].copy(), valid_h[-rows:]
+        bad = (valid_h == 1) & ~np.isfinite(e_h)
         if bad.any():
-            why = f"replay returned non-finite states in {int(bad.sum())} of {len(bad)} valid windows"
-            self._fail(name, why)
-            return ReplayResult(name, e_h, active, why)
+            return self._failed(name, e_h, active,
+                                f"replay returned non-finite states in {int(bad.sum())} of {int((valid_h == 1).sum())} valid windows")
+        e_h[valid_h != 1] = math.nan
         self.orch.update(name, e_h)
         if active:
             self.active_errors.extend(float(x) for x in e_h if math.isfinite(x))
         return ReplayResult(name, e_h, active)
 
-    def _fail(self, name: str, why: str) -> None:
+    def _failed(self, name: str, errors: np.ndarray, active: bool, why: str) -> ReplayResult:
         self.replay_failures += 1
-        _log.warning("ado: %s: %s; excluded this cycle, competence unchanged", name, why)
-        self.orch.exclude(name, why)
+        _log.warning("ado: %s: %s; excluded at the next selection, competence unchanged", name, why)
+        return ReplayResult(name, errors, active, why)
 
-    def _replay_sync(self, name: str, active: bool) -> ReplayResult | None:
-        count, end = self._new_windows(name)
-        if count == 0:
-            return None
-        w = self.stack.history.windows(self.n_steps, self.dt, count, end=end)
-        pred = wp.empty((count, self.n_steps, NX), dtype=wp.float32, device=self.device)
-        e = wp.empty(count, dtype=wp.float64, device=self.device)
-        try:
-            self.models[name].rollout(w.x0, w.controls, self.terrain, pred)
-            ck.discounted_errors(pred, w.truth, self._weights, e)
-            pred_h, e_h = pred.numpy(), e.numpy()
-        except Exception as ex:  # a model that raises must not stop the control cycle
-            why = f"replay raised {type(ex).__name__}: {ex}"
-            self._fail(name, why)
-            return ReplayResult(name, np.full(count, math.nan), active, why)
-        return self._score(name, count, pred_h, w.valid.numpy(), e_h, active)
-
-    def _collect_async(self) -> list[ReplayResult]:
-        """Read back the replays enqueued last cycle (CUDA)."""
+    def _collect(self) -> list[ReplayResult]:
+        """The results of the batch launched earlier once its event has completed (CUDA; never waits)."""
+        if not self._inflight or not self._done.is_complete:
+            return []
+        valid_h = self._valid_h.numpy()
         out = []
-        if not self._inflight:
-            return out
-        wp.synchronize_event(self._done)
-        for name, count, active in self._inflight:
-            b = self._bufs[name]
-            with wp.ScopedStream(self.stream):
-                pred_h, e_h, valid_h = b["pred"].numpy(), b["e"].numpy(), b["windows"].valid.numpy()
-            if b.get("error"):
-                out.append(ReplayResult(name, np.full(count, math.nan), active, b["error"]))
-                self._fail(name, b["error"])
-                continue
-            out.append(self._score(name, count, pred_h[-count:], valid_h[-count:], e_h[-count:], active))
+        for name, rows, active, error in self._inflight:
+            if error:
+                out.append(self._failed(name, np.full(rows, math.nan), active, error))
+            else:
+                out.append(self._score(name, rows, self._e_h[name].numpy(), valid_h, active))
+        self.replay_time = wp.get_event_elapsed_time(self._start, self._done, synchronize=False) * 1e-3
         self._inflight = []
         return out
 
-    def _launch_async(self, due: list[str], active: str | None) -> None:
-        """Enqueue the replays of the due models on the second stream (CUDA)."""
-        jobs = [(n, *self._new_windows(n)) for n in due]
-        jobs = [(n, c, end) for n, c, end in jobs if c > 0]
-        if not jobs:
-            return
-        main = wp.get_stream(self.device)
-        h, w = self.stack.history, self.max_windows
-        with wp.ScopedStream(self.stream):
-            self.stream.wait_stream(main)  # the history append and the map update of this cycle
-            self._snapshot.copy_from(self.terrain)
-            for name, count, end in jobs:
-                b = self._bufs[name]
-                b["windows"] = h.windows(self.n_steps, self.dt, w, end=end, out=b["windows"])
-            self.stream.record_event(self._inputs_done)
-        main.wait_event(self._inputs_done)  # the next append and map update wait on the device only
-        with wp.ScopedStream(self.stream):
-            for name, count, end in jobs:
-                b = self._bufs[name]
-                b["error"] = ""
-                try:
-                    self.models[name].rollout(b["windows"].x0, b["windows"].controls, self._snapshot, b["pred"])
-                    ck.discounted_errors(b["pred"], b["windows"].truth, self._weights, b["e"])
-                except Exception as ex:
-                    b["error"] = f"replay raised {type(ex).__name__}: {ex}"
-                self._inflight.append((name, count, name == active))
-            self.stream.record_event(self._done)
-
     # ------------------------------------------------------------------------------------------
     def choose(self, t: float, state) -> str:
-        """Replay the due models, update the competence and choose the model of this cycle."""
+        """Fold in the replay errors that have come back and choose the model of this cycle."""
         t0 = time.perf_counter()
         self.orch.begin_cycle()
-        active = self.orch.active if self.fixed is None else self.fixed
+        results = self._collect() if self._async else self._sync_results
+        self._sync_results = []
+        for r in results:
+            if r.excluded:
+                self.orch.exclude(r.model, r.excluded)
+        self.results = results
+        if self.fixed is not None:
+            name, self.reason = self.fixed, "fixed model"
+            self.orch.active = name
+            J = np.full(len(self.orch.models), math.nan)
+        else:
+            name, self.reason = self.orch.select()
+            J = self.orch.last_scores
+        self._at_select = (J, self.orch.E[:, 0].copy(), self.orch.V[:, 0].copy(), self.orch.C.copy())
+        self.own_time = time.perf_counter() - t0
+        return name
+
+    def after_cycle(self, t: float) -> None:
+        """Replay the due models on the history (call once the cycle's command is out; see the module docstring)."""
+        t0 = time.perf_counter()
+        self.launch_time = 0.0
         h = self.stack.history
-        fits = h.size >= 2 and h.times()[-1] - h.times()[0] >= self.n_steps * self.dt - TIME_TOL
-        if not fits:
-            due = []  # no window fits the history yet: nothing to replay, and no model booked as evaluated
-        elif self.fixed is not None:
+        if h.size < 2 or h.times()[-1] - h.times()[0] < self.n_steps * self.dt - TIME_TOL:
+            return  # no window fits the history yet: nothing to replay, and no model booked as evaluated
+        if self._async and self._inflight:
+            self.deferred += 1  # the last batch is still running: its models stay due
+            self.launch_time = time.perf_counter() - t0
+            return
+        active = self.orch.active if self.fixed is None else self.fixed
+        if self.fixed is not None:
             due = [self.fixed]
         elif active is None:
             due = list(self.orch.models)  # no model in control yet: every model is due
             self.orch.due(t)
         else:
             due = self.orch.due(t, active=active)
-        r0 = time.perf_counter()
+        starts = self._latest_starts()
+        jobs = [(name, self._new_rows(name, starts)) for name in due]
+        jobs = [(name, rows) for name, rows in jobs if rows > 0]
+        if not jobs:
+            self.launch_time = time.perf_counter() - t0
+            return
+        self.launches += 1
         if self._async:
-            results = self._collect_async()
-            self._launch_async(due, active)
+            self._launch(jobs, active)
+            self.launch_time = time.perf_counter() - t0
         else:
-            results = [r for r in (self._replay_sync(n, n == active) for n in due) if r is not None]
-        r1 = time.perf_counter()
-        self.results = results
-        if self.fixed is not None:
-            name, self.reason = self.fixed, "fixed model"
-            self.orch.active = name
-        else:
-            name, self.reason = self.orch.select()
-        t1 = time.perf_counter()
-        self.replay_time = r1 - r0
-        self.own_time = (t1 - t0) - self.replay_time
-        return name
+            self._sync_results = self._run_sync(jobs, active)
+            self.replay_time = time.perf_counter() - t0
+            self.launch_time = 0.0
+
+    def _run_sync(self, jobs, active) -> list[ReplayResult]:
+        self._gather()
+        valid_h = self._windows.valid.numpy()
+        out = []
+        for name, rows in jobs:
+            try:
+                _, e = self._replay(name, rows)
+                e_h = e.numpy()
+            except Exception as ex:  # a model that raises must not stop the control cycle
+                out.append(self._failed(name, np.full(rows, math.nan), name == active,
+                                        f"replay raised {type(ex).__name__}: {ex}"))
+                continue
+            out.append(self._score(name, rows, e_h, valid_h, name == active))
+        return out
+
+    def _launch(self, jobs, active) -> None:
+        """Launch the gather graph and the due models' replay graphs on the second stream (CUDA)."""
+        main = wp.get_stream(self.device)
+        self.stream.wait_stream(main)  # this cycle's history append and map update
+        self.stream.record_event(self._start)
+        wp.capture_launch(self._graphs[""], stream=self.stream)
+        self.stream.record_event(self._inputs_done)
+        main.wait_event(self._inputs_done)  # the next append and map update wait on the device only
+        for name, rows in jobs:
+            error = ""
+            try:
+                wp.capture_launch(self._graphs[name], stream=self.stream)
+            except Exception as ex:
+                error = f"replay raised {type(ex).__name__}: {ex}"
+            self._inflight.append((name, rows, name == active, error))
+        self.stream.record_event(self._done)
 
     def snapshot(self) -> dict:
-        """J, E, V, C of every model (host copies, JSON-ready), the choice and its reason."""
-        comp = self.orch.competence()
+        """J, E, V, C of every model as the last :meth:`choose` saw them (JSON-ready), the choice,
+        its reason, the windows replayed since and the models excluded."""
         names = list(self.orch.models)
-        J = self.orch.scores() if self.fixed is None else np.full(len(names), math.nan)
+        J, E, V, C = self._at_select
 
         def f(x):
             x = float(x)
@@ -335,9 +404,9 @@ class ReactiveADO:
             "active": self.orch.active,
             "reason": self.reason,
             "J": {n: f(J[i]) for i, n in enumerate(names)},
-            "E": {n: f(comp["E"][i, 0]) for i, n in enumerate(names)},
-            "V": {n: f(comp["V"][i, 0]) for i, n in enumerate(names)},
-            "C": {n: f(comp["C"][i]) for i, n in enumerate(names)},
+            "E": {n: f(E[i]) for i, n in enumerate(names)},
+            "V": {n: f(V[i]) for i, n in enumerate(names)},
+            "C": {n: f(C[i]) for i, n in enumerate(names)},
             "replayed": {r.model: len(r.errors) for r in self.results},
             "excluded": self.orch.excluded,
         }

@@ -121,9 +121,11 @@ def _append_kernel(
     model: int,
     flags: int,
     xi_dim: int,
+    size_after: int,
     # In:
     stage: wp.array(dtype=wp.float32),
     # Out:
+    ring_out: wp.array(dtype=wp.int32),
     t_out: wp.array(dtype=wp.float64),
     state_out: wp.array2d(dtype=wp.float32),
     command_out: wp.array2d(dtype=wp.float32),
@@ -132,17 +134,22 @@ def _append_kernel(
     flag_out: wp.array(dtype=wp.int32),
     xi_out: wp.array2d(dtype=wp.float32),
 ):
-    """Write one staged record (state, command, latency, xi) into ring slot ``slot``."""
+    """Write the record staged in row ``slot`` of ``stage`` (state, command, latency, xi) into ring
+    slot ``slot``, and the ring's head and size after it into ``ring_out``."""
+    n = NX + NU + 1 + xi_dim
+    row = slot * n
     t_out[slot] = time
     for i in range(NX):
-        state_out[slot, i] = stage[i]
+        state_out[slot, i] = stage[row + i]
     for i in range(NU):
-        command_out[slot, i] = stage[NX + i]
-    latency_out[slot] = stage[NX + NU]
+        command_out[slot, i] = stage[row + NX + i]
+    latency_out[slot] = stage[row + NX + NU]
     for i in range(xi_dim):
-        xi_out[slot, i] = stage[NX + NU + 1 + i]
+        xi_out[slot, i] = stage[row + NX + NU + 1 + i]
     model_out[slot] = wp.int32(model)
     flag_out[slot] = wp.int32(flags)
+    ring_out[0] = (slot + 1) % t_out.shape[0]
+    ring_out[1] = size_after
 
 
 @wp.kernel
@@ -152,10 +159,8 @@ def _windows_kernel(
     dt: wp.float64,
     stride: int,
     t_end: wp.float64,
-    start: int,
-    size: int,
-    cap: int,
     # In:
+    ring: wp.array(dtype=wp.int32),
     t: wp.array(dtype=wp.float64),
     state: wp.array2d(dtype=wp.float32),
     command: wp.array2d(dtype=wp.float32),
@@ -170,12 +175,24 @@ def _windows_kernel(
     valid_out: wp.array(dtype=wp.int32),
     has_xi_out: wp.array(dtype=wp.int32),
 ):
-    """One thread per window w (0 = oldest): gather x0, time-averaged commands and boundary states."""
+    """One thread per window w (0 = oldest): gather x0, time-averaged commands and boundary states.
+
+    The ring's head and size come from ``ring`` (written by the append kernel), so a captured
+    launch reads the history as it is when the graph runs; ``t_end`` NaN means the last record's time.
+    """
     w = wp.tid()
     count = x0_out.shape[0]
     nan = wp.float32(wp.nan)
+    cap = t.shape[0]
+    size = ring[1]
+    start = (ring[0] - size + cap) % cap
+    end = t_end
+    if wp.isnan(end):
+        end = t[(ring[0] - 1 + cap) % cap]
     span = dt * wp.float64(n_steps)
-    last = _last_at_or_before(t, start, size, cap, t_end - span)
+    last = int(-1)
+    if size > 0:
+        last = _last_at_or_before(t, start, size, cap, end - span)
     s = last - (count - 1 - w) * stride
     ok = int(1)
     if last < 0 or s < 0:
@@ -321,11 +338,14 @@ class History:
         self.latency = wp.zeros(cap, dtype=wp.float32, device=dev)
         self.xi = wp.zeros((cap, self.xi_dim), dtype=wp.float32, device=dev)
         self.flag = wp.zeros(cap, dtype=wp.int32, device=dev)
-        n_stage = NX + NU + 1 + self.xi_dim
-        # staging row: written on the host, copied to the device (one copy + one launch per append)
-        self._stage_cpu = wp.zeros(n_stage, dtype=wp.float32, device="cpu")
-        self._stage_host = self._stage_cpu.numpy()  # shares the CPU array's memory
-        self._stage = self._stage_cpu if dev.is_cpu else wp.zeros(n_stage, dtype=wp.float32, device=dev)
+        self._ring = wp.zeros(2, dtype=wp.int32, device=dev)  # head, size on the device (for captured windows)
+        self._n_stage = NX + NU + 1 + self.xi_dim
+        # staging rows, one per ring slot: written on the host; on CUDA in pinned memory, copied to
+        # the device asynchronously (one copy + one launch per append, no host synchronisation)
+        n = cap * self._n_stage
+        self._stage_cpu = wp.zeros(n, dtype=wp.float32, device="cpu", pinned=dev.is_cuda)
+        self._stage_host = self._stage_cpu.numpy().reshape(cap, self._n_stage)  # shares the array's memory
+        self._stage = self._stage_cpu if dev.is_cpu else wp.zeros(n, dtype=wp.float32, device=dev)
         self._times = np.zeros(cap, dtype=np.float64)  # host mirror of t (one float per append)
         self._head = 0  # next slot to write
         self.size = 0
@@ -336,6 +356,7 @@ class History:
     def clear(self) -> None:
         """Forget every record (e.g. at an episode reset, where the state jumps)."""
         self._head, self.size = 0, 0
+        self._ring.zero_()
 
     @property
     def start(self) -> int:
@@ -389,7 +410,11 @@ class History:
             flags |= FLAG_COMMAND
         if not math.isfinite(latency) or latency < 0.0:
             flags |= FLAG_LATENCY
-        stage = self._stage_host
+        slot = self._head
+        if self._stage is not self._stage_cpu and slot == 0 and self.appended:
+            # the ring wrapped: the copy out of this staging row (capacity appends ago) must be done
+            wp.synchronize_stream(wp.get_stream(self.device))
+        stage = self._stage_host[slot]
         stage[:NX] = state
         stage[NX : NX + NU] = command
         stage[NX + NU] = latency
@@ -408,19 +433,20 @@ class History:
             if self.flagged == 1 or self.flagged % 1000 == 0:
                 _log.warning("history: record at t = %.3f s has non-finite entries (flags %d); %d flagged so far",
                              t, flags, self.flagged)
-        slot = self._head
+        size_after = min(self.size + 1, self.capacity)
         if self._stage is not self._stage_cpu:
-            wp.copy(self._stage, self._stage_cpu)  # pageable host memory: the copy is done on return
+            n = self._n_stage
+            wp.copy(self._stage, self._stage_cpu, dest_offset=slot * n, src_offset=slot * n, count=n)
         wp.launch(
             _append_kernel,
             dim=1,
-            inputs=[slot, wp.float64(t), int(model_index), flags, self.xi_dim, self._stage],
-            outputs=[self.t, self.state, self.command, self.model, self.latency, self.flag, self.xi],
+            inputs=[slot, wp.float64(t), int(model_index), flags, self.xi_dim, size_after, self._stage],
+            outputs=[self._ring, self.t, self.state, self.command, self.model, self.latency, self.flag, self.xi],
             device=self.device,
         )
         self._times[slot] = t
         self._head = (slot + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.size = size_after
         self.appended += 1
         return flags
 
@@ -452,16 +478,21 @@ class History:
         return 0 if last < 0 else last // int(stride) + 1
 
     def windows(self, n_steps: int, dt: float, count: int, *, end: float | None = None, stride: int = 1,
-                out: Windows | None = None) -> Windows:
+                out: Windows | None = None, check: bool = True) -> Windows:
         """The ``count`` latest windows of ``n_steps`` model steps of ``dt``, oldest first (see the module docstring).
 
         Args:
             n_steps: N, model steps per window.
             dt: model step [s] (0.15 s).
             count: W, windows wanted; those that do not fit the history are returned invalid.
-            end: no window ends after this time [s]; default the last record's time.
+            end: no window ends after this time [s]; default the last record's time when the
+                kernel runs (read on the device, so a launch captured in a CUDA graph gathers the
+                latest windows each time the graph is replayed).
             stride: records between consecutive window starts (1 = every cycle).
             out: windows of the same (W, N, xi_dim) to fill instead of allocating new arrays.
+            check: False skips the host-side checks of the recorded span (``end`` must be None):
+                for a launch captured in a CUDA graph before the history holds a window; windows
+                that do not fit come back invalid.
 
         Returns:
             :class:`Windows` on the history's device (check ``valid``; :meth:`available` counts them).
@@ -469,7 +500,11 @@ class History:
         Raises:
             ValueError: a bad argument, ``end`` outside the recorded span, or fewer than 2 records.
         """
-        n_steps, dt, end = self._check_window_args(n_steps, dt, end)
+        latest = end is None
+        if check:
+            n_steps, dt, end = self._check_window_args(n_steps, dt, end)
+        elif not latest:
+            raise ValueError("windows(check=False) gathers the latest windows only: end must be None")
         if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
             raise ValueError(f"count = {count!r}: expected an integer >= 1 (windows)")
         if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
@@ -495,7 +530,7 @@ class History:
         wp.launch(
             _windows_kernel,
             dim=w,
-            inputs=[n_steps, wp.float64(dt), int(stride), wp.float64(end), self.start, self.size, self.capacity,
+            inputs=[n_steps, wp.float64(dt), int(stride), wp.float64(math.nan if latest else end), self._ring,
                     self.t, self.state, self.command, self.flag, self.xi],
             outputs=[out.x0, out.controls, out.truth, out.xi, out.t0, out.valid, out.has_xi],
             device=dev,

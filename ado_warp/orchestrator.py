@@ -40,9 +40,12 @@ excluded too, the fastest model not excluded). Every replacement is logged with 
 Competence is saved to and loaded from a plain JSON file (:meth:`Orchestrator.save`,
 :meth:`Orchestrator.load`), checked against the model library on load.
 
-E, V, C and the evidence live in float64 Warp arrays on the orchestrator's device; the EMA, the
-errors and the scores are the kernels of :mod:`ado_warp.kernels.competence` (tested against the
-NumPy float64 reference :mod:`ado_warp.metrics` and hand-computed values).
+E, V, C and the evidence are float64 NumPy arrays on the host: an M x K table (3 models, a
+handful of clusters) that the selection reads every cycle. Keeping it on the host costs a few
+microseconds of NumPy per cycle and no device synchronisation; the replay errors it folds in come
+back from the device anyway (:class:`ado_warp.ado.ReactiveADO`), and the errors themselves are the
+Warp kernel :func:`ado_warp.kernels.competence.discounted_errors` (tested against the NumPy float64
+reference :mod:`ado_warp.metrics`); the EMA and the score are tested against hand-computed values.
 """
 
 from __future__ import annotations
@@ -57,7 +60,6 @@ import numpy as np
 import warp as wp
 
 from ado_warp.config import AdoConfig
-from ado_warp.kernels import competence as ck
 
 __all__ = [
     "LATENCY_PROFILES",
@@ -94,29 +96,18 @@ class NoModelAvailable(RuntimeError):
     """Every model of the library is excluded this cycle (the stack must stop the robot)."""
 
 
-def _discounted_errors(pred, truth, lam: float) -> np.ndarray:
-    """The paper's discounted error e per window: pred, truth (W, N, NX) -> e (W,) float64.
-
-    Runs :func:`ado_warp.kernels.competence.discounted_errors` on the arrays' device (NumPy input on
-    the CPU). Non-finite predictions or truths give NaN (skipped by the update).
-    """
-    from ado_warp.metrics import discount_weights
-
-    if not isinstance(pred, wp.array):
-        pred = wp.array(np.asarray(pred, np.float32), dtype=wp.float32, device="cpu")
-    dev = pred.device
-    if not isinstance(truth, wp.array) or truth.device != dev:
-        truth = wp.array(np.asarray(_host(truth), np.float32), dtype=wp.float32, device=dev)
-    if pred.ndim != 3 or tuple(pred.shape) != tuple(truth.shape):
-        raise ValueError(f"pred {tuple(pred.shape)} and truth {tuple(truth.shape)} must both be (W, N, NX)")
-    n = pred.shape[1]
-    e = wp.zeros(pred.shape[0], dtype=wp.float64, device=dev)
-    ck.discounted_errors(pred, truth, wp.array(discount_weights(n, lam), dtype=wp.float64, device=dev), e)
-    return e.numpy()
-
-
 def _host(a) -> np.ndarray:
     return a.numpy() if isinstance(a, wp.array) else np.asarray(a)
+
+
+def _check_weights(alpha: float, beta: float, gamma: float) -> tuple[float, float, float]:
+    out = []
+    for name, v in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
+        v = float(v)
+        if not (v >= 0.0 and math.isfinite(v)):
+            raise ValueError(f"ado.{name} = {v}: a score weight must be finite and at least 0")
+        out.append(v)
+    return tuple(out)
 
 
 class Orchestrator:
@@ -126,29 +117,29 @@ class Orchestrator:
         models: model names in library order (the first is the fallback M1).
         cfg: the ``[ado]`` settings.
         clusters: K, terrain clusters of the competence map (1 = reactive form).
-        E: error EMA [m + rad], Warp array (M, K), float64.
-        V: variance EMA [(m + rad)^2], Warp array (M, K), float64.
-        evidence: summed responsibilities of the windows that updated each (model, cluster), Warp
-            array (M, K), float64 (the window count for K = 1).
-        C: inference time used in J [ms] (profile or measured), Warp array (M,), float64 (NaN = unknown).
-        measured_ms: EMA of this device's timings [ms], (M,) float64 (NaN before the first), host.
-        latency_counts: timings recorded per model, (M,) int64, host.
-        skipped: windows skipped per model (non-finite error or responsibilities), (M,) int64 (host copy).
-        latency_skipped: timings skipped per model (non-finite or negative), (M,) int64, host.
+        E: error EMA [m + rad], (M, K) float64.
+        V: variance EMA [(m + rad)^2], (M, K) float64.
+        evidence: summed responsibilities of the windows that updated each (model, cluster),
+            (M, K) float64 (the window count for K = 1).
+        C: inference time used in J [ms] (profile or measured), (M,) float64 (NaN = unknown).
+        measured_ms: EMA of this device's timings [ms], (M,) float64 (NaN before the first).
+        latency_counts: timings recorded per model, (M,) int64.
+        skipped: windows skipped per model (non-finite error or responsibilities), (M,) int64.
+        latency_skipped: timings skipped per model (non-finite or negative), (M,) int64.
         active: the model chosen by the last :meth:`select` (None before).
+        last_scores: J of every model at the last :meth:`select`, (M,) float64 (NaN before).
 
     Args:
         models: model names, library order, unique; the first is the fallback.
         cfg: the ``[ado]`` section (default settings if None).
         clusters: K >= 1.
-        device: Warp device of the arrays; None = Warp's default.
 
     Raises:
         ValueError: empty or repeated model names, a bad K, an unknown latency profile or one that
             lacks a model of the library.
     """
 
-    def __init__(self, models: Sequence[str], cfg: AdoConfig | None = None, *, clusters: int = 1, device=None):
+    def __init__(self, models: Sequence[str], cfg: AdoConfig | None = None, *, clusters: int = 1):
         models = tuple(models)
         if not models or not all(isinstance(m, str) and m for m in models):
             raise ValueError(f"models = {list(models)!r}: expected a non-empty list of model names")
@@ -166,22 +157,20 @@ class Orchestrator:
                 raise ValueError(f"ado.latency_profile = {prof!r} has no latency for model(s) {missing}; "
                                  f"it covers {sorted(LATENCY_PROFILES[prof])}")
         self.models, self.clusters = models, int(clusters)
-        self.device = wp.get_device(device)
-        m, k, dev = len(models), self.clusters, self.device
-        self.E = wp.array(np.full((m, k), self.cfg.initial_error), dtype=wp.float64, device=dev)
-        self.V = wp.array(np.full((m, k), self.cfg.initial_variance), dtype=wp.float64, device=dev)
-        self.evidence = wp.zeros((m, k), dtype=wp.float64, device=dev)
-        self._skipped = wp.zeros(m, dtype=wp.int32, device=dev)
-        self._J = wp.zeros(m, dtype=wp.float64, device=dev)
-        self._p_future = wp.zeros(k, dtype=wp.float64, device=dev)
-        self._weights = ck.score_weights(self.cfg.alpha, self.cfg.beta, self.cfg.gamma)
+        m, k = len(models), self.clusters
+        self.E = np.full((m, k), float(self.cfg.initial_error))
+        self.V = np.full((m, k), float(self.cfg.initial_variance))
+        self.evidence = np.zeros((m, k))
+        self.skipped = np.zeros(m, np.int64)
+        self._weights = _check_weights(self.cfg.alpha, self.cfg.beta, self.cfg.gamma)
         c0 = [LATENCY_PROFILES[prof][n] for n in models] if prof != MEASURED else [math.nan] * m
-        self.C = wp.array(np.array(c0, np.float64), dtype=wp.float64, device=dev)
+        self.C = np.array(c0, np.float64)
         self.measured_ms = np.full(m, math.nan)
         self.latency_counts = np.zeros(m, np.int64)
         self.latency_skipped = np.zeros(m, np.int64)
         self.active: str | None = None
         self.last_reason = ""
+        self.last_scores = np.full(m, math.nan)
         self._excluded: dict[str, str] = {}
         self._last_eval = np.full(m, -math.inf)
 
@@ -193,15 +182,9 @@ class Orchestrator:
         except ValueError:
             raise ValueError(f"model {model!r} is not in the library {list(self.models)}") from None
 
-    @property
-    def skipped(self) -> np.ndarray:
-        """Windows skipped per model (non-finite error or responsibilities), (M,) int64."""
-        return self._skipped.numpy().astype(np.int64)
-
     def competence(self) -> dict[str, np.ndarray]:
-        """Host copies: ``E``, ``V`` (M, K), ``evidence`` (M, K), ``C`` (M,)."""
-        return {"E": self.E.numpy().copy(), "V": self.V.numpy().copy(), "evidence": self.evidence.numpy().copy(),
-                "C": self.C.numpy().copy()}
+        """Copies: ``E``, ``V`` (M, K), ``evidence`` (M, K), ``C`` (M,)."""
+        return {"E": self.E.copy(), "V": self.V.copy(), "evidence": self.evidence.copy(), "C": self.C.copy()}
 
     # ------------------------------------------------------------------------------------------
     def update(self, model: str, errors, weights=None) -> int:
@@ -234,34 +217,21 @@ class Orchestrator:
             if fin.size and (fin.min() < 0.0 or fin.max() > 1.0 + 1e-6):
                 raise ValueError(f"weights must lie in [0, 1] (responsibilities P(k|xi)); got [{fin.min()}, {fin.max()}]")
         ok = np.isfinite(e) & np.isfinite(p).all(axis=1)
-        n_bad = int((~ok).sum())
+        n_bad = len(e) - int(ok.sum())
         if n_bad:
+            # a window with non-finite responsibilities is refused whole, like a non-finite error
             _log.info("orchestrator: %s: %d of %d windows skipped (non-finite error or responsibilities)",
                       model, n_bad, len(e))
-        if len(e) == 0:
-            return 0
-        # a window with non-finite responsibilities is refused whole: its error goes in as NaN
-        e = np.where(ok, e, np.nan)
-        dev = self.device
-        ck.ema_update(self.cfg.eta, wp.array(e[None, :], dtype=wp.float64, device=dev),
-                      wp.array(np.where(np.isfinite(p), p, 0.0), dtype=wp.float64, device=dev),
-                      self.E[i : i + 1], self.V[i : i + 1], self.evidence[i : i + 1], self._skipped[i : i + 1])
+            self.skipped[i] += n_bad
+        eta = self.cfg.eta
+        mean, var, ev = self.E[i], self.V[i], self.evidence[i]  # views: updated in place
+        for w in np.flatnonzero(ok):
+            a = np.minimum(eta * p[w], 1.0)  # g = eta P(k | xi) in [0, 1]: E stays a convex combination
+            mean += a * (e[w] - mean)  # Eq. 1: (1 - g) E + g e
+            var *= 1.0 - a  # Eq. 2 with E after Eq. 1: (1 - g) V + g (e - E)^2
+            var += a * (e[w] - mean) ** 2
+            ev += p[w]
         return int(ok.sum())
-
-    def update_from_predictions(self, model: str, pred, truth, weights=None) -> int:
-        """Discounted errors of predicted windows against the truth, then :meth:`update`.
-
-        Args:
-            model: the model that produced ``pred``.
-            pred: its predictions, (W, N, NX) (Warp or NumPy array).
-            truth: the recorded states, (W, N, NX) (e.g. :meth:`ado_warp.history.History.windows`).
-            weights: see :meth:`update`.
-
-        Returns:
-            Windows applied.
-        """
-        e = _discounted_errors(pred, truth, self.cfg.lam)
-        return self.update(model, e, weights)
 
     def record_latency(self, model: str, ms: float) -> None:
         """One timing [ms] of a model's cycle on this device: the first sets its EMA, later ones update it.
@@ -285,9 +255,7 @@ class Orchestrator:
             self.measured_ms[i] = (1.0 - a) * self.measured_ms[i] + a * ms
         self.latency_counts[i] += 1
         if self.cfg.latency_profile == MEASURED:
-            c = self.C.numpy().copy()
-            c[i] = self.measured_ms[i]
-            self.C.assign(c)
+            self.C[i] = self.measured_ms[i]
 
     # ------------------------------------------------------------------------------------------
     def _p(self, p_future) -> np.ndarray:
@@ -308,9 +276,8 @@ class Orchestrator:
             p_future: P(k | xi_future), (K,), normalised here; None = uniform (reactive for K = 1).
         """
         p = self._p(p_future)
-        self._p_future.assign(p)
-        ck.scores(self._weights, self.E, self.V, self.C, self._p_future, self._J)
-        return self._J.numpy().copy()
+        alpha, beta, gamma = self._weights
+        return (alpha * self.E + beta * self.V + gamma * self.C[:, None]) @ p
 
     def begin_cycle(self) -> None:
         """Start a control cycle: the exclusions of the previous one are lifted."""
@@ -341,7 +308,8 @@ class Orchestrator:
             NoModelAvailable: every model is excluded this cycle.
         """
         J = self.scores(p_future)
-        C = self.C.numpy().copy()
+        self.last_scores = J
+        C = self.C
         unknown = [self.models[i] for i in range(len(C)) if not math.isfinite(C[i])]
         if unknown:
             raise RuntimeError(f"no inference time for model(s) {unknown}: time each captured cycle at start-up "
@@ -426,7 +394,7 @@ class Orchestrator:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, models: Sequence[str], cfg: AdoConfig | None = None, *, device=None) -> Orchestrator:
+    def load(cls, path: str | Path, models: Sequence[str], cfg: AdoConfig | None = None) -> Orchestrator:
         """An orchestrator whose E, V and evidence come from a competence file (prior knowledge).
 
         The file's models must be the library's (any order; rows are put in library order), and
@@ -467,7 +435,7 @@ class Orchestrator:
         k = data["clusters"]
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise bad(f"field 'clusters' = {k!r}: expected an integer >= 1")
-        orch = cls(models, cfg, clusters=k, device=device)
+        orch = cls(models, cfg, clusters=k)
         for key, want in (("lam", orch.cfg.lam), ("window_steps", orch.cfg.window_steps)):
             got = data[key]
             if isinstance(got, bool) or not isinstance(got, (int, float)) or not math.isclose(float(got), float(want), rel_tol=1e-12):
@@ -484,7 +452,7 @@ class Orchestrator:
             if not np.isfinite(a).all() or (a < 0).any():
                 raise bad(f"field {key!r} holds non-finite or negative values")
             arrays[key] = a[order]
-        orch.E.assign(arrays["E"])
-        orch.V.assign(arrays["V"])
-        orch.evidence.assign(arrays["evidence"])
+        orch.E[:] = arrays["E"]
+        orch.V[:] = arrays["V"]
+        orch.evidence[:] = arrays["evidence"]
         return orch

@@ -46,6 +46,7 @@ __all__ = [
     "LATENCY_REPEATS",
     "MAP_SOURCES",
     "REPLAY_CHUNK",
+    "WindowScorer",
     "WindowSet",
     "course_infos",
     "collect_windows",
@@ -332,6 +333,73 @@ def camera_terrain(camera, cfg_map, vehicle, *, device=None):
     return m
 
 
+class WindowScorer:
+    """Roll recorded windows out through one model and score them, into buffers allocated once.
+
+    The one replay-and-score step of the project: the orchestrator's counterfactual replay
+    (:class:`ado_warp.ado.ReactiveADO`, on CUDA captured in a graph), the offline sweep
+    (:func:`ado_warp.sweep.replay_errors`) and the evaluation (:func:`replay`) call it. Each
+    :meth:`run` is ``model.rollout`` from one start state per window with the recorded commands
+    (the runtime Warp path) and, given the recorded states, the paper's discounted error e per
+    window (:func:`ado_warp.kernels.competence.discounted_errors`, lambda weights from
+    :func:`ado_warp.metrics.discount_weights`). It launches on the current stream and neither
+    allocates nor synchronises, so it can be captured.
+
+    Args:
+        model: a Warp dynamics model (:class:`ado_warp.models.base.DynamicsModel`).
+        capacity: the most windows per call (W).
+        n_steps: N, model steps per window.
+        lam: lambda, the discount per step of e.
+        device: Warp device (default: Warp's default).
+
+    Attributes:
+        pred: predicted states (capacity, N, NX), float32; ``pred[:rows]`` after a call of ``rows``.
+        e: discounted error per window [m + rad], (capacity,), float64 (NaN: a non-finite window).
+    """
+
+    def __init__(self, model, capacity: int, n_steps: int, lam: float, *, device=None):
+        import warp as wp
+
+        from ado_warp.metrics import discount_weights
+
+        for name, v in (("capacity", capacity), ("n_steps", n_steps)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} = {v!r}: expected an integer >= 1")
+        self.model, self.capacity, self.n_steps = model, int(capacity), int(n_steps)
+        self.device = wp.get_device(device)
+        d = self.device
+        self.pred = wp.zeros((self.capacity, self.n_steps, NX), dtype=wp.float32, device=d)
+        self.e = wp.zeros(self.capacity, dtype=wp.float64, device=d)
+        self.weights = wp.array(discount_weights(self.n_steps, lam), dtype=wp.float64, device=d)
+
+    def run(self, x0, controls, terrain, truth=None):
+        """Replay ``rows = x0.shape[0]`` windows (Warp arrays on the scorer's device).
+
+        Args:
+            x0: start states (rows, NX), float32.
+            controls: commands per model step (rows, N, NU), float32.
+            terrain: the map the model reads (``heights`` and ``meta``, e.g. a TerrainMap).
+            truth: recorded states after each step (rows, N, NX), float32; None = no errors.
+
+        Returns:
+            (pred, e): views of the first ``rows`` entries of :attr:`pred` and :attr:`e` (e is
+            not written when ``truth`` is None).
+
+        Raises:
+            ValueError: more rows than ``capacity``.
+        """
+        from ado_warp.kernels import competence as ck
+
+        rows = int(x0.shape[0])
+        if not 1 <= rows <= self.capacity:
+            raise ValueError(f"x0 has {rows} rows: the scorer holds 1 to {self.capacity} windows")
+        pred, e = self.pred[:rows], self.e[:rows]
+        self.model.rollout(x0, controls, terrain, pred)
+        if truth is not None:
+            ck.discounted_errors(pred, truth, self.weights, e)
+        return pred, e
+
+
 def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False, cfg_map=None) -> np.ndarray:
     """Roll the model out over every window (its own start state, commands and terrain).
 
@@ -372,6 +440,7 @@ def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False
     else:
         sets = [np.flatnonzero(ws.grid == g) for g in range(len(ws.grids))]
         terrain_of = lambda rows: grid_terrain(ws.grids[ws.grid[rows[0]]], vehicle, device=d)  # noqa: E731
+    scorer = WindowScorer(model, min(REPLAY_CHUNK, max(1, w)), n, 1.0, device=d)
     for rows in sets:
         if len(rows) == 0:
             continue
@@ -380,8 +449,7 @@ def replay(model, ws: WindowSet, vehicle, *, device=None, progress: bool = False
             r = rows[i : i + REPLAY_CHUNK]
             x0 = wp.array(ws.x0[r], dtype=wp.float32, device=d)
             u = wp.array(ws.controls[r], dtype=wp.float32, device=d)
-            out = wp.zeros((len(r), n, NX), dtype=wp.float32, device=d)
-            model.rollout(x0, u, terrain, out)
+            out, _ = scorer.run(x0, u, terrain)
             pred[r] = out.numpy()
             bar.update(len(r))
     bar.close()

@@ -6,8 +6,9 @@ hand both to the :class:`ado_warp.stack.ControlStack` (map update from the depth
 rate plus the vehicle footprint, model choice, one MPPI cycle), apply its command for one period.
 **Compute latency** (``sim.latency = "on"``, the default): a cycle starting at sim time s takes L =
 the planner's latency (measured on this device, or the ``ado.latency_profile`` figure of the model
-that ran) plus, with ``ado = "reactive"``, the orchestrator's own time (selection and bookkeeping;
-the counterfactual replays are asynchronous work), rounded up to whole physics steps; the previous command holds over
+that ran) plus, with ``ado = "reactive"``, the orchestrator's critical-path time (collecting replay
+errors and selecting; the counterfactual replays run after the command, on CUDA asynchronously on
+a second stream), rounded up to whole physics steps; the previous command holds over
 [s, s + L), the new one from s + L; the next cycle starts at s + max(period, L). ``"off"`` applies
 each command at its cycle start for one period (the loop before compute latency was modelled).
 
@@ -228,9 +229,9 @@ def run_sim(
     stack = ControlStack(cfg, dyn, terrain, route=route, camera_rate_hz=cfg.sim.camera_rate_hz)
     planner = stack.planner
     if competence is not None:
-        orch = Orchestrator.load(competence, names, cfg.ado, device=device)
+        orch = Orchestrator.load(competence, names, cfg.ado)
     else:
-        orch = Orchestrator(names, cfg.ado, device=device)
+        orch = Orchestrator(names, cfg.ado)
     chooser = ReactiveADO(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names],
                           fixed=model if ado == "off" else None)
     stack.chooser = chooser
@@ -278,10 +279,11 @@ def run_sim(
                 starts.append(t)
                 plan_s = profile[res.model] * 1e-3 if profile is not None else res.latency
                 # with ado off the replays only measure e for the summary: not part of the controller
-                own_s, replay_s = (chooser.own_time, chooser.replay_time) if ado == "reactive" else (0.0, 0.0)
-                own.append(own_s)
+                own_s, launch_s, replay_s = ((chooser.own_time, chooser.launch_time, chooser.replay_time)
+                                             if ado == "reactive" else (0.0, 0.0, 0.0))
+                own.append(own_s + launch_s)
                 counter.append(replay_s)
-                effective.append(plan_s + own_s + replay_s)
+                effective.append(plan_s + own_s + launch_s + replay_s)
                 cycles_per_model[res.model] += 1
                 if prev_model is not None and res.model != prev_model:
                     ev = {"t": float(t), "x": float(state[X]), "y": float(state[Y]), "from": prev_model, "to": res.model,
@@ -307,7 +309,8 @@ def run_sim(
                 if ado == "reactive":
                     snap = chooser.snapshot()
                     snap.update(model=res.model, fallback=res.fallback, planner_ms=res.latency * 1e3,
-                                orchestrator_ms=chooser.own_time * 1e3, counterfactual_ms=chooser.replay_time * 1e3,
+                                orchestrator_ms=chooser.own_time * 1e3, launch_ms=chooser.launch_time * 1e3,
+                                counterfactual_ms=chooser.replay_time * 1e3,
                                 loop_latency_ms=lat * 1e3)
                     log.log_json("/ado", t, snap)
                 ess.append(ws["ess"])

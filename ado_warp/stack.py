@@ -16,16 +16,23 @@ recentring, as the data generator plans on the ground truth).
 The model that runs each cycle is chosen by a :class:`ModelChooser` (``choose(t, state) -> name``);
 the default :class:`FixedModel` always picks the first model. The orchestrator plugs in there
 (:class:`ado_warp.ado.ReactiveADO`). A chooser may also offer ``exclude(name, why)`` (told when a
-model's cycle produced a non-finite command) and ``observe(name, latency)`` (each cycle's planner
-time [s]).
+model's cycle produced a non-finite command), ``observe(name, latency)`` (each cycle's planner
+time [s]) and ``after_cycle(t)`` (called once the command is ready and the history appended: the
+orchestrator's counterfactual work, off the cycle's critical path).
 
 **History.** The stack appends every executed cycle to :attr:`ControlStack.history`
 (:class:`ado_warp.history.History`): the state estimate at the cycle time, the command actually
 applied over the cycle, the index of the model that ran and the planner latency [ms] (no visual
-context). A cycle's record is appended at the start of the next cycle (or by :meth:`ControlStack.flush`),
-because only then is the applied command known: a driver that applies the command late (compute
-latency) reports what the car got with :meth:`ControlStack.set_applied`; otherwise the returned
-command counts as applied from the cycle time on.
+context). A cycle's record is appended during the next cycle, after its command is ready (or by
+:meth:`ControlStack.flush`), because only then is the applied command known: a driver that
+applies the command late (compute latency) reports what the car got with
+:meth:`ControlStack.set_applied`; otherwise the returned command counts as applied from the
+cycle time on.
+
+**Critical path.** The command's latency is the map update, the chooser's ``choose`` and the MPPI
+cycle (:attr:`StackOutput.latency` is the planner's part, :attr:`StackOutput.choose_time` the
+chooser's); the history append and ``after_cycle`` follow the command
+(:attr:`StackOutput.post_time`).
 
 **Safety.** A cycle whose command is non-finite (``FloatingPointError`` of the planner), in which
 no sample had a finite rollout (minimum cost at :data:`ado_warp.kernels.mppi.NONFINITE_COST`: the
@@ -94,6 +101,8 @@ class StackOutput:
         chosen: the model the chooser picked (differs from ``model`` after a fallback to M1).
         choose_time: wall time of the chooser's call [s] (the orchestrator's work on this cycle).
         fallback: why the cycle was rerun with M1 ("" when it was not).
+        post_time: wall time after the command was ready [s]: the history append and the
+            chooser's ``after_cycle``.
     """
 
     command: np.ndarray
@@ -105,6 +114,7 @@ class StackOutput:
     chosen: str = ""
     choose_time: float = 0.0
     fallback: str = ""
+    post_time: float = 0.0
 
 
 def camera_update(terrain, state: np.ndarray, points, *, elapsed: float) -> None:
@@ -234,7 +244,7 @@ class ControlStack:
 
         The first cycle refuses a map with no known cell (the message of
         :meth:`~ado_warp.terrain.TerrainMap.check_usable`). The previous cycle's record is
-        appended to :attr:`history` first.
+        appended to :attr:`history` once this cycle's command is ready.
 
         Raises:
             ValueError: an empty map at the first cycle, depth points on a known map, or a chooser
@@ -244,7 +254,6 @@ class ControlStack:
                 whatever M1's cycle raised is raised too.
         """
         state = np.asarray(state, dtype=np.float64)
-        self.flush()
         frame = depth_points is not None
         if frame:
             if self.known_heights is not None:
@@ -288,8 +297,14 @@ class ControlStack:
         if observe is not None and not fallback:
             observe(self.planner.active, res.latency)
         self.cycles += 1
+        q0 = time.perf_counter()  # the command is ready: what follows is off the critical path
+        self.flush()
         self._pending = {"t": float(t), "state": state.copy(), "command": res.command.copy(),
                          "model": self.model_index(self.planner.active), "latency_ms": res.latency * 1e3}
+        after = getattr(self.chooser, "after_cycle", None)
+        if after is not None:
+            after(float(t))
+        post_time = time.perf_counter() - q0
         return StackOutput(
             command=res.command,
             latency=res.latency,
@@ -300,4 +315,5 @@ class ControlStack:
             chosen=name,
             choose_time=choose_time,
             fallback=fallback,
+            post_time=post_time,
         )

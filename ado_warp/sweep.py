@@ -15,8 +15,7 @@ weight setting. Three stages:
    through the table as online (:class:`ado_warp.ado.ReactiveADO`): at each decision time (the
    cycle at which a window is complete) the due models (:meth:`Orchestrator.due`: the active one
    every decision, the others at ``ado.inactive_rate_hz``) fold in the errors of their windows
-   not yet seen, oldest first (:meth:`Orchestrator.update`, i.e. the EMA kernel
-   :func:`ado_warp.kernels.competence.ema_update`), then :meth:`Orchestrator.select` chooses
+   not yet seen, oldest first (:meth:`Orchestrator.update`), then :meth:`Orchestrator.select` chooses
    (J = alpha E + beta V + gamma C, the tie and budget rules). The choice is **scored** by the
    error of the chosen model on the window it will drive: the one that starts at the decision
    time (:attr:`ErrorTable.drive`), never one it has already seen.
@@ -41,7 +40,7 @@ import numpy as np
 
 from ado_warp.config import AdoConfig, Config, make_config, make_section
 from ado_warp.history import TIME_TOL
-from ado_warp.state import NU, NX
+from ado_warp.state import NU
 
 __all__ = [
     "DEFAULT_GRID",
@@ -256,11 +255,9 @@ def replay_errors(run_mcap: str | Path, cfg: Config | None, models: Sequence[str
     import warp as wp
 
     from ado_warp.history import History
-    from ado_warp.kernels import competence as ck
     from ado_warp.mcap_log import commands, grids, states
-    from ado_warp.metrics import discount_weights
     from ado_warp.models import make_model
-    from ado_warp.replay import REPLAY_CHUNK, grid_terrain
+    from ado_warp.replay import REPLAY_CHUNK, WindowScorer, grid_terrain
 
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
         raise ValueError(f"stride = {stride!r}: expected an integer >= 1 (records)")
@@ -292,18 +289,15 @@ def replay_errors(run_mcap: str | Path, cfg: Config | None, models: Sequence[str
                          f"({n} steps of {dt} s)")
     win = hist.windows(n, dt, count, stride=stride)
     terrain = grid_terrain((layers["elevation"], origin, res), cfg.vehicle, device=d)
-    lam_w = wp.array(discount_weights(n, cfg.ado.lam), dtype=wp.float64, device=d)
     valid = win.valid.numpy().astype(bool)
     e = np.full((len(models), count), np.nan)
     for i, name in enumerate(models):
         opts = {"weights": weights[name]} if weights and name in weights else {}
-        model = make_model(name, cfg.vehicle, dt=dt, device=d, **opts)
+        scorer = WindowScorer(make_model(name, cfg.vehicle, dt=dt, device=d, **opts), min(REPLAY_CHUNK, count), n,
+                              cfg.ado.lam, device=d)
         for a in range(0, count, REPLAY_CHUNK):
             b = min(a + REPLAY_CHUNK, count)
-            pred = wp.zeros((b - a, n, NX), dtype=wp.float32, device=d)
-            model.rollout(win.x0[a:b], win.controls[a:b], terrain, pred)  # the windows stay on the device
-            out = wp.zeros(b - a, dtype=wp.float64, device=d)
-            ck.discounted_errors(pred, win.truth[a:b], lam_w, out)
+            _, out = scorer.run(win.x0[a:b], win.controls[a:b], terrain, win.truth[a:b])  # the windows stay on the device
             e[i, a:b] = out.numpy()
     e[:, ~valid] = np.nan
     t0 = win.t0.numpy().astype(np.float64)
@@ -369,7 +363,7 @@ def simulate(errors: ErrorTable, C, alpha: float, beta: float, gamma: float, eta
     if eta is not None:
         vals["eta"] = eta
     cfg = _ado(ado, **vals)
-    orch = Orchestrator(models, cfg, device="cpu")
+    orch = Orchestrator(models, cfg)
     for name, ms in zip(models, c):
         orch.record_latency(name, float(ms))
     w = len(errors)

@@ -52,12 +52,12 @@ def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario
     cfg, terrain, _, x0 = make_scene(device)
     cfg = replace_in(cfg, "ado", gamma=1e3)  # J is dominated by C: M1 stays in control
     names = ["m1"] if scenario != "ado" else ["m1", "m2", "m3"]
-    models = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names]
+    models = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names]
     # the scene's map stays put (no depth frames, no recentring): the timing is the cycle's alone
-    stack = ControlStack(cfg, models, terrain, route=np.array([[0.0, 0.0], [60.0, 0.0]]), device=device)
+    stack = ControlStack(cfg, models, terrain, route=np.array([[0.0, 0.0], [60.0, 0.0]]))
     if scenario == "ado":
-        orch = Orchestrator(names, replace_in(cfg, "ado", latency_profile="orin_nx").ado, device=device)
-        stack.chooser = ReactiveADO(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names])
+        orch = Orchestrator(names, replace_in(cfg, "ado", latency_profile="orin_nx").ado)
+        stack.chooser = ReactiveADO(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names])
     drive = _Drive(stack, x0, cfg.mppi.rate_hz)
     for _ in range(WARMUP_CYCLES if scenario == "ado" else 20):
         drive()

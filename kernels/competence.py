@@ -1,29 +1,20 @@
-"""Model competence kernels of ADO (paper Sec. IV-A, IV-B): replay error e_i, EMA of E and V, score J.
+"""Model competence kernel of ADO (paper Sec. IV-A): the replay error e_i.
 
-Three launches, all in float64 (the states come in as the float32 rollout layout):
+:func:`discounted_error_kernel`: the paper's discounted residual
+``e = (1 - lam) / (1 - lam^N) sum_j lam^(j-1) (e_pos_j + e_rot_j)`` of W predicted windows against
+the recorded trajectory, one launch for all windows of a model, in float64 (the states come in as
+the float32 rollout layout). It is the Warp twin of :func:`ado_warp.metrics.discounted_error`, the
+NumPy float64 reference it is tested against; the weights (N,) come from
+:func:`ado_warp.metrics.discount_weights`, so lambda is defined once. A window with a non-finite
+position or angle (prediction or truth) gives e = NaN, a flag the EMA refuses (the NumPy reference
+gives inf there, the evaluation's "infinitely wrong").
 
-* :func:`discounted_error_kernel`: the paper's discounted residual
-  ``e = (1 - lam) / (1 - lam^N) sum_j lam^(j-1) (e_pos_j + e_rot_j)`` of W predicted windows
-  against the recorded trajectory, one launch for all windows of a model. It is the Warp twin of
-  :func:`ado_warp.metrics.discounted_error`, the NumPy float64 reference it is tested against;
-  the weights (N,) come from :func:`ado_warp.metrics.discount_weights`, so lambda is defined once.
-  A window with a non-finite position or angle (prediction or truth) gives e = NaN, a flag the
-  EMA refuses (the NumPy reference gives inf there, the evaluation's "infinitely wrong").
-* :func:`ema_update_kernel`: per model i and terrain cluster k (Sec. IV-B), with ``a = eta P(k|xi_w)``::
+The EMA of E and V and the score J work on an M x K table the selection reads on the host every
+cycle: they are NumPy in :class:`ado_warp.orchestrator.Orchestrator`.
 
-      E_ik <- (1 - a) E_ik + a e_iw                  (Eq. 1)
-      V_ik <- (1 - a) V_ik + a (e_iw - E_ik)^2       (Eq. 2, E_ik *after* Eq. 1, as the paper reads)
-
-  over the windows w of a batch in their order. The reactive form (Eqs. 1-2) is K = 1 with P = 1.
-* :func:`score_kernel`: ``J_i = sum_k P(k|xi_future) [alpha E_ik + beta V_ik + gamma C_i]`` (Eq. 3);
-  K = 1 with P = 1 gives the reactive ``J_i = alpha E_i + beta V_i + gamma C_i``.
-
-Threads and order: the error kernel runs one thread per window, summing its N steps in step
-order; a (window, step) split would need atomics (float sums in no fixed order) or a second
-launch for the reduction, and N = 30 steps of a few dozen flops is too little work to split. The
-EMA runs one thread per (model, cluster), looping over the windows in batch order, so the result
-is the same on every device and every run. The score runs one thread per model, summing the
-clusters in order.
+Threads and order: one thread per window, summing its N steps in step order; a (window, step)
+split would need atomics (float sums in no fixed order) or a second launch for the reduction, and
+N = 30 steps of a few dozen flops is too little work to split.
 """
 
 import warp as wp
@@ -31,21 +22,6 @@ import warp as wp
 from ado_warp.kernels.layout import NX, PITCH, ROLL, X, Y, YAW, Z
 
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.struct
-class ScoreWeights:
-    """Weights of the selection score J (paper Eq. 3).
-
-    Attributes:
-        alpha: weight of the mean error E [1 / (m + rad)].
-        beta: weight of the error variance V [1 / (m + rad)^2].
-        gamma: weight of the compute cost C [1 / s].
-    """
-
-    alpha: wp.float64
-    beta: wp.float64
-    gamma: wp.float64
 
 
 @wp.func
@@ -109,77 +85,6 @@ def discounted_error_kernel(
         e_out[w] = wp.float64(wp.nan)
 
 
-@wp.kernel
-def ema_update_kernel(
-    # Params:
-    eta: wp.float64,
-    # In:
-    errors: wp.array2d(dtype=wp.float64),
-    probs: wp.array2d(dtype=wp.float64),
-    # Out:
-    e_mean_out: wp.array2d(dtype=wp.float64),
-    e_var_out: wp.array2d(dtype=wp.float64),
-    weight_out: wp.array2d(dtype=wp.float64),
-    skipped_out: wp.array(dtype=wp.int32),
-):
-    """EMA of the error mean and variance of model m in cluster k over a batch of windows; one thread per (m, k).
-
-    eta: learning rate in (0, 1]. errors (M, W): e of model m on window w [m + rad] (non-finite =
-    refused). probs (W, K): P(k | xi) at each window's start (non-finite = refused). The outputs
-    (M, K) are read and updated in place: e_mean_out E [m + rad], e_var_out V [(m + rad)^2],
-    weight_out the summed P(k | xi) of the accepted windows (the window count when K = 1), and
-    skipped_out (M,) the count of windows with a non-finite e (added by the k = 0 thread).
-    """
-    m, k = wp.tid()
-    mean = e_mean_out[m, k]
-    var = e_var_out[m, k]
-    weight = weight_out[m, k]
-    skipped = int(0)
-    one = wp.float64(1.0)
-    for w in range(errors.shape[1]):
-        e = errors[m, w]
-        p = probs[w, k]
-        if not wp.isfinite(e):
-            skipped += 1
-        elif wp.isfinite(p):
-            # a = eta P in [0, 1]: E stays a convex combination even for a P a little outside [0, 1]
-            a = wp.clamp(eta * p, wp.float64(0.0), one)
-            mean = (one - a) * mean + a * e
-            d = e - mean  # Eq. 2 reads E after Eq. 1
-            var = (one - a) * var + a * d * d
-            weight += p
-    e_mean_out[m, k] = mean
-    e_var_out[m, k] = var
-    weight_out[m, k] = weight
-    if k == 0:
-        skipped_out[m] = skipped_out[m] + skipped
-
-
-@wp.kernel
-def score_kernel(
-    # Params:
-    score: ScoreWeights,
-    # In:
-    e_mean: wp.array2d(dtype=wp.float64),
-    e_var: wp.array2d(dtype=wp.float64),
-    cost: wp.array(dtype=wp.float64),
-    probs: wp.array(dtype=wp.float64),
-    # Out:
-    score_out: wp.array(dtype=wp.float64),
-):
-    """Selection score of model m: J = sum_k probs[k] (alpha E[m, k] + beta V[m, k] + gamma C[m]); one thread each.
-
-    e_mean, e_var (M, K); cost (M,) C (the unit gamma weighs, e.g. ms); probs (K,) P(k | xi_future) (sum 1, not renormalised);
-    score_out (M,).
-    """
-    m = wp.tid()
-    j = wp.float64(0.0)
-    c = score.gamma * cost[m]
-    for k in range(probs.shape[0]):
-        j += probs[k] * (score.alpha * e_mean[m, k] + score.beta * e_var[m, k] + c)
-    score_out[m] = j
-
-
 # ----------------------------------------------------------------------------------------------
 # launchers: check shapes and dtypes, then launch (no allocation, no host synchronisation)
 
@@ -212,87 +117,3 @@ def discounted_errors(pred: wp.array, truth: wp.array, weights: wp.array, e_out:
     _check("weights", weights, (n,), wp.float64)
     _check("e_out", e_out, (w,), wp.float64)
     wp.launch(discounted_error_kernel, dim=w, inputs=[pred, truth, weights], outputs=[e_out], device=pred.device)
-
-
-def ema_update(
-    eta: float,
-    errors: wp.array,
-    probs: wp.array,
-    e_mean: wp.array,
-    e_var: wp.array,
-    weight: wp.array,
-    skipped: wp.array,
-) -> None:
-    """Launch :func:`ema_update_kernel`: fold a batch of W window errors of M models into E, V (M, K).
-
-    Args:
-        eta: EMA learning rate, in (0, 1].
-        errors: e (M, W), float64 [m + rad]; NaN or inf are refused (counted in ``skipped``).
-        probs: P(k | xi) (W, K), float64, each window's cluster weights (K = 1 and ones: reactive).
-        e_mean: E (M, K), float64 [m + rad], updated in place.
-        e_var: V (M, K), float64 [(m + rad)^2], updated in place.
-        weight: summed P of the accepted windows (M, K), float64, updated in place.
-        skipped: windows refused per model (M,), int32, updated in place.
-
-    Raises:
-        ValueError: ``eta`` outside (0, 1], or an array of the wrong shape or dtype, naming it.
-    """
-    if not 0.0 < float(eta) <= 1.0:
-        raise ValueError(f"eta = {eta}: the learning rate must lie in (0, 1]")
-    if errors.ndim != 2 or probs.ndim != 2:
-        raise ValueError(f"errors has shape {tuple(errors.shape)} and probs {tuple(probs.shape)}: need (M, W) and (W, K)")
-    m, w = errors.shape
-    k = probs.shape[1]
-    _check("errors", errors, (m, w), wp.float64)
-    _check("probs", probs, (w, k), wp.float64)
-    _check("e_mean", e_mean, (m, k), wp.float64)
-    _check("e_var", e_var, (m, k), wp.float64)
-    _check("weight", weight, (m, k), wp.float64)
-    _check("skipped", skipped, (m,), wp.int32)
-    wp.launch(
-        ema_update_kernel,
-        dim=(m, k),
-        inputs=[float(eta), errors, probs],
-        outputs=[e_mean, e_var, weight, skipped],
-        device=errors.device,
-    )
-
-
-def score_weights(alpha: float, beta: float, gamma: float) -> ScoreWeights:
-    """A :class:`ScoreWeights` of (alpha, beta, gamma).
-
-    Raises:
-        ValueError: a weight that is negative or not finite, naming it.
-    """
-    s = ScoreWeights()
-    for name, v in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
-        v = float(v)
-        if not (v >= 0.0 and v < float("inf")):
-            raise ValueError(f"{name} = {v}: a score weight must be finite and at least 0")
-        setattr(s, name, v)
-    return s
-
-
-def scores(weights: ScoreWeights, e_mean: wp.array, e_var: wp.array, cost: wp.array, probs: wp.array, score_out: wp.array) -> None:
-    """Launch :func:`score_kernel`: J (M,) of every model for one cluster distribution.
-
-    Args:
-        weights: (alpha, beta, gamma), see :func:`score_weights`.
-        e_mean: E (M, K), float64 [m + rad].
-        e_var: V (M, K), float64 [(m + rad)^2].
-        cost: C (M,), float64, mean inference time (in the unit gamma weighs, e.g. ms).
-        probs: P(k | xi_future) (K,), float64 (K = 1 and [1]: the reactive score).
-        score_out: J (M,), float64.
-
-    Raises:
-        ValueError: an array of the wrong shape or dtype, naming it.
-    """
-    if e_mean.ndim != 2:
-        raise ValueError(f"e_mean has shape {tuple(e_mean.shape)}: need (M, K)")
-    m, k = e_mean.shape
-    _check("e_mean", e_mean, (m, k), wp.float64)
-    _check("e_var", e_var, (m, k), wp.float64)
-    _check("cost", cost, (m,), wp.float64)
-    _check("probs", probs, (k,), wp.float64)
-    _check("score_out", score_out, (m,), wp.float64)
-    wp.launch(score_kernel, dim=m, inputs=[weights, e_mean, e_var, cost, probs], outputs=[score_out], device=e_mean.device)

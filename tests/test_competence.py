@@ -1,5 +1,7 @@
-"""Competence kernels of ADO: the replay error e against the NumPy reference, the EMA of E and V, the score J."""
+"""Competence of ADO: the replay-error kernel e against the NumPy reference, and the orchestrator's EMA of E
+and V and its score J against hand-computed values and a sequential reference."""
 
+import dataclasses
 import math
 import warnings
 
@@ -9,9 +11,10 @@ import warp as wp
 from rollout_helpers import random_terrain, warp_rollout
 
 from ado_warp import metrics
-from ado_warp.config import VehicleConfig
+from ado_warp.config import AdoConfig, VehicleConfig
 from ado_warp.kernels import competence as ck
 from ado_warp.models import make_model
+from ado_warp.orchestrator import Orchestrator
 from ado_warp.state import NX, PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z
 
 # the kernel computes in float64 from the same float32 states the reference reads: only the
@@ -184,46 +187,56 @@ def test_discounted_errors_rejects_bad_arrays(device):
 
 
 # ----------------------------------------------------------------------------------------------
-# EMA (Eqs. 1-2, per cluster Sec. IV-B)
+# EMA (Eqs. 1-2, per cluster Sec. IV-B) and score J (Eq. 3): the orchestrator's host arithmetic
 
 
-def ema(eta, errors, probs, mean=None, var=None, weight=None, skipped=None, *, device):
-    """Run :func:`ck.ema_update` on NumPy inputs; returns (E, V, weight, skipped) as NumPy."""
+def _orch(m, k, eta=0.1, mean=None, var=None, weight=None, **ado):
+    names = [f"m{i + 1}" for i in range(m)]
+    o = Orchestrator(names, dataclasses.replace(AdoConfig(), eta=eta, **ado), clusters=k)
+    for attr, v in (("E", mean), ("V", var), ("evidence", weight)):
+        if v is not None:
+            getattr(o, attr)[:] = v
+    return o
+
+
+def ema(eta, errors, probs, mean=None, var=None, weight=None, skipped=None):
+    """:meth:`Orchestrator.update` of each model's window errors; returns (E, V, evidence, skipped)."""
     errors, probs = np.asarray(errors, np.float64), np.asarray(probs, np.float64)
-    m, k = errors.shape[0], probs.shape[1]
-    arrs = [_f64(np.zeros((m, k)) if a is None else a, device) for a in (mean, var, weight)]
-    sk = wp.array(np.zeros(m, np.int32) if skipped is None else skipped, dtype=wp.int32, device=device)
-    ck.ema_update(eta, _f64(errors, device), _f64(probs, device), *arrs, sk)
-    return (*(a.numpy() for a in arrs), sk.numpy())
+    o = _orch(errors.shape[0], probs.shape[1], eta, mean, var, weight)
+    if skipped is not None:
+        o.skipped[:] = skipped
+    for i, name in enumerate(o.models):
+        o.update(name, errors[i], weights=probs)
+    return o.E.copy(), o.V.copy(), o.evidence.copy(), o.skipped.copy()
 
 
 def ema_reference(eta, errors, probs, mean, var):
-    """Eqs. 1-2 per (model, cluster), windows in order, float64; non-finite e or P refused."""
+    """Eqs. 1-2 per (model, cluster), windows in order, float64; a non-finite e or P refuses the window."""
     mean, var = mean.copy(), var.copy()
     for i in range(errors.shape[0]):
         for k in range(probs.shape[1]):
             for w in range(errors.shape[1]):
                 e, p = errors[i, w], probs[w, k]
-                if np.isfinite(e) and np.isfinite(p):
+                if np.isfinite(e) and np.isfinite(probs[w]).all():
                     a = eta * p
                     mean[i, k] = (1 - a) * mean[i, k] + a * e
                     var[i, k] = (1 - a) * var[i, k] + a * (e - mean[i, k]) ** 2
     return mean, var
 
 
-def test_reactive_ema_by_hand(device):
+def test_reactive_ema_by_hand():
     # eta = 0.5, E = V = 0, K = 1 (P = 1): Eq. 1 first, then Eq. 2 with the updated E
     # w0 e = 1: E = 0.5*0 + 0.5*1 = 0.5;     V = 0.5*0 + 0.5*(1 - 0.5)^2 = 0.125
     #           (E before the update would give V = 0.5*(1 - 0)^2 = 0.5)
     # w1 e = 3: E = 0.5*0.5 + 0.5*3 = 1.75;  V = 0.5*0.125 + 0.5*(3 - 1.75)^2 = 0.0625 + 0.78125 = 0.84375
     # w2 e = NaN: refused
     # w3 e = 2: E = 0.5*1.75 + 0.5*2 = 1.875; V = 0.5*0.84375 + 0.5*(2 - 1.875)^2 = 0.421875 + 0.0078125 = 0.4296875
-    mean, var, weight, skipped = ema(0.5, [[1.0, 3.0, np.nan, 2.0]], np.ones((4, 1)), device=device)
+    mean, var, weight, skipped = ema(0.5, [[1.0, 3.0, np.nan, 2.0]], np.ones((4, 1)))
     assert mean[0, 0] == 1.875 and var[0, 0] == 0.4296875
     assert weight[0, 0] == 3.0 and skipped[0] == 1
 
 
-def test_per_cluster_ema_by_hand(device):
+def test_per_cluster_ema_by_hand():
     # eta = 0.5, P(k | xi) of w0 = [1, 0], of w1 = [0.5, 0.5]; a = eta P
     # model 0, e = [2, 4]:
     #   k0: w0 a = 0.5:  E = 1,  V = 0.5*(2 - 1)^2 = 0.5
@@ -231,50 +244,50 @@ def test_per_cluster_ema_by_hand(device):
     #   k1: w0 a = 0:    unchanged (E = V = 0)
     #       w1 a = 0.25: E = 0.25*4 = 1, V = 0.25*(4 - 1)^2 = 2.25
     # model 1, e = [inf, 4]: w0 refused, w1 as k1 above in both clusters: E = 1, V = 2.25
-    mean, var, weight, skipped = ema(0.5, [[2.0, 4.0], [np.inf, 4.0]], [[1.0, 0.0], [0.5, 0.5]], device=device)
+    mean, var, weight, skipped = ema(0.5, [[2.0, 4.0], [np.inf, 4.0]], [[1.0, 0.0], [0.5, 0.5]])
     np.testing.assert_array_equal(mean, [[1.75, 1.0], [1.0, 1.0]])
     np.testing.assert_array_equal(var, [[1.640625, 2.25], [2.25, 2.25]])
     np.testing.assert_array_equal(weight, [[1.5, 0.5], [0.5, 0.5]])  # summed P of the accepted windows
     np.testing.assert_array_equal(skipped, [0, 1])
 
 
-def test_ema_matches_the_sequential_reference(device, rng):
+def test_ema_matches_the_sequential_reference(rng):
     m, w, k = 3, 40, 4
     errors = rng.gamma(2.0, 0.1, (m, w))
     errors[0, 5], errors[2, 17], errors[1, 0] = np.nan, np.inf, -np.inf
     probs = rng.dirichlet(np.ones(k), w)
-    probs[9, 2] = np.nan  # a bad classifier output: refused for that cluster only
+    probs[9, 2] = np.nan  # a bad classifier output: the window is refused for every model
     mean0, var0 = rng.uniform(0.0, 0.5, (m, k)), rng.uniform(0.0, 0.1, (m, k))
-    mean, var, weight, skipped = ema(0.1, errors, probs, mean0, var0, device=device)
+    mean, var, weight, skipped = ema(0.1, errors, probs, mean0, var0)
     ref_mean, ref_var = ema_reference(0.1, errors, probs, mean0, var0)
     np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=DECIMAL_TOL)
     np.testing.assert_allclose(var, ref_var, rtol=0, atol=DECIMAL_TOL)
-    np.testing.assert_array_equal(skipped, [1, 1, 1])
-    ok = np.isfinite(errors)[:, :, None] & np.isfinite(probs)[None]
+    np.testing.assert_array_equal(skipped, [2, 2, 2])
+    ok = np.isfinite(errors)[:, :, None] & np.isfinite(probs).all(1)[None, :, None]
     np.testing.assert_allclose(weight, np.where(ok, probs[None], 0.0).sum(1), rtol=0, atol=DECIMAL_TOL)
 
 
-def test_non_finite_errors_do_not_poison_the_ema(device, rng):
+def test_non_finite_errors_do_not_poison_the_ema(rng):
     errors = rng.gamma(2.0, 0.1, (2, 12))
     probs = rng.dirichlet(np.ones(3), 12)
     bad = errors.copy()
     bad[:, [3, 7]] = [[np.nan, np.inf], [-np.inf, np.nan]]
     keep = [i for i in range(12) if i not in (3, 7)]
-    got = ema(0.2, bad, probs, device=device)
-    want = ema(0.2, errors[:, keep], probs[keep], device=device)
+    got = ema(0.2, bad, probs)
+    want = ema(0.2, errors[:, keep], probs[keep])
     for g, r in zip(got[:3], want[:3]):
         np.testing.assert_array_equal(g, r)  # the same operations in the same order: bitwise equal
     assert np.isfinite(got[0]).all() and np.isfinite(got[1]).all()
     np.testing.assert_array_equal(got[3], [2, 2])
 
 
-def test_ema_in_batches_equals_one_batch_and_is_reproducible(device, rng):
+def test_ema_in_batches_equals_one_batch_and_is_reproducible(rng):
     errors = rng.gamma(2.0, 0.1, (2, 20))
     probs = rng.dirichlet(np.ones(3), 20)
-    once = ema(0.3, errors, probs, device=device)
-    assert all(np.array_equal(a, b) for a, b in zip(once, ema(0.3, errors, probs, device=device)))
-    first = ema(0.3, errors[:, :8], probs[:8], device=device)
-    second = ema(0.3, errors[:, 8:], probs[8:], *first, device=device)  # E, V, weight, skipped carried on
+    once = ema(0.3, errors, probs)
+    assert all(np.array_equal(a, b) for a, b in zip(once, ema(0.3, errors, probs)))
+    first = ema(0.3, errors[:, :8], probs[:8])
+    second = ema(0.3, errors[:, 8:], probs[8:], *first)  # E, V, evidence, skipped carried on
     for a, b in zip(second, once):
         np.testing.assert_array_equal(a, b)
 
@@ -287,80 +300,61 @@ def test_replay_errors_feed_the_ema(device, rng):
     ck.discounted_errors(
         wp.array(pred, device=device), wp.array(truth, device=device), _f64(metrics.discount_weights(6, 0.9), device), e
     )
-    mean, var, weight = (_f64(np.zeros((1, 1)), device) for _ in range(3))
-    skipped = wp.zeros(1, dtype=wp.int32, device=device)
-    ck.ema_update(0.25, e.reshape((1, 5)), _f64(np.ones((5, 1)), device), mean, var, weight, skipped)
+    mean, var, weight, skipped = ema(0.25, e.numpy()[None], np.ones((5, 1)))
     ref = metrics.discounted_error(pred, truth, 0.9)
     ref_mean, ref_var = ema_reference(0.25, ref[None], np.ones((5, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
-    np.testing.assert_allclose(mean.numpy(), ref_mean, rtol=0, atol=KERNEL_TOL)
-    np.testing.assert_allclose(var.numpy(), ref_var, rtol=0, atol=KERNEL_TOL)
-    assert skipped.numpy()[0] == 1 and weight.numpy()[0, 0] == 4.0
+    np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=KERNEL_TOL)
+    np.testing.assert_allclose(var, ref_var, rtol=0, atol=KERNEL_TOL)
+    assert skipped[0] == 1 and weight[0, 0] == 4.0
 
 
-@pytest.mark.parametrize("eta", [0.0, -0.1, 1.5, math.nan])
-def test_ema_rejects_a_bad_learning_rate(device, eta):
-    with pytest.raises(ValueError, match="eta = "):
-        ema(eta, [[1.0]], [[1.0]], device=device)
+def test_ema_rejects_bad_arrays():
+    o = _orch(2, 3)
+    with pytest.raises(ValueError, match="weights has shape"):
+        o.update("m1", np.zeros(4), weights=np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="errors has shape"):
+        o.update("m1", np.zeros((2, 4)))
+    with pytest.raises(ValueError, match=r"weights must lie in \[0, 1\]"):
+        o.update("m1", np.zeros(1), weights=[[0.5, 1.5, 0.0]])
 
 
-def test_ema_rejects_bad_arrays(device):
-    z = lambda *s: _f64(np.zeros(s), device)  # noqa: E731
-    sk = wp.zeros(2, dtype=wp.int32, device=device)
-    with pytest.raises(ValueError, match="probs has shape"):
-        ck.ema_update(0.1, z(2, 4), z(5, 3), z(2, 3), z(2, 3), z(2, 3), sk)
-    with pytest.raises(ValueError, match="e_var has shape"):
-        ck.ema_update(0.1, z(2, 4), z(4, 3), z(2, 3), z(2, 2), z(2, 3), sk)
-    with pytest.raises(ValueError, match="skipped has shape"):
-        ck.ema_update(0.1, z(2, 4), z(4, 3), z(2, 3), z(2, 3), z(2, 3), wp.zeros(3, dtype=wp.int32, device=device))
+def score(alpha, beta, gamma, mean, var, cost, probs):
+    mean = np.asarray(mean, np.float64)
+    o = _orch(mean.shape[0], mean.shape[1], mean=mean, var=var, alpha=alpha, beta=beta, gamma=gamma)
+    o.C[:] = cost
+    return o.scores(probs)
 
 
-# ----------------------------------------------------------------------------------------------
-# score J (Eq. 3)
-
-
-def score(alpha, beta, gamma, mean, var, cost, probs, device):
-    out = wp.zeros(len(cost), dtype=wp.float64, device=device)
-    ck.scores(ck.score_weights(alpha, beta, gamma), _f64(mean, device), _f64(var, device), _f64(cost, device), _f64(probs, device), out)
-    return out.numpy()
-
-
-def test_reactive_score_by_hand(device):
+def test_reactive_score_by_hand():
     # K = 1, P = [1]: J = alpha E + beta V + gamma C with alpha = 1, beta = 2, gamma = 10
     # m0: 0.3 + 2*0.02 + 10*0.001 = 0.3 + 0.04 + 0.01 = 0.35;  m1: 0.1 + 2*0.2 + 10*0.002 = 0.1 + 0.4 + 0.02 = 0.52
-    j = score(1.0, 2.0, 10.0, [[0.3], [0.1]], [[0.02], [0.2]], [0.001, 0.002], [1.0], device)
+    j = score(1.0, 2.0, 10.0, [[0.3], [0.1]], [[0.02], [0.2]], [0.001, 0.002], [1.0])
     np.testing.assert_allclose(j, [0.35, 0.52], rtol=0, atol=DECIMAL_TOL)
 
 
-def test_proactive_score_by_hand(device):
+def test_proactive_score_by_hand():
     # alpha = 1, beta = 2, gamma = 10; per cluster alpha E + beta V + gamma C:
     #   m0: k0 0.1 + 0.02 + 0.01 = 0.13, k1 0.5 + 0.2 + 0.01 = 0.71
     #   m1: k0 0.2 + 0.0 + 0.04 = 0.24, k1 0.2 + 0.1 + 0.04 = 0.34
     # P = [0.25, 0.75]: J0 = 0.25*0.13 + 0.75*0.71 = 0.0325 + 0.5325 = 0.565, J1 = 0.25*0.24 + 0.75*0.34 = 0.06 + 0.255 = 0.315
     args = ([[0.1, 0.5], [0.2, 0.2]], [[0.01, 0.1], [0.0, 0.05]], [0.001, 0.004])
-    np.testing.assert_allclose(score(1.0, 2.0, 10.0, *args, [0.25, 0.75], device), [0.565, 0.315], rtol=0, atol=DECIMAL_TOL)
+    np.testing.assert_allclose(score(1.0, 2.0, 10.0, *args, [0.25, 0.75]), [0.565, 0.315], rtol=0, atol=DECIMAL_TOL)
     # the terrain ahead decides: all cluster 0 -> m0 (0.13 < 0.24), all cluster 1 -> m1 (0.34 < 0.71)
-    np.testing.assert_allclose(score(1.0, 2.0, 10.0, *args, [1.0, 0.0], device), [0.13, 0.24], rtol=0, atol=DECIMAL_TOL)
-    assert np.argmin(score(1.0, 2.0, 10.0, *args, [0.0, 1.0], device)) == 1
-
-
-def test_score_matches_numpy(device, rng):
-    m, k = 3, 5
-    mean, var, cost = rng.uniform(0, 1, (m, k)), rng.uniform(0, 0.2, (m, k)), rng.uniform(1e-4, 5e-3, m)
-    p = rng.dirichlet(np.ones(k))
-    ref = ((0.7 * mean + 1.3 * var + 40.0 * cost[:, None]) * p).sum(1)
-    np.testing.assert_allclose(score(0.7, 1.3, 40.0, mean, var, cost, p, device), ref, rtol=0, atol=DECIMAL_TOL)
+    np.testing.assert_allclose(score(1.0, 2.0, 10.0, *args, [1.0, 0.0]), [0.13, 0.24], rtol=0, atol=DECIMAL_TOL)
+    assert np.argmin(score(1.0, 2.0, 10.0, *args, [0.0, 1.0])) == 1
 
 
 @pytest.mark.parametrize(("field", "weights"), [("alpha", (-1.0, 0.0, 0.0)), ("beta", (1.0, math.inf, 0.0)), ("gamma", (1.0, 1.0, math.nan))])
 def test_score_weights_reject_bad_values(field, weights):
-    with pytest.raises(ValueError, match=f"{field} = "):
-        ck.score_weights(*weights)
+    a, b, g = weights
+    with pytest.raises(ValueError, match=f"ado.{field} = "):
+        Orchestrator(["m1"], dataclasses.replace(AdoConfig(), alpha=a, beta=b, gamma=g))
 
 
-def test_scores_reject_bad_arrays(device):
-    z = lambda *s: _f64(np.zeros(s), device)  # noqa: E731
-    w = ck.score_weights(1.0, 1.0, 1.0)
-    with pytest.raises(ValueError, match="probs has shape"):
-        ck.scores(w, z(2, 3), z(2, 3), z(2), z(2), z(2))
-    with pytest.raises(ValueError, match="cost has shape"):
-        ck.scores(w, z(2, 3), z(2, 3), z(3), z(3), z(2))
+def test_scores_reject_a_bad_cluster_distribution():
+    o = _orch(2, 3)
+    o.C[:] = 1.0
+    with pytest.raises(ValueError, match="p_future has shape"):
+        o.scores([0.5, 0.5])
+    with pytest.raises(ValueError, match="p_future = "):
+        o.scores([0.0, 0.0, 0.0])

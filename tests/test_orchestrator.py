@@ -20,8 +20,8 @@ def cfg(**kw):
     return dataclasses.replace(AdoConfig(), **kw)
 
 
-def test_ema_hand_computed(device):
-    o = Orchestrator(LIB, cfg(eta=0.05), device=device)
+def test_ema_hand_computed():
+    o = Orchestrator(LIB, cfg(eta=0.05))
     assert o.update("m1", [0.5, 0.4]) == 2
     # window 1: E = 0.95 * 0 + 0.05 * 0.5 = 0.025;  V = 0.95 * 0 + 0.05 * (0.5 - 0.025)^2 = 0.05 * 0.225625 = 0.01128125
     # window 2: E = 0.95 * 0.025 + 0.05 * 0.4 = 0.04375
@@ -30,11 +30,11 @@ def test_ema_hand_computed(device):
     np.testing.assert_allclose(c["E"][:, 0], [0.04375, 0.0, 0.0], rtol=1e-14)
     np.testing.assert_allclose(c["V"][:, 0], [0.017062890625, 0.0, 0.0], rtol=1e-14)
     assert c["evidence"][:, 0].tolist() == [2.0, 0.0, 0.0]  # two windows of weight 1
-    assert o.E.device == o.V.device == o.C.device == o.evidence.device
+    assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in (o.E, o.V, o.C, o.evidence))
 
 
-def test_ema_per_cluster_hand_computed(device):
-    o = Orchestrator(LIB, cfg(eta=0.5, initial_error=0.2), clusters=2, device=device)
+def test_ema_per_cluster_hand_computed():
+    o = Orchestrator(LIB, cfg(eta=0.5, initial_error=0.2), clusters=2)
     o.update("m2", [1.0, 0.0], weights=[[1.0, 0.0], [0.5, 0.5]])
     # cluster 0: w1 g = 0.5 * 1 = 0.5:  E = 0.5 * 0.2 + 0.5 * 1 = 0.6;   V = 0.5 * 0 + 0.5 * (1 - 0.6)^2 = 0.08
     #            w2 g = 0.5 * 0.5 = 0.25: E = 0.75 * 0.6 + 0.25 * 0 = 0.45; V = 0.75 * 0.08 + 0.25 * 0.45^2 = 0.06 + 0.050625 = 0.110625
@@ -52,8 +52,8 @@ def test_ema_per_cluster_hand_computed(device):
         o.update("m4", [1.0])
 
 
-def test_non_finite_error_never_changes_e_or_v(device):
-    o = Orchestrator(LIB, cfg(initial_error=0.3, initial_variance=0.01), clusters=2, device=device)
+def test_non_finite_error_never_changes_e_or_v():
+    o = Orchestrator(LIB, cfg(initial_error=0.3, initial_variance=0.01), clusters=2)
     before = o.competence()
     assert o.update("m3", [np.nan, np.inf, -np.inf]) == 0
     assert o.update("m3", [0.5], weights=[[np.nan, 1.0]]) == 0  # responsibilities not finite
@@ -67,13 +67,13 @@ def test_non_finite_error_never_changes_e_or_v(device):
     assert o.skipped.tolist() == [0, 0, 5]
 
 
-def test_scores_hand_computed(device):
+def test_scores_hand_computed():
     o = Orchestrator(LIB, cfg(alpha=1.0, beta=2.0, gamma=0.01, latency_profile="orin_nx", eta=1.0, initial_error=0.0),
-                     clusters=2, device=device)
+                     clusters=2)
     # eta = 1 sets E = e and V = 0 in the clusters with weight 1
     o.update("m1", [0.4], weights=[[1.0, 0.0]])
     o.update("m1", [0.6], weights=[[0.0, 1.0]])
-    o.V.assign(np.array([[0.01, 0.03], [0.0, 0.0], [0.0, 0.0]]))
+    o.V[:] = np.array([[0.01, 0.03], [0.0, 0.0], [0.0, 0.0]])
     # J_m1 = sum_k p_k (a E_k + b V_k) + g C = 0.25 (0.4 + 0.02) + 0.75 (0.6 + 0.06) + 0.01 * 2.70
     #      = 0.105 + 0.495 + 0.027 = 0.627;  J_m2 = 0.01 * 12.5 = 0.125;  J_m3 = 0.01 * 17.4 = 0.174
     # p_future (1, 3) is normalised to (0.25, 0.75)
@@ -85,52 +85,52 @@ def test_scores_hand_computed(device):
         o.scores([0.0, 0.0])
 
 
-def test_initial_choice_is_the_fastest_and_select_is_the_argmin(device):
-    o = Orchestrator(LIB, cfg(latency_profile="orin_nx", budget_ms=100.0), device=device)
+def test_initial_choice_is_the_fastest_and_select_is_the_argmin():
+    o = Orchestrator(LIB, cfg(latency_profile="orin_nx", budget_ms=100.0))
     # before any evidence E = V = 0, so J = gamma C and the fastest model wins
     name, why = o.select()
     assert name == "m1" and "argmin J" in why
-    o.E.assign(np.array([[0.5], [0.3], [0.1]]))
+    o.E[:] = np.array([[0.5], [0.3], [0.1]])
     # J = E + 0.01 C: m1 0.5 + 0.027 = 0.527, m2 0.3 + 0.125 = 0.425, m3 0.1 + 0.174 = 0.274
     assert o.select()[0] == "m3" and o.active == "m3"
     np.testing.assert_allclose(o.scores(), [0.527, 0.425, 0.274], rtol=1e-12)
 
 
-def test_tie_rule_lower_c_then_library_order(device):
-    o = Orchestrator(LIB, cfg(gamma=0.01), device=device)
+def test_tie_rule_lower_c_then_library_order():
+    o = Orchestrator(LIB, cfg(gamma=0.01))
     for m, ms in zip(LIB, (10.0, 5.0, 5.0)):
         o.record_latency(m, ms)
     # equal J: E_m1 + 0.01 * 10 = 0.2 + 0.1 = 0.3; E_m2 + 0.01 * 5 = 0.25 + 0.05 = 0.3; m3 the same as m2
-    o.E.assign(np.array([[0.2], [0.25], [0.25]]))
+    o.E[:] = np.array([[0.2], [0.25], [0.25]])
     name, why = o.select()
     assert name == "m2" and "tie" in why  # m1 has the higher C; m2 before m3 in library order
-    o2 = Orchestrator(LIB, cfg(), device=device)
+    o2 = Orchestrator(LIB, cfg())
     for m in LIB:
         o2.record_latency(m, 5.0)
     assert o2.select()[0] == "m1"  # everything equal: library order
 
 
-def test_overrun_switches_to_the_fastest_model_within_budget(device):
-    o = Orchestrator(LIB, cfg(budget_ms=20.0, gamma=0.001), device=device)
+def test_overrun_switches_to_the_fastest_model_within_budget():
+    o = Orchestrator(LIB, cfg(budget_ms=20.0, gamma=0.001))
     for m, ms in zip(LIB, (3.0, 25.0, 12.0)):
         o.record_latency(m, ms)
     # m2 has the lowest J (E 0.1 + 0.025 = 0.125 vs m1 0.9 + 0.003, m3 0.5 + 0.012), but its 25 ms overrun
     # the 20 ms budget: the fastest model within the budget is m1 (3 ms), not the next best J (m3)
-    o.E.assign(np.array([[0.9], [0.1], [0.5]]))
+    o.E[:] = np.array([[0.9], [0.1], [0.5]])
     name, why = o.select()
     assert name == "m1" and why.startswith("overrun: m2 C = 25 ms > budget 20 ms")
     # the budget met by none: the fastest of all
-    o3 = Orchestrator(LIB, cfg(budget_ms=1.0), device=device)
+    o3 = Orchestrator(LIB, cfg(budget_ms=1.0))
     for m, ms in zip(LIB, (3.0, 25.0, 12.0)):
         o3.record_latency(m, ms)
-    o3.E.assign(np.array([[0.9], [0.1], [0.5]]))
+    o3.E[:] = np.array([[0.9], [0.1], [0.5]])
     name, why = o3.select()
     assert name == "m1" and "no model meets the budget" in why
 
 
-def test_exclusion_falls_back_to_m1_for_that_cycle(device):
-    o = Orchestrator(LIB, cfg(latency_profile="orin_nx"), device=device)
-    o.E.assign(np.array([[0.9], [0.5], [0.1]]))
+def test_exclusion_falls_back_to_m1_for_that_cycle():
+    o = Orchestrator(LIB, cfg(latency_profile="orin_nx"))
+    o.E[:] = np.array([[0.9], [0.5], [0.1]])
     o.begin_cycle()
     assert o.select()[0] == "m3"
     o.exclude("m3", "returned non-finite states")
@@ -146,19 +146,19 @@ def test_exclusion_falls_back_to_m1_for_that_cycle(device):
         o.select()
 
 
-def test_latency_sources(device):
-    o = Orchestrator(LIB, cfg(latency_eta=0.1), device=device)
+def test_latency_sources():
+    o = Orchestrator(LIB, cfg(latency_eta=0.1))
     o.record_latency("m1", 4.0)
     with pytest.raises(RuntimeError, match=r"no inference time for model\(s\) \['m2', 'm3'\]"):
         o.select()
     o.record_latency("m1", 2.0)
     o.record_latency("m1", float("nan"))
     # first timing sets C = 4.0; then C = 0.9 * 4.0 + 0.1 * 2.0 = 3.8; the NaN is skipped
-    np.testing.assert_allclose(o.C.numpy()[0], 3.8, rtol=1e-14)
+    np.testing.assert_allclose(o.C[0], 3.8, rtol=1e-14)
     assert o.latency_counts.tolist() == [2, 0, 0] and o.latency_skipped.tolist() == [1, 0, 0]
-    p = Orchestrator(LIB, cfg(latency_profile="orin_nx"), device=device)
+    p = Orchestrator(LIB, cfg(latency_profile="orin_nx"))
     p.record_latency("m3", 0.5)  # a big GPU's timing: kept for the logs, C stays the platform's
-    np.testing.assert_allclose(p.C.numpy(), [2.70, 12.5, 17.4])
+    np.testing.assert_allclose(p.C, [2.70, 12.5, 17.4])
     assert p.measured_ms[2] == 0.5
     assert LATENCY_PROFILES["orin_nx"] == {"m1": 2.70, "m2": 12.5, "m3": 17.4}
     with pytest.raises(ValueError, match=r"ado.latency_profile = 'tx2': known: \['measured', 'orin_nx'\]"):
@@ -176,8 +176,12 @@ def test_inactive_models_are_due_at_the_lower_rate():
     assert o.due(0.20, active="m2") == ["m1", "m2", "m3"]
 
 
-def test_windows_from_history_update_competence(device):
+def test_windows_from_history_scored_update_competence(device):
     # a model that predicts every state 0.1 m off in x has e = 0.1 (the discount weights sum to 1)
+    import warp as wp
+
+    from ado_warp.replay import WindowScorer
+
     h = History(64, device=device)
     for c in range(40):
         s = np.zeros(NX)
@@ -185,27 +189,44 @@ def test_windows_from_history_update_competence(device):
         h.append(0.02 * c, s, np.zeros(NU), 0, 1.0)
     win = h.windows(3, 0.15, 4)
     assert win.valid.numpy().all()
-    truth = win.truth.numpy()
-    pred = truth.copy()
+    pred = win.truth.numpy().copy()
     pred[..., X] += 0.1
-    o = Orchestrator(LIB, cfg(eta=1.0), device=device)
-    assert o.update_from_predictions("m2", pred, win.truth) == 4
+
+    class Preset:  # "predicts" the preset states
+        name = "m2"
+
+        def __init__(self):
+            self.pred = wp.array(pred, dtype=wp.float32, device=device)
+
+        def rollout(self, x0, controls, terrain, out):
+            wp.copy(out, self.pred)
+
+    model = Preset()
+    scorer = WindowScorer(model, 4, 3, 0.9, device=device)
+    o = Orchestrator(LIB, cfg(eta=1.0))
+    _, e = scorer.run(win.x0, win.controls, None, win.truth)
+    np.testing.assert_allclose(e.numpy(), 0.1, rtol=1e-6)
+    assert o.update("m2", e) == 4
     np.testing.assert_allclose(o.competence()["E"][1, 0], 0.1, rtol=1e-6)
     pred[0] = np.nan  # a diverged rollout is skipped
-    assert o.update_from_predictions("m2", pred, win.truth) == 3 and o.skipped[1] == 1
+    model.pred.assign(pred)
+    _, e = scorer.run(win.x0, win.controls, None, win.truth)
+    assert o.update("m2", e) == 3 and o.skipped[1] == 1
+    with pytest.raises(ValueError, match="scorer holds 1 to 4 windows"):
+        scorer.run(wp.zeros((5, NX), dtype=wp.float32, device=device), win.controls, None)
 
 
-def test_save_load_round_trip(tmp_path, device):
-    o = Orchestrator(LIB, cfg(), clusters=2, device=device)
+def test_save_load_round_trip(tmp_path):
+    o = Orchestrator(LIB, cfg(), clusters=2)
     o.update("m1", [0.3, 0.2], weights=[[0.9, 0.1], [0.2, 0.8]])
     o.update("m3", [0.1], weights=[[0.5, 0.5]])
     path = o.save(tmp_path / "competence.json")
-    back = Orchestrator.load(path, LIB, cfg(), device=device)
+    back = Orchestrator.load(path, LIB, cfg())
     for k in ("E", "V", "evidence"):
         np.testing.assert_array_equal(back.competence()[k], o.competence()[k])
     assert back.clusters == 2
     # another library order: rows follow the library
-    re = Orchestrator.load(path, ("m3", "m1", "m2"), cfg(), device=device)
+    re = Orchestrator.load(path, ("m3", "m1", "m2"), cfg())
     np.testing.assert_array_equal(re.competence()["E"], o.competence()["E"][[2, 0, 1]])
 
 
@@ -266,4 +287,4 @@ def test_bad_constructor_arguments():
         Orchestrator(())
     with pytest.raises(ValueError, match="clusters = 0"):
         Orchestrator(LIB, clusters=0)
-    assert math.isnan(Orchestrator(LIB).C.numpy()[0])  # measured: unknown until timed
+    assert math.isnan(Orchestrator(LIB).C[0])  # measured: unknown until timed
