@@ -154,6 +154,11 @@ class SimConfig:
     # reached here at the 4 m range limit: 1 mm + 0.001 * 16 = 17 mm); both 0 turn it off
     depth_noise_base: float = _f(0.001, 0.0, 1.0, "m", "depth noise std at zero range")
     depth_noise_quadratic: float = _f(0.001, 0.0, 1.0, "1/m", "depth noise std growth per m^2 of depth")
+    # colour of the RGB-D camera (World.rgbd_frame): ground textures per terrain class and the
+    # sensor noise (about 2.5 / 255 std, the read and shot noise of a daylight CMOS frame)
+    texture_root: str = _f("", doc='Verti-Bench data folder whose textures/ photos colour the ground; "" = '
+                           'seeded procedural textures')
+    rgb_noise: float = _f(0.01, 0.0, 0.5, "", "RGB noise std per channel, in units of full scale (0 = off)")
     latency: str = _f("on", doc='"on": a command reaches the car only after the planner\'s compute latency '
                       '(measured, or the ado.latency_profile figure, plus the orchestrator\'s own time) and a '
                       'cycle longer than the control period delays the next; "off": applied at the cycle start')

@@ -17,6 +17,7 @@ from ado_warp.config import SimConfig, VehicleConfig
 from ado_warp.course import Course
 from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, YAW, X, Y, Z
 from ado_warp.terrain_classes import CLASSES, TYRE_WIDTH, bekker_sinkage, slip_ratio
+from ado_warp.textures import Textures, load_textures, sample_texture, texture_folder
 
 WHEELS = ("fl", "fr", "rl", "rr")
 """Wheel order of every per-wheel array: front-left, front-right, rear-left, rear-right."""
@@ -41,6 +42,24 @@ _ESC_INTEGRAL_TIME = 0.25  # s, integral time of the ESC's speed loop (> the 0.1
 _SINK_RATE = 0.05  # m/s, largest rate of change of a wheel's sinkage (entering / leaving a rut)
 _SLIP_TIME = 0.1  # s, time constant of the slip and soil-load filters (the soil shears and
 # compacts over a few cm of travel; faster filters let sinkage, load and slip ring together)
+_RGB_STREAM = 0x5247  # mixed into sim.seed for the RGB noise generator (apart from the depth one)
+
+SUN_ELEVATION = 55.0
+"""deg, elevation of the sun over the horizon in the RGB camera's shading."""
+SUN_AZIMUTH = 135.0
+"""deg, azimuth of the sun, counter-clockwise from world +x (135: towards -x, +y)."""
+SUN_DIRECTION = np.array(
+    [
+        math.cos(math.radians(SUN_ELEVATION)) * math.cos(math.radians(SUN_AZIMUTH)),
+        math.cos(math.radians(SUN_ELEVATION)) * math.sin(math.radians(SUN_AZIMUTH)),
+        math.sin(math.radians(SUN_ELEVATION)),
+    ]
+)
+"""Unit vector from the ground towards the sun (world frame)."""
+AMBIENT = 0.35
+"""Ambient (sky) share of the light: shade = AMBIENT + (1 - AMBIENT) max(0, n . SUN_DIRECTION)."""
+SKY_RGB = (0.62, 0.74, 0.90)
+"""RGB in [0, 1] of pixels whose ray hits no terrain within ``camera_max_range``."""
 
 
 def _euler_zyx(R: np.ndarray) -> tuple[float, float, float]:
@@ -138,6 +157,18 @@ class World:
     d^2, 17 mm at the 4 m range limit, the Azure Kinect DK spec's random-error bound of 17 mm
     std); drawn from a NumPy generator seeded with ``sim.seed`` and restarted by :meth:`reset`.
 
+    Colour (:meth:`rgbd_frame`, :meth:`rgb_image`): the same rays give each pixel the texture of
+    the terrain class at its (noise-free) hit point, the class of the nearest course cell as for
+    the wheels, looked up on that class's tile in world metres (:mod:`ado_warp.textures`:
+    procedural, seeded with ``sim.seed``, or the photos of a Verti-Bench folder ``sim.texture_root``),
+    times a Lambertian shade ``AMBIENT + (1 - AMBIENT) max(0, n . SUN_DIRECTION)`` with n the
+    normal of the hit mesh triangle and a fixed sun (elevation ``SUN_ELEVATION`` = 55 deg, azimuth
+    ``SUN_AZIMUTH`` = 135 deg from +x; flat ground gets 0.35 + 0.65 sin 55 deg = 0.882). Pixels
+    that hit nothing within ``camera_max_range`` show ``SKY_RGB``. Sensor noise: ``sim.rgb_noise``
+    x N(0, 1) added to every channel of every pixel (sky included) before rounding to 8 bits, from
+    a generator of its own (seeded with ``sim.seed`` and a fixed tag, restarted by :meth:`reset`),
+    so the depth noise stream is the same with or without colour frames.
+
     Attributes:
         course: the course the world is built on.
         vehicle: the vehicle settings.
@@ -195,6 +226,7 @@ class World:
         self._esc_integral = 0.0
         self._omega_target = 0.0
         self._rng = np.random.default_rng(int(sim.seed))
+        self._rgb_rng = self._new_rgb_rng()
         self._wheel_load = np.zeros(4)
         self._wheel_labels = np.zeros(4, np.int64)
         self._substep = 0
@@ -220,6 +252,12 @@ class World:
         self._ray_dist = np.zeros(w * h)
         self._ray_ids = np.zeros(w * h, np.int32)
         self._cam_shape = (h, w)
+        noise = float(sim.rgb_noise)
+        if not (math.isfinite(noise) and 0.0 <= noise <= 0.5):
+            raise ValueError(f"sim.rgb_noise = {sim.rgb_noise!r} must lie in [0, 0.5] (std in units of full scale)")
+        if sim.texture_root:
+            texture_folder(sim.texture_root)  # a bad folder fails here, the photos load with the first frame
+        self._textures: Textures | None = None
 
         self.reset()
 
@@ -420,6 +458,7 @@ class World:
         self._servo = 0.0
         self._command = (0.0, 0.0)
         self._rng = np.random.default_rng(int(self.sim.seed))
+        self._rgb_rng = self._new_rgb_rng()
         self._sink[:] = 0.0
         self._slip[:] = 0.0
         self._soil_load[:] = v.mass * 9.81 / 4
@@ -687,7 +726,12 @@ class World:
         return T
 
     def _cast(self) -> tuple[np.ndarray, np.ndarray]:
-        """Depth per pixel (flat, inf where no hit) and the world-from-camera transform."""
+        """Depth per pixel (flat, inf where no hit, with noise) and the world-from-camera transform."""
+        exact, T = self._cast_exact()
+        return self._depth_noise(exact), T
+
+    def _cast_exact(self) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free depth per pixel (flat, inf where no hit) and the world-from-camera transform."""
         T = self.camera_pose()
         vec = self._rays_cam @ T[:3, :3].T
         mujoco.mj_multiRay(
@@ -707,6 +751,11 @@ class World:
         # distances are in units of the (unnormalised) ray vectors, whose camera z is 1: depth
         depth = self._ray_dist.copy()
         depth[(self._ray_ids < 0) | (depth > self.sim.camera_max_range) | (depth < 0)] = np.inf
+        return depth, T
+
+    def _depth_noise(self, exact: np.ndarray) -> np.ndarray:
+        """``exact`` depths (flat) with the time-of-flight noise of the class docstring (a new array)."""
+        depth = exact.copy()
         s0, s2 = self.sim.depth_noise_base, self.sim.depth_noise_quadratic
         if s0 > 0.0 or s2 > 0.0:
             # time-of-flight noise along the ray: depth d -> d + sigma(d) N(0, 1), one draw per
@@ -715,7 +764,7 @@ class World:
             ok = np.isfinite(depth)
             d = depth[ok]
             depth[ok] = np.maximum(d + (s0 + s2 * d * d) * noise[ok], 1e-3)
-        return depth, T
+        return depth
 
     def depth_image(self) -> np.ndarray:
         """Depth along the optical axis [m], inf where nothing is hit within range, shape (h, w), float32.
@@ -732,6 +781,85 @@ class World:
         ok = np.isfinite(depth)
         pts_cam = self._rays_cam[ok] * depth[ok, None]
         return (pts_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+    def _new_rgb_rng(self) -> np.random.Generator:
+        """The RGB noise generator at the start of its stream (separate from the depth noise)."""
+        return np.random.default_rng(np.random.SeedSequence([int(self.sim.seed), _RGB_STREAM]))
+
+    @property
+    def textures(self) -> Textures:
+        """The ground textures of the colour camera (loaded with the first colour frame)."""
+        if self._textures is None:
+            self._textures = load_textures(self.sim.texture_root, int(self.sim.seed))
+        return self._textures
+
+    def surface_normals(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Upward unit normal of the terrain triangle over each world point, shape (N, 3), float64.
+
+        The triangles are those of the ray mesh (and of MuJoCo's heightfield): cell corners at the
+        course cell centres, each cell split along its diagonal from (ix, iy) to (ix + 1, iy + 1).
+        Points off the course take the nearest border triangle.
+
+        Args:
+            x, y: world coordinates [m], shape (N,).
+        """
+        c = self.course
+        ny, nx = c.heights.shape
+        h = c.heights
+        fx = (np.asarray(x, dtype=np.float64) - c.origin[0]) / c.resolution
+        fy = (np.asarray(y, dtype=np.float64) - c.origin[1]) / c.resolution
+        ix = np.clip(np.floor(fx).astype(np.int64), 0, nx - 2)
+        iy = np.clip(np.floor(fy).astype(np.int64), 0, ny - 2)
+        h00 = h[iy, ix].astype(np.float64)
+        h10 = h[iy, ix + 1].astype(np.float64)  # one cell along +x
+        h11 = h[iy + 1, ix + 1].astype(np.float64)
+        h01 = h[iy + 1, ix].astype(np.float64)  # one cell along +y
+        lower = (fx - ix) >= (fy - iy)  # triangle (00, 10, 11); else (00, 11, 01)
+        gx = np.where(lower, h10 - h00, h11 - h01) / c.resolution  # dz/dx of the triangle's plane
+        gy = np.where(lower, h11 - h10, h01 - h00) / c.resolution  # dz/dy
+        n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def _colour(self, exact: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """RGB image (h, w, 3) uint8 of the noise-free flat depths ``exact`` of the camera at pose ``T``."""
+        c = self.course
+        ny, nx = c.heights.shape
+        ok = np.isfinite(exact)
+        rgb = np.empty((exact.size, 3))
+        rgb[:] = SKY_RGB
+        pts = (self._rays_cam[ok] * exact[ok, None]) @ T[:3, :3].T + T[:3, 3]
+        px, py = pts[:, 0], pts[:, 1]
+        # class of the nearest course cell, as under a wheel (_update_terrain_contact)
+        ix = np.clip(np.rint((px - c.origin[0]) / c.resolution).astype(np.int64), 0, nx - 1)
+        iy = np.clip(np.rint((py - c.origin[1]) / c.resolution).astype(np.int64), 0, ny - 1)
+        albedo = sample_texture(self.textures, c.labels[iy, ix], px, py)
+        shade = AMBIENT + (1.0 - AMBIENT) * np.maximum(self.surface_normals(px, py) @ SUN_DIRECTION, 0.0)
+        rgb[ok] = albedo * shade[:, None]
+        if self.sim.rgb_noise > 0.0:
+            # one draw per channel and pixel, sky included, so the stream does not depend on the scene
+            rgb += self.sim.rgb_noise * self._rgb_rng.standard_normal(rgb.shape)
+        return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(*self._cam_shape, 3)
+
+    def rgbd_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One RGB-D frame: colour and depth of the same rays, and the camera pose.
+
+        Returns:
+            rgb: colour, shape (h, w, 3), uint8 (see the class docstring).
+            depth: depth along the optical axis [m] as :meth:`depth_image` (with its noise, the
+                same draw as a depth_image call in its place), inf where nothing is hit, shape
+                (h, w), float32.
+            pose: world-from-camera transform, shape (4, 4) (as :meth:`camera_pose`).
+        """
+        exact, T = self._cast_exact()
+        depth = self._depth_noise(exact)
+        return self._colour(exact, T), depth.reshape(self._cam_shape).astype(np.float32), T
+
+    def rgb_image(self) -> np.ndarray:
+        """Colour image, shape (h, w, 3), uint8: the ``rgb`` of :meth:`rgbd_frame` (a new frame).
+
+        Draws no depth noise: the depth noise stream is the same with or without colour frames."""
+        exact, T = self._cast_exact()
+        return self._colour(exact, T)
 
     def status(self) -> str | None:
         """ "rollover", "off_map", "goal", "stuck", or None while the run goes on (checked in that order).
