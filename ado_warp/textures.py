@@ -117,7 +117,7 @@ def _voronoi(rng: np.random.Generator, n: int, cells: int) -> tuple[np.ndarray, 
 
 
 def _pattern(k: int, rng: np.random.Generator, n: int) -> np.ndarray:
-    """Procedural RGB tile of class ``k``, shape (n, n, 3), float64 (before clipping)."""
+    """Procedural RGB tile of class ``k``, shape (n, n, 3), float64 (before re-centring on its base colour)."""
     base = np.array(BASE_RGB[k], dtype=np.float64)
     one = np.ones(3)
     if k == CONCRETE:  # fine isotropic grain, faint mottling
@@ -128,8 +128,7 @@ def _pattern(k: int, rng: np.random.Generator, n: int) -> np.ndarray:
         clumps = _band_noise(rng, n, 1, 6, beta=2.0)
         t = 1.0 / (1.0 + np.exp(-2.5 * (blades + 0.4 * clumps)))  # 0 dark, 1 light blade
         dark, light = np.array([0.13, 0.30, 0.08]), np.array([0.45, 0.62, 0.24])
-        rgb = dark + t[..., None] * (light - dark)
-        return rgb - rgb.reshape(-1, 3).mean(0) + base
+        return dark + t[..., None] * (light - dark)
     if k == STONE_DUST:  # fractal noise and scattered light and dark grains
         lum = 0.05 * _band_noise(rng, n, 2, n / 2, beta=2.0)
         u = rng.random((n, n))
@@ -172,7 +171,9 @@ def procedural_textures(seed: int = 0, size: int = TEXTURE_SIZE) -> Textures:
     streams = np.random.SeedSequence([int(seed), _SEED_TAG]).spawn(NUM_CLASSES)
     images = np.empty((NUM_CLASSES, size, size, 3), np.float32)
     for k in range(NUM_CLASSES):
-        images[k] = np.clip(_pattern(k, np.random.default_rng(streams[k]), int(size)), 0.0, 1.0)
+        rgb = _pattern(k, np.random.default_rng(streams[k]), int(size))
+        rgb += np.array(BASE_RGB[k]) - rgb.reshape(-1, 3).mean(0)  # the pattern varies about the base colour
+        images[k] = np.clip(rgb, 0.0, 1.0)
     images.setflags(write=False)
     return Textures(images, TILE_SIZE, ("procedural",) * NUM_CLASSES)
 
