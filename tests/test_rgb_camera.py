@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ado_warp.config import SimConfig, VehicleConfig
+from ado_warp.config import ConfigError, SimConfig, VehicleConfig, make_section
 from ado_warp.course import Course
 from ado_warp.courses import flat_course
 from ado_warp.terrain_classes import CLASSES, CONCRETE, GRASS, MUD, NUM_CLASSES, ROCK, SAND, STONE_DUST
@@ -224,8 +224,7 @@ def test_each_pixel_shows_the_texture_of_the_cell_its_depth_point_lies_in():
     shade = AMBIENT + (1 - AMBIENT) * np.maximum(normals @ SUN_DIRECTION, 0.0)
     assert np.ptp(shade) > 0.05  # the relief shades the ground unevenly
     expect = sample_texture(w.textures, labels, pts[:, 0], pts[:, 1]) * shade[:, None]
-    err = np.abs(rgb[ok] / 255.0 - expect).max(axis=1)
-    assert (err <= Q).mean() > 0.99, np.sort(err)[-5:]  # a depth point rounded to float32 may cross a cell border
+    assert np.abs(rgb[ok] / 255.0 - expect).max() <= Q
     # rgb_image is the same picture (noise off)
     np.testing.assert_array_equal(w.rgb_image(), rgb)
 
@@ -298,6 +297,10 @@ def test_rgb_noise_std_as_configured():
     assert abs(resid.mean()) < 5 * sigma / math.sqrt(n)
     with pytest.raises(ValueError, match="sim.rgb_noise"):
         World(flat_course(CONCRETE, size=4.0), VEH, SimConfig(rgb_noise=-0.1))
+    with pytest.raises(ConfigError, match=r"sim.rgb_noise = 0.7 is out of range"):
+        make_section("sim", {"rgb_noise": 0.7})
+    with pytest.raises(ConfigError, match="sim.texture_root"):
+        make_section("sim", {"texture_root": 3})
 
 
 # ---------------------------------------------------------------------------------------------
