@@ -11,8 +11,15 @@ H = 30, M1 in control on a rough map:
 
 Each timed call is one cycle 20 ms of robot time after the last, the car moving at 1 m/s over the
 scene's fixed map (no depth frames), after a warm-up drive that fills the history with more than
-one counterfactual window.
+one counterfactual window. ``ado`` runs its cycles back to back (the replays overlap the next
+cycles on the GPU: the worst case); ``ado-paced`` starts each cycle 20 ms of wall time after the
+previous one, as on the robot (the untimed wait is pytest-benchmark's setup), so the replays run
+in the gap. ``extra_info`` holds the medians of the stack's parts: ``planner_ms`` (the MPPI
+cycle), ``choose_ms`` (the orchestrator's critical-path work: collect and select) and ``post_ms``
+(after the command: the history append and the replay launch).
 """
+
+import time
 
 import numpy as np
 import pytest
@@ -27,43 +34,67 @@ from ado_warp.state import VX, X
 from .conftest import H_FULL, K_FULL, device_info
 from .test_bench_mppi import make_scene
 
+PACED_ROUNDS = 250
+"""Timed cycles of ``ado-paced`` (5 s of wall time at 50 Hz)."""
 WARMUP_CYCLES = 300
 """Cycles driven before timing (6 s at 50 Hz: more than one 4.5 s window in the history)."""
 
 
 class _Drive:
-    """Feeds the stack cycle after cycle: time advances 1 / rate_hz, x at 1 m/s."""
+    """Feeds the stack cycle after cycle: time advances 1 / rate_hz, x at 1 m/s; keeps the outputs."""
 
     def __init__(self, stack, x0, rate_hz):
         self.stack, self.x, self.t, self.dt = stack, x0.astype(np.float64).copy(), 0.0, 1.0 / rate_hz
         self.x[VX] = 1.0
+        self.outputs = []
+        self._next = 0.0
 
     def __call__(self):
         out = self.stack.step(self.t, self.x)
         self.t += self.dt
         self.x[X] += self.dt
+        self.outputs.append(out)
         return out
 
+    def wait_for_period(self):
+        """Sleep until one control period after the previous cycle started (wall time)."""
+        now = time.perf_counter()
+        if now < self._next:
+            time.sleep(self._next - now)
+        self._next = time.perf_counter() + self.dt
 
-@pytest.mark.parametrize("scenario", ["planner", "stack", "ado"])
+
+@pytest.mark.parametrize("scenario", ["planner", "stack", "ado", "ado-paced"])
 def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario):
-    if device == "cpu" and scenario == "ado":
+    if device == "cpu" and scenario.startswith("ado"):
         pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
     cfg, terrain, _, x0 = make_scene(device)
     cfg = replace_in(cfg, "ado", gamma=1e3)  # J is dominated by C: M1 stays in control
-    names = ["m1"] if scenario != "ado" else ["m1", "m2", "m3"]
+    ado = scenario.startswith("ado")
+    names = ["m1", "m2", "m3"] if ado else ["m1"]
     models = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names]
     # the scene's map stays put (no depth frames, no recentring): the timing is the cycle's alone
     stack = ControlStack(cfg, models, terrain, route=np.array([[0.0, 0.0], [60.0, 0.0]]))
-    if scenario == "ado":
+    if ado:
         orch = Orchestrator(names, replace_in(cfg, "ado", latency_profile="orin_nx").ado)
         stack.chooser = ReactiveADO(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names])
     drive = _Drive(stack, x0, cfg.mppi.rate_hz)
-    for _ in range(WARMUP_CYCLES if scenario == "ado" else 20):
+    for _ in range(WARMUP_CYCLES if ado else 20):
         drive()
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, scenario=scenario, models=names)
+    drive.outputs.clear()
     if scenario == "planner":
         x = drive.x.copy()
         benchmark(lambda: stack.planner.step(x))
+    elif scenario == "ado-paced":
+        benchmark.pedantic(drive, setup=drive.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
     else:
         benchmark(drive)
+    info = {}
+    if drive.outputs:
+        med = lambda xs: round(float(np.median(xs)) * 1e3, 4)  # noqa: E731
+        info = {"planner_ms": med([o.latency for o in drive.outputs]), "choose_ms": med([o.choose_time for o in drive.outputs]),
+                "post_ms": med([o.post_time for o in drive.outputs])}
+        if ado:
+            info.update(launches=stack.chooser.launches, deferred=stack.chooser.deferred,
+                        replay_gpu_ms=round(stack.chooser.replay_time * 1e3, 4))
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, scenario=scenario, models=names, **info)
