@@ -3,13 +3,14 @@ driving through every model, competence learning and the per-cycle model choice.
 
 :class:`ReactiveADO` is a :class:`ado_warp.stack.ModelChooser` with two calls per control cycle:
 
-* :meth:`ReactiveADO.choose`, on the cycle's critical path (before the MPPI cycle): fold in the
-  replay errors that have come back (:meth:`~ado_warp.orchestrator.Orchestrator.update`) and
-  select (:meth:`~ado_warp.orchestrator.Orchestrator.select`: J = alpha E + beta V + gamma C,
-  argmin, tie, hysteresis, overrun and exclusion rules). Host NumPy only: no device work and no
+* :meth:`ReactiveADO.choose`, on the cycle's critical path (before the MPPI cycle): select
+  (:meth:`~ado_warp.orchestrator.Orchestrator.select`: J = alpha E + beta V + gamma C, argmin,
+  tie, hysteresis, overrun and exclusion rules). Host arithmetic only: no device work and no
   synchronisation.
 * :meth:`ReactiveADO.after_cycle`, once the command is out (the stack calls it after the MPPI
-  cycle and the history append): the **counterfactual replay** of the models that are due
+  cycle and the history append): fold in the replay errors that have come back
+  (:meth:`~ado_warp.orchestrator.Orchestrator.update`), then the **counterfactual replay** of
+  the models that are due
   (:meth:`~ado_warp.orchestrator.Orchestrator.due`: the active model every cycle, the others at
   ``ado.inactive_rate_hz``). The ``max_windows`` latest windows of ``ado.window_steps`` model steps
   that end by the last record of the stack's :class:`~ado_warp.history.History` are gathered once
@@ -19,25 +20,28 @@ driving through every model, competence learning and the per-cycle model choice.
   the discounted errors e). Of these, the windows the model has not been scored on yet (oldest
   first) update its competence; windows that do not fit or read a flagged record are NaN there
   (skipped and counted). A model whose replay raises, or returns non-finite states for a valid
-  window, is logged and excluded for the next selection, and its errors are dropped: E and V stay
+  window, is logged and excluded at the next selection, and its errors are dropped: E and V stay
   as they were.
 
 **Where the replays run.** On CPU synchronously inside :meth:`~ReactiveADO.after_cycle`. On CUDA
 on a second Warp stream, as captured graphs (one that snapshots the map and gathers the windows,
 one per model that replays and scores them and copies e to pinned host memory): the call only
-launches the graphs, and a later :meth:`~ReactiveADO.choose` reads the errors once the graphs'
-event has completed (queried, never waited for). While one batch is in flight no new one is
-launched (its models stay due), so the control cycle never waits for the replays. The main
+launches the graphs, and a later :meth:`~ReactiveADO.after_cycle` reads the errors once the
+graphs' event has completed (queried, never waited for). While one batch is in flight no new one
+is launched (its models stay due), so the control cycle never waits for the replays. The main
 stream waits (on the device only) for the window gather and the map snapshot before its next
-history append and map update.
+history append and map update. A model whose replay cannot be captured (it raised during the
+capture) is replayed with eager launches on the second stream, where it raises again and is
+excluded like any failing replay.
 
-**Timing.** A record of cycle c is appended after cycle c + 1's command, replayed right after,
-and its error reaches the selection at cycle c + 2 at the earliest: 40 ms at 50 Hz, against
-windows of 4.5 s.
+**Timing.** A record of cycle c is appended after cycle c + 1's command and replayed right
+after; on CPU its error reaches the selection of cycle c + 2 (40 ms later at 50 Hz), on CUDA of
+cycle c + 3 (the errors are read back in the next ``after_cycle``), against windows of 4.5 s.
 
 **Timings** (for the effective inference time, the paper's Table II): :attr:`ReactiveADO.own_time`
-is the critical-path orchestrator work of the cycle [s] (collect and select), :attr:`ReactiveADO.launch_time`
-the host work after the command [s] (due models, window bookkeeping, launches) and
+is the critical-path orchestrator work of the cycle [s] (the selection), :attr:`ReactiveADO.launch_time`
+the host work after the command [s] (folding in the errors, due models, window bookkeeping,
+launches) and
 :attr:`ReactiveADO.replay_time` the counterfactual compute [s] (CPU: the replays' wall time; CUDA:
 the GPU time of the last batch collected, from timing events).
 
@@ -164,11 +168,13 @@ class ReactiveADO:
         self.replay_failures = 0
         self.launches = 0
         self.deferred = 0
+        self.replays = {name: 0 for name in names}
+        self._exclude_next: list[ReplayResult] = []
         self._async = dev.is_cuda
         self._inflight: list[tuple[str, int, bool, str]] = []
-        self._sync_results: list[ReplayResult] = []
         m = len(names)
-        self._at_select = (np.full(m, math.nan), np.full(m, math.nan), np.full(m, math.nan), np.full(m, math.nan))
+        self._no_scores = np.full(m, math.nan)
+        self._at_select = (self._no_scores,) * 4
         if self._async:
             self.stream = wp.Stream(dev)
             self._snapshot = _MapSnapshot(self.terrain)
@@ -177,6 +183,8 @@ class ReactiveADO:
             self._done = wp.Event(dev, enable_timing=True)
             self._valid_h = wp.zeros(w, dtype=wp.int32, device="cpu", pinned=True)
             self._e_h = {name: wp.zeros(w, dtype=wp.float64, device="cpu", pinned=True) for name in names}
+            self._valid_np = self._valid_h.numpy()  # views of the pinned memory the graphs write
+            self._e_np = {name: a.numpy() for name, a in self._e_h.items()}
             self._graphs: dict[str, object] = {}
             self._capture()
 
@@ -196,13 +204,12 @@ class ReactiveADO:
     def _capture(self) -> None:
         """Capture the gather graph and one replay graph per model on the second stream (CUDA).
 
-        Each part runs once outside the capture first (module loads), on whatever the history holds.
+        Each part runs once outside the capture first (module loads), on whatever the history
+        holds. A model whose replay raises there gets no graph (replayed eagerly, see the module
+        docstring).
         """
         with wp.ScopedStream(self.stream):
             self._gather()
-            for name in self.models:
-                self._replay(name, self.max_windows)
-            wp.synchronize_stream(self.stream)
             wp.capture_begin(stream=self.stream)
             try:
                 self._gather()
@@ -210,12 +217,21 @@ class ReactiveADO:
             finally:
                 self._graphs[""] = wp.capture_end(stream=self.stream)
             for name in self.models:
+                try:
+                    self._replay(name, self.max_windows)
+                except Exception as ex:
+                    _log.warning("ado: %s: its replay raised %s at start-up (%s); replayed without a graph",
+                                 name, type(ex).__name__, ex)
+                    self._graphs[name] = None
+                    continue
+                wp.synchronize_stream(self.stream)
                 wp.capture_begin(stream=self.stream)
                 try:
                     _, e = self._replay(name, self.max_windows)
                     wp.copy(self._e_h[name], e)
                 finally:
                     self._graphs[name] = wp.capture_end(stream=self.stream)
+            wp.synchronize_stream(self.stream)
 
     # ------------------------------------------------------------------------------------------
     def calibrate(self, state, cycles: int = CALIBRATION_CYCLES) -> dict[str, float]:
@@ -260,8 +276,7 @@ class ReactiveADO:
 
     def _latest_starts(self) -> np.ndarray:
         """Start times [s] of the windows the next gather returns (host mirror of the history), oldest first."""
-        h = self.stack.history
-        times = h.times()
+        times = self.stack.history.times()
         last = int(np.searchsorted(times, times[-1] - self.n_steps * self.dt + TIME_TOL, side="right")) - 1
         idx = last - np.arange(self.max_windows)[::-1]
         return times[idx[idx >= 0]]
@@ -291,32 +306,28 @@ class ReactiveADO:
         """The results of the batch launched earlier once its event has completed (CUDA; never waits)."""
         if not self._inflight or not self._done.is_complete:
             return []
-        valid_h = self._valid_h.numpy()
         out = []
         for name, rows, active, error in self._inflight:
             if error:
                 out.append(self._failed(name, np.full(rows, math.nan), active, error))
             else:
-                out.append(self._score(name, rows, self._e_h[name].numpy(), valid_h, active))
+                out.append(self._score(name, rows, self._e_np[name], self._valid_np, active))
         self.replay_time = wp.get_event_elapsed_time(self._start, self._done, synchronize=False) * 1e-3
         self._inflight = []
         return out
 
     # ------------------------------------------------------------------------------------------
     def choose(self, t: float, state) -> str:
-        """Fold in the replay errors that have come back and choose the model of this cycle."""
+        """Choose the model of this cycle (the competence as of the last :meth:`after_cycle`)."""
         t0 = time.perf_counter()
         self.orch.begin_cycle()
-        results = self._collect() if self._async else self._sync_results
-        self._sync_results = []
-        for r in results:
-            if r.excluded:
-                self.orch.exclude(r.model, r.excluded)
-        self.results = results
+        for r in self._exclude_next:
+            self.orch.exclude(r.model, r.excluded)
+        self._exclude_next = []
         if self.fixed is not None:
             name, self.reason = self.fixed, "fixed model"
             self.orch.active = name
-            J = np.full(len(self.orch.models), math.nan)
+            J = self._no_scores
         else:
             name, self.reason = self.orch.select()
             J = self.orch.last_scores
@@ -325,11 +336,15 @@ class ReactiveADO:
         return name
 
     def after_cycle(self, t: float) -> None:
-        """Replay the due models on the history (call once the cycle's command is out; see the module docstring)."""
+        """Fold in the replays that have come back, then replay the due models on the history
+        (call once the cycle's command is out; see the module docstring)."""
         t0 = time.perf_counter()
+        self.results = self._collect() if self._async else []
+        self._exclude_next.extend(r for r in self.results if r.excluded)
         self.launch_time = 0.0
         h = self.stack.history
-        if h.size < 2 or h.times()[-1] - h.times()[0] < self.n_steps * self.dt - TIME_TOL:
+        if h.size < 2 or h.last_time - h.first_time < self.n_steps * self.dt - TIME_TOL:
+            self.launch_time = time.perf_counter() - t0
             return  # no window fits the history yet: nothing to replay, and no model booked as evaluated
         if self._async and self._inflight:
             self.deferred += 1  # the last batch is still running: its models stay due
@@ -346,17 +361,20 @@ class ReactiveADO:
         starts = self._latest_starts()
         jobs = [(name, self._new_rows(name, starts)) for name in due]
         jobs = [(name, rows) for name, rows in jobs if rows > 0]
-        if not jobs:
-            self.launch_time = time.perf_counter() - t0
-            return
-        self.launches += 1
-        if self._async:
-            self._launch(jobs, active)
-            self.launch_time = time.perf_counter() - t0
-        else:
-            self._sync_results = self._run_sync(jobs, active)
-            self.replay_time = time.perf_counter() - t0
-            self.launch_time = 0.0
+        if jobs:
+            self.launches += 1
+            for name, _ in jobs:
+                self.replays[name] += 1
+            if self._async:
+                self._launch(jobs, active)
+            else:
+                r0 = time.perf_counter()
+                self.results = self._run_sync(jobs, active)
+                self._exclude_next.extend(r for r in self.results if r.excluded)
+                self.replay_time = time.perf_counter() - r0
+                self.launch_time = r0 - t0
+                return
+        self.launch_time = time.perf_counter() - t0
 
     def _run_sync(self, jobs, active) -> list[ReplayResult]:
         self._gather()
@@ -384,7 +402,12 @@ class ReactiveADO:
         for name, rows in jobs:
             error = ""
             try:
-                wp.capture_launch(self._graphs[name], stream=self.stream)
+                if self._graphs[name] is not None:
+                    wp.capture_launch(self._graphs[name], stream=self.stream)
+                else:
+                    with wp.ScopedStream(self.stream):
+                        _, e = self._replay(name, self.max_windows)
+                        wp.copy(self._e_h[name], e)
             except Exception as ex:
                 error = f"replay raised {type(ex).__name__}: {ex}"
             self._inflight.append((name, rows, name == active, error))

@@ -113,17 +113,19 @@ def _wrap(a: float) -> float:
     return a - 2.0 * wp.pi * wp.floor((a + wp.pi) / (2.0 * wp.pi))
 
 
+# staging row layout (float64): t, model index, flags, state (NX), command (NU), latency, xi (xi_dim)
+_S_STATE = 3
+_S_COMMAND = _S_STATE + NX
+_S_LATENCY = _S_COMMAND + NU
+_S_XI = _S_LATENCY + 1
+
+
 @wp.kernel
 def _append_kernel(
     # Params:
-    slot: int,
-    time: wp.float64,
-    model: int,
-    flags: int,
     xi_dim: int,
-    size_after: int,
     # In:
-    stage: wp.array(dtype=wp.float32),
+    stage: wp.array(dtype=wp.float64),
     # Out:
     ring_out: wp.array(dtype=wp.int32),
     t_out: wp.array(dtype=wp.float64),
@@ -134,22 +136,22 @@ def _append_kernel(
     flag_out: wp.array(dtype=wp.int32),
     xi_out: wp.array2d(dtype=wp.float32),
 ):
-    """Write the record staged in row ``slot`` of ``stage`` (state, command, latency, xi) into ring
-    slot ``slot``, and the ring's head and size after it into ``ring_out``."""
-    n = NX + NU + 1 + xi_dim
-    row = slot * n
-    t_out[slot] = time
+    """Write the staged record into the ring slot at the head (``ring_out[0]``) and advance the
+    head and the size (``ring_out[1]``): the slot is read on the device, so the launch can be captured."""
+    cap = t_out.shape[0]
+    slot = ring_out[0]
+    t_out[slot] = stage[0]
+    model_out[slot] = wp.int32(stage[1])
+    flag_out[slot] = wp.int32(stage[2])
     for i in range(NX):
-        state_out[slot, i] = stage[row + i]
+        state_out[slot, i] = wp.float32(stage[_S_STATE + i])
     for i in range(NU):
-        command_out[slot, i] = stage[row + NX + i]
-    latency_out[slot] = stage[row + NX + NU]
+        command_out[slot, i] = wp.float32(stage[_S_COMMAND + i])
+    latency_out[slot] = wp.float32(stage[_S_LATENCY])
     for i in range(xi_dim):
-        xi_out[slot, i] = stage[row + NX + NU + 1 + i]
-    model_out[slot] = wp.int32(model)
-    flag_out[slot] = wp.int32(flags)
-    ring_out[0] = (slot + 1) % t_out.shape[0]
-    ring_out[1] = size_after
+        xi_out[slot, i] = wp.float32(stage[_S_XI + i])
+    ring_out[0] = (slot + 1) % cap
+    ring_out[1] = wp.min(ring_out[1] + 1, cap)
 
 
 @wp.kernel
@@ -339,13 +341,21 @@ class History:
         self.xi = wp.zeros((cap, self.xi_dim), dtype=wp.float32, device=dev)
         self.flag = wp.zeros(cap, dtype=wp.int32, device=dev)
         self._ring = wp.zeros(2, dtype=wp.int32, device=dev)  # head, size on the device (for captured windows)
-        self._n_stage = NX + NU + 1 + self.xi_dim
-        # staging rows, one per ring slot: written on the host; on CUDA in pinned memory, copied to
-        # the device asynchronously (one copy + one launch per append, no host synchronisation)
-        n = cap * self._n_stage
-        self._stage_cpu = wp.zeros(n, dtype=wp.float32, device="cpu", pinned=dev.is_cuda)
-        self._stage_host = self._stage_cpu.numpy().reshape(cap, self._n_stage)  # shares the array's memory
-        self._stage = self._stage_cpu if dev.is_cpu else wp.zeros(n, dtype=wp.float32, device=dev)
+        # one staging row, written on the host; on CUDA in pinned memory, and the copy to the device
+        # plus the append kernel are one captured graph (no host synchronisation per append; before
+        # the row is rewritten, the last copy out of it must have run: an event says so)
+        n_stage = _S_XI + self.xi_dim
+        self._stage_cpu = wp.zeros(n_stage, dtype=wp.float64, device="cpu", pinned=dev.is_cuda)
+        self._stage_host = self._stage_cpu.numpy()  # shares the array's memory
+        self._graph = None
+        if dev.is_cpu:
+            self._stage = self._stage_cpu
+        else:
+            self._stage = wp.zeros(n_stage, dtype=wp.float64, device=dev)
+            self._copied = wp.Event(dev)
+            with wp.ScopedCapture(device=dev) as cap_:
+                self._launch_append()
+            self._graph = cap_.graph
         self._times = np.zeros(cap, dtype=np.float64)  # host mirror of t (one float per append)
         self._head = 0  # next slot to write
         self.size = 0
@@ -366,6 +376,16 @@ class History:
     def order(self) -> np.ndarray:
         """Ring slots of the records held, oldest first, shape (size,), int64."""
         return (self.start + np.arange(self.size)) % self.capacity
+
+    @property
+    def first_time(self) -> float:
+        """Time [s] of the oldest record held (NaN when empty)."""
+        return float(self._times[self.start]) if self.size else math.nan
+
+    @property
+    def last_time(self) -> float:
+        """Time [s] of the latest record (NaN when empty)."""
+        return float(self._times[(self._head - 1) % self.capacity]) if self.size else math.nan
 
     def times(self) -> np.ndarray:
         """Times [s] of the records held, oldest first (host copy), shape (size,), float64."""
@@ -411,44 +431,50 @@ class History:
         if not math.isfinite(latency) or latency < 0.0:
             flags |= FLAG_LATENCY
         slot = self._head
-        if self._stage is not self._stage_cpu and slot == 0 and self.appended:
-            # the ring wrapped: the copy out of this staging row (capacity appends ago) must be done
-            wp.synchronize_stream(wp.get_stream(self.device))
-        stage = self._stage_host[slot]
-        stage[:NX] = state
-        stage[NX : NX + NU] = command
-        stage[NX + NU] = latency
+        stage = self._stage_host
+        if self._graph is not None and self.appended and not self._copied.is_complete:
+            wp.synchronize_event(self._copied)  # the last append's copy out of the staging row
+        stage[_S_STATE : _S_STATE + NX] = state
+        stage[_S_COMMAND : _S_COMMAND + NU] = command
+        stage[_S_LATENCY] = latency
         if xi is None:
             flags |= FLAG_NO_XI
-            stage[NX + NU + 1 :] = np.nan
+            stage[_S_XI:] = np.nan
         else:
             xi = np.asarray(xi, dtype=np.float64).reshape(-1)
             if xi.shape != (self.xi_dim,):
                 raise ValueError(f"xi has shape {xi.shape}, expected ({self.xi_dim},)")
             if not np.isfinite(xi).all():
                 flags |= FLAG_XI
-            stage[NX + NU + 1 :] = xi
+            stage[_S_XI:] = xi
+        stage[0], stage[1], stage[2] = t, model_index, flags
         if flags & (FLAG_STATE | FLAG_COMMAND | FLAG_LATENCY | FLAG_XI):
             self.flagged += 1
             if self.flagged == 1 or self.flagged % 1000 == 0:
                 _log.warning("history: record at t = %.3f s has non-finite entries (flags %d); %d flagged so far",
                              t, flags, self.flagged)
-        size_after = min(self.size + 1, self.capacity)
+        if self._graph is not None:
+            stream = wp.get_stream(self.device)
+            wp.capture_launch(self._graph, stream=stream)
+            stream.record_event(self._copied)
+        else:
+            self._launch_append()
+        self._times[slot] = t
+        self._head = (slot + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        self.appended += 1
+        return flags
+
+    def _launch_append(self) -> None:
         if self._stage is not self._stage_cpu:
-            n = self._n_stage
-            wp.copy(self._stage, self._stage_cpu, dest_offset=slot * n, src_offset=slot * n, count=n)
+            wp.copy(self._stage, self._stage_cpu)
         wp.launch(
             _append_kernel,
             dim=1,
-            inputs=[slot, wp.float64(t), int(model_index), flags, self.xi_dim, size_after, self._stage],
+            inputs=[self.xi_dim, self._stage],
             outputs=[self._ring, self.t, self.state, self.command, self.model, self.latency, self.flag, self.xi],
             device=self.device,
         )
-        self._times[slot] = t
-        self._head = (slot + 1) % self.capacity
-        self.size = size_after
-        self.appended += 1
-        return flags
 
     # ------------------------------------------------------------------------------------------
     def _check_window_args(self, n_steps, dt, end) -> tuple[int, float, float]:

@@ -31,7 +31,8 @@ start-up).
 
 with P normalised to sum 1 (uniform when none is given: the reactive score for K = 1). The choice
 is argmin J. **Tie rule**: scores within a relative 1e-12 of the minimum tie; among them the lower
-C wins, then the earlier model in the library. **Safety**: a choice whose C exceeds
+C wins, then the earlier model in the library. **Hysteresis** (``ado.switch_margin`` = m, 0 = off,
+the paper's rule): the active model stays while ``J_active <= J_min + m |J_min|``. **Safety**: a choice whose C exceeds
 ``ado.budget_ms`` (the control period budget) is replaced by the fastest model that meets it (or
 the fastest of all if none does); a model excluded this cycle (:meth:`Orchestrator.exclude`: it
 raised, or returned non-finite states) is replaced by the library's first model M1 (or, were M1
@@ -171,6 +172,8 @@ class Orchestrator:
         self.active: str | None = None
         self.last_reason = ""
         self.last_scores = np.full(m, math.nan)
+        self._uniform = np.full(k, 1.0 / k)
+        self._c_known = False  # every C finite (checked once: C only changes through finite timings)
         self._excluded: dict[str, str] = {}
         self._last_eval = np.full(m, -math.inf)
 
@@ -208,7 +211,9 @@ class Orchestrator:
             raise ValueError(f"errors has shape {e.shape}, expected (W,)")
         k = self.clusters
         if weights is None:
-            p = np.ones((len(e), k))
+            ok = np.isfinite(e)
+            e_ok = e[ok].tolist()
+            p_ok = [[1.0] * k] * len(e_ok)
         else:
             p = np.asarray(_host(weights), dtype=np.float64)
             if p.shape != (len(e), k):
@@ -216,22 +221,29 @@ class Orchestrator:
             fin = p[np.isfinite(p)]
             if fin.size and (fin.min() < 0.0 or fin.max() > 1.0 + 1e-6):
                 raise ValueError(f"weights must lie in [0, 1] (responsibilities P(k|xi)); got [{fin.min()}, {fin.max()}]")
-        ok = np.isfinite(e) & np.isfinite(p).all(axis=1)
-        n_bad = len(e) - int(ok.sum())
-        if n_bad:
+            ok = np.isfinite(e) & np.isfinite(p).all(axis=1)
+            e_ok, p_ok = e[ok].tolist(), p[ok].tolist()
+        n_ok = len(e_ok)
+        if n_ok < len(e):
             # a window with non-finite responsibilities is refused whole, like a non-finite error
             _log.info("orchestrator: %s: %d of %d windows skipped (non-finite error or responsibilities)",
-                      model, n_bad, len(e))
-            self.skipped[i] += n_bad
+                      model, len(e) - n_ok, len(e))
+            self.skipped[i] += len(e) - n_ok
+        if n_ok == 0:
+            return 0
+        # Eqs. 1-2 window by window in Python floats (a few windows of an M x K table: faster than
+        # NumPy's per-call overhead); g = eta P(k | xi) clipped to [0, 1] keeps E a convex combination
         eta = self.cfg.eta
-        mean, var, ev = self.E[i], self.V[i], self.evidence[i]  # views: updated in place
-        for w in np.flatnonzero(ok):
-            a = np.minimum(eta * p[w], 1.0)  # g = eta P(k | xi) in [0, 1]: E stays a convex combination
-            mean += a * (e[w] - mean)  # Eq. 1: (1 - g) E + g e
-            var *= 1.0 - a  # Eq. 2 with E after Eq. 1: (1 - g) V + g (e - E)^2
-            var += a * (e[w] - mean) ** 2
-            ev += p[w]
-        return int(ok.sum())
+        for c in range(k):
+            mean, var, ev = float(self.E[i, c]), float(self.V[i, c]), float(self.evidence[i, c])
+            for ew, pw in zip(e_ok, p_ok):
+                g = min(eta * pw[c], 1.0)
+                mean += g * (ew - mean)  # Eq. 1: (1 - g) E + g e
+                d = ew - mean
+                var = (1.0 - g) * var + g * d * d  # Eq. 2 with E after Eq. 1
+                ev += pw[c]
+            self.E[i, c], self.V[i, c], self.evidence[i, c] = mean, var, ev
+        return n_ok
 
     def record_latency(self, model: str, ms: float) -> None:
         """One timing [ms] of a model's cycle on this device: the first sets its EMA, later ones update it.
@@ -261,7 +273,7 @@ class Orchestrator:
     def _p(self, p_future) -> np.ndarray:
         k = self.clusters
         if p_future is None:
-            return np.full(k, 1.0 / k)
+            return self._uniform
         p = np.asarray(_host(p_future), dtype=np.float64).reshape(-1)
         if p.shape != (k,):
             raise ValueError(f"p_future has shape {p.shape}, expected (K,) = ({k},)")
@@ -275,8 +287,11 @@ class Orchestrator:
         Args:
             p_future: P(k | xi_future), (K,), normalised here; None = uniform (reactive for K = 1).
         """
-        p = self._p(p_future)
         alpha, beta, gamma = self._weights
+        if p_future is None and self.clusters == 1:  # the reactive score: 3 numbers, no NumPy temporaries
+            return np.array([alpha * e + beta * v + gamma * c
+                             for e, v, c in zip(self.E[:, 0].tolist(), self.V[:, 0].tolist(), self.C.tolist())])
+        p = self._p(p_future)
         return (alpha * self.E + beta * self.V + gamma * self.C[:, None]) @ p
 
     def begin_cycle(self) -> None:
@@ -310,40 +325,48 @@ class Orchestrator:
         J = self.scores(p_future)
         self.last_scores = J
         C = self.C
-        unknown = [self.models[i] for i in range(len(C)) if not math.isfinite(C[i])]
-        if unknown:
-            raise RuntimeError(f"no inference time for model(s) {unknown}: time each captured cycle at start-up "
-                               "(record_latency) or use a platform latency_profile")
         names = self.models
-        jmin = float(J.min())
-        tied = [i for i in range(len(J)) if J[i] <= jmin + _TIE_RTOL * max(1.0, abs(jmin))]
-        best = min(tied, key=lambda i: (C[i], i))
-        js = ", ".join(f"{n} {J[i]:.4g}" for i, n in enumerate(names))
-        reason = f"argmin J: {names[best]} (J: {js})"
+        if not self._c_known:
+            unknown = [names[i] for i in range(len(C)) if not math.isfinite(C[i])]
+            if unknown:
+                raise RuntimeError(f"no inference time for model(s) {unknown}: time each captured cycle at start-up "
+                                   "(record_latency) or use a platform latency_profile")
+            self._c_known = True
+        j, c = J.tolist(), C.tolist()
+        jmin = min(j)
+        tied = [i for i in range(len(j)) if j[i] <= jmin + _TIE_RTOL * max(1.0, abs(jmin))]
+        best = min(tied, key=lambda i: (c[i], i))
+        reason = f"argmin J: {names[best]}"
         if len(tied) > 1:
             reason += f"; tie between {[names[i] for i in tied]}, lower C then library order"
+        a = names.index(self.active) if self.active is not None else -1
+        margin = self.cfg.switch_margin
+        if a >= 0 and best != a and margin > 0.0 and j[a] <= j[best] + margin * abs(j[best]):
+            best = a  # hysteresis: the active model stays while within the margin of the best
+            reason = f"hysteresis: {names[a]} J within {margin:g} of the minimum ({names[tied[0]]})"
         choice = best
         budget = self.cfg.budget_ms
-        if C[choice] > budget:
-            within = [i for i in range(len(C)) if C[i] <= budget]
+        if c[choice] > budget:
+            within = [i for i in range(len(c)) if c[i] <= budget]
             if within:
-                choice = min(within, key=lambda i: (C[i], i))
-                reason = (f"overrun: {names[best]} C = {C[best]:.3g} ms > budget {budget:.3g} ms; fastest within "
-                          f"budget: {names[choice]} ({C[choice]:.3g} ms)")
+                choice = min(within, key=lambda i: (c[i], i))
+                reason = (f"overrun: {names[best]} C = {c[best]:.3g} ms > budget {budget:.3g} ms; fastest within "
+                          f"budget: {names[choice]} ({c[choice]:.3g} ms)")
             else:
-                choice = min(range(len(C)), key=lambda i: (C[i], i))
-                reason = (f"overrun: no model meets the budget {budget:.3g} ms ({names[best]} C = {C[best]:.3g} ms); "
-                          f"fastest: {names[choice]} ({C[choice]:.3g} ms)")
+                choice = min(range(len(c)), key=lambda i: (c[i], i))
+                reason = (f"overrun: no model meets the budget {budget:.3g} ms ({names[best]} C = {c[best]:.3g} ms); "
+                          f"fastest: {names[choice]} ({c[choice]:.3g} ms)")
             _log.warning("orchestrator: %s", reason)
-        if names[choice] in self._excluded:
+        if self._excluded and names[choice] in self._excluded:
             out = names[choice]
             free = [i for i in range(len(names)) if names[i] not in self._excluded]
             if not free:
                 raise NoModelAvailable(f"every model is excluded this cycle: {self._excluded}")
-            choice = 0 if 0 in free else min(free, key=lambda i: (C[i], i))
+            choice = 0 if 0 in free else min(free, key=lambda i: (c[i], i))
             reason = f"{out} excluded ({self._excluded[out]}); fallback: {names[choice]}"
             _log.warning("orchestrator: %s", reason)
-        if self.active is not None and names[choice] != self.active:
+        if a >= 0 and choice != a:
+            reason += " (J: " + ", ".join(f"{n} {j[i]:.4g}" for i, n in enumerate(names)) + ")"
             _log.info("orchestrator: switch %s -> %s: %s", self.active, names[choice], reason)
         self.active, self.last_reason = names[choice], reason
         return names[choice], reason

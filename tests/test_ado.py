@@ -109,7 +109,7 @@ def test_a_failing_model_is_excluded_m1_drives_and_competence_is_untouched(monke
         np.testing.assert_allclose(o.command, r.command, atol=1e-6)
     assert {o.chosen for o in outs} == {"bad", "m1"}
     # 12 cycles at 10 Hz: windows of 3 x 0.15 s fit from 0.45 s on, so the replays ran
-    assert replay_bad.calls > 0 and ado.replay_failures == replay_bad.calls
+    assert ado.replays["bad"] > 0 and ado.replay_failures == ado.replays["bad"]
     comp = orch.competence()
     assert comp["E"][1, 0] == 0.0 and comp["V"][1, 0] == 0.0 and comp["evidence"][1, 0] == 0.0
     assert comp["evidence"][0, 0] > 0  # M1's windows counted
@@ -222,15 +222,15 @@ def test_every_model_is_replayed_as_soon_as_a_window_fits(monkeypatch):
     v, dt = cfg.vehicle, cfg.mppi.dt
     stack = _stack(cfg, [M1(v, dt=dt), _Counting("b", v, dt)])
     a_rep, b_rep = _Counting("m1", v, dt), _Counting("b", v, dt)
-    stack.chooser = ReactiveADO(Orchestrator(["m1", "b"], cfg.ado), stack, [a_rep, b_rep])
+    stack.chooser = ado = ReactiveADO(Orchestrator(["m1", "b"], cfg.ado), stack, [a_rep, b_rep])
     # cycles at t = 0, 0.1, ...; at cycle c the history ends at 0.1 (c - 1) s; a window of
     # 3 x 0.15 = 0.45 s fits first at c = 6 (t = 0.6 s, history 0 .. 0.5 s)
     _drive(stack, 6, 0.1)
-    assert (a_rep.calls, b_rep.calls) == (0, 0)
+    assert ado.replays == {"m1": 0, "b": 0}
     res = stack.step(0.6, np.zeros(NX))
     assert res.model == "m1"
     # both replayed at once (before, the inactive one had been booked at t = 0 and waited for 0.67 s)
-    assert (a_rep.calls, b_rep.calls) == (1, 1)
+    assert ado.replays == {"m1": 1, "b": 1}
 
 
 def test_calibrate_times_every_model_and_leaves_the_run_as_without_it():

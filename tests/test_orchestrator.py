@@ -135,7 +135,7 @@ def test_exclusion_falls_back_to_m1_for_that_cycle():
     assert o.select()[0] == "m3"
     o.exclude("m3", "returned non-finite states")
     name, why = o.select()
-    assert name == "m1" and "m3 excluded (returned non-finite states); fallback: m1" == why
+    assert name == "m1" and why.startswith("m3 excluded (returned non-finite states); fallback: m1 (J: m1 0.927")
     o.begin_cycle()  # the next cycle: m3 is back
     assert o.select()[0] == "m3" and o.excluded == {}
     o.exclude("m3", "raised")
@@ -288,3 +288,21 @@ def test_bad_constructor_arguments():
     with pytest.raises(ValueError, match="clusters = 0"):
         Orchestrator(LIB, clusters=0)
     assert math.isnan(Orchestrator(LIB).C[0])  # measured: unknown until timed
+
+
+def test_hysteresis_keeps_the_active_model_within_the_margin():
+    # orin_nx C = 2.70 / 12.5 / 17.4 ms, gamma = 0.01: gamma C = 0.027 / 0.125 / 0.174
+    o = Orchestrator(LIB, cfg(latency_profile="orin_nx", gamma=0.01, switch_margin=0.1))
+    assert o.select()[0] == "m1"  # E = 0: J = C alone
+    # E = 0.2 / 0.09 / 0.5: J = 0.227 / 0.215 / 0.674; m1 stays: 0.227 <= 0.215 + 0.1 * 0.215 = 0.2365
+    o.E[:] = [[0.2], [0.09], [0.5]]
+    name, why = o.select()
+    assert name == "m1" and why.startswith("hysteresis: m1")
+    # E(m2) = 0.07: J(m2) = 0.195, 0.195 + 0.0195 = 0.2145 < 0.227: switch
+    o.E[1, 0] = 0.07
+    assert o.select()[0] == "m2"
+    # without the margin the first change already switches
+    p = Orchestrator(LIB, cfg(latency_profile="orin_nx", gamma=0.01))
+    p.select()
+    p.E[:] = [[0.2], [0.09], [0.5]]
+    assert p.select()[0] == "m2"
