@@ -184,6 +184,16 @@ def plane_fit_kernel(
     fit_out[i] = plane_fit(heights, meta[0], geom, p[0], p[1], p[2], fallback)
 
 
+@wp.func
+def cell_index(meta: MapMeta, x: float, y: float) -> wp.vec2i:
+    """Cell (ix, iy) whose centre is nearest world (x [m], y [m]); (-1, -1) when it lies outside the grid."""
+    ix = int(wp.floor((x - meta.origin[0]) / meta.resolution + 0.5))
+    iy = int(wp.floor((y - meta.origin[1]) / meta.resolution + 0.5))
+    if ix < 0 or iy < 0 or ix >= meta.nx or iy >= meta.ny:
+        return wp.vec2i(-1, -1)
+    return wp.vec2i(ix, iy)
+
+
 Z_FIXED = wp.constant(1.0e-6)
 """Unit of the per-cell height sums of :func:`accumulate_points_kernel` [m] (fixed point)."""
 
@@ -207,13 +217,11 @@ def accumulate_points_kernel(
     p = points[i]
     if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])):
         return
-    m = meta[0]
-    ix = int(wp.floor((p[0] - m.origin[0]) / m.resolution + 0.5))
-    iy = int(wp.floor((p[1] - m.origin[1]) / m.resolution + 0.5))
-    if ix < 0 or iy < 0 or ix >= m.nx or iy >= m.ny:
+    c = cell_index(meta[0], p[0], p[1])
+    if c[0] < 0:
         return
-    wp.atomic_add(sum_out, iy, ix, wp.int64(wp.round(p[2] / Z_FIXED)))
-    wp.atomic_add(count_out, iy, ix, 1)
+    wp.atomic_add(sum_out, c[1], c[0], wp.int64(wp.round(p[2] / Z_FIXED)))
+    wp.atomic_add(count_out, c[1], c[0], 1)
 
 
 @wp.kernel
