@@ -1,0 +1,788 @@
+"""The visual-semantic pipeline (paper Sec. IV-B, V-A1): image encoder, PCA + mixture calibration,
+semantic-map update.
+
+An RGB frame goes through an :class:`Encoder` to features on a patch grid (gh, gw, F); a
+:class:`SemanticCalibration` (fitted offline with scikit-learn on a representative set of frames,
+stored as a plain ``.npz``) reduces them by PCA to the 3-channel visual context xi and soft-clusters
+xi by a Gaussian mixture into ``P(k | xi)``; :class:`SemanticMap` runs that per frame as Warp kernels
+(:mod:`ado_warp.kernels.semantics`) and projects every patch through its depth and the camera pose
+onto the :class:`~ado_warp.terrain.TerrainMap`'s ``features`` (xi) and ``responsibilities`` layers.
+
+The planner's runtime path (encoding with OpenCV, the kernels) needs neither torch nor
+scikit-learn: torch is imported only inside :class:`TorchEncoder`, scikit-learn only inside the
+fitting and report functions.
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import warp as wp
+
+from ado_warp.kernels import semantics as sk
+from ado_warp.terrain import N_FEATURES
+
+FORMAT = "ado-warp-semantic-calibration"
+"""Value of the ``format`` field of a calibration file."""
+
+VERSION = 1
+"""Version of the calibration file layout this module writes and reads."""
+
+N_COMPONENTS = 3
+"""PCA components of the visual context xi (paper Sec. V-A1)."""
+
+
+# --------------------------------------------------------------------------------------- encoders
+def check_image(image) -> np.ndarray:
+    """The image as given, after checking it is an RGB frame: ndarray, uint8, shape (H, W, 3).
+
+    Raises:
+        ValueError: naming the field (type, dtype or shape) and its value.
+    """
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image is a {type(image).__name__}: expected a numpy array (H, W, 3) of uint8 RGB")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image.dtype = {image.dtype}: expected uint8 RGB (0..255)")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image.shape = {image.shape}: expected (H, W, 3) RGB")
+    return image
+
+
+def _check_features(features: np.ndarray, encoder: str) -> np.ndarray:
+    bad = ~np.isfinite(features)
+    if bad.any():
+        r, c, f = (int(v) for v in np.argwhere(bad)[0])
+        raise ValueError(f"encoder {encoder!r} gave {int(bad.sum())} non-finite features (first: patch row {r}, "
+                         f"column {c}, feature {f} = {features[r, c, f]})")
+    return features
+
+
+class Encoder(abc.ABC):
+    """Image encoder: an RGB frame to features on a grid of square patches.
+
+    The image is cut into ``patch x patch`` pixel tiles from its top-left corner; a remainder of
+    fewer than ``patch`` rows or columns at the bottom or right is not encoded. Patch (r, c) covers
+    pixels u in [c p, c p + p - 1], v in [r p, r p + p - 1]; its centre is pixel
+    ``(c p + (p - 1) / 2, r p + (p - 1) / 2)`` (pixel (u, v) has its centre at (u, v), as in
+    :meth:`ado_warp.world.World.camera_intrinsics`).
+
+    Attributes:
+        name: identifies the encoder in a calibration file (a calibration fits one encoder only).
+        patch: patch side [px].
+    """
+
+    name: str
+    patch: int
+
+    def __init__(self, *, patch: int):
+        if isinstance(patch, bool) or not isinstance(patch, (int, np.integer)) or patch < 1:
+            raise ValueError(f"patch = {patch!r}: expected a patch side of at least 1 px")
+        self.patch = int(patch)
+
+    @property
+    @abc.abstractmethod
+    def n_features(self) -> int | None:
+        """Features per patch F, or None while unknown (a torch module tells on its first frame)."""
+
+    @abc.abstractmethod
+    def settings(self) -> dict:
+        """Settings that change the features (JSON values), stored in and checked against a calibration."""
+
+    @abc.abstractmethod
+    def _encode(self, image: np.ndarray) -> np.ndarray:
+        """Features (gh, gw, F) of an image already cropped to whole patches."""
+
+    def grid_shape(self, image_shape) -> tuple[int, int]:
+        """Patch grid (gh, gw) of an image of shape (H, W[, 3]).
+
+        Raises:
+            ValueError: the image is smaller than one patch.
+        """
+        h, w = int(image_shape[0]), int(image_shape[1])
+        if h < self.patch or w < self.patch:
+            raise ValueError(f"image of {h} x {w} px is smaller than one patch of {self.patch} px")
+        return h // self.patch, w // self.patch
+
+    def patch_centres(self, image_shape) -> np.ndarray:
+        """Pixel centre (u, v) [px] of every patch of an image of shape (H, W[, 3]), shape (gh, gw, 2), float32."""
+        gh, gw = self.grid_shape(image_shape)
+        half = (self.patch - 1) / 2.0
+        u = np.arange(gw) * self.patch + half
+        v = np.arange(gh) * self.patch + half
+        U, V = np.meshgrid(u, v)
+        return np.stack([U, V], axis=-1).astype(np.float32)
+
+    def encode(self, image) -> np.ndarray:
+        """Features of an RGB frame, shape (gh, gw, F), float32.
+
+        Args:
+            image: RGB frame, shape (H, W, 3), uint8.
+
+        Raises:
+            ValueError: a wrong image type, dtype or shape, or non-finite features.
+        """
+        image = check_image(image)
+        gh, gw = self.grid_shape(image.shape)
+        feats = np.asarray(self._encode(image[: gh * self.patch, : gw * self.patch]), dtype=np.float32)
+        return _check_features(feats, self.name)
+
+
+def _patch_mean(x: np.ndarray, p: int) -> np.ndarray:
+    """Mean of an (gh p, gw p[, C]) image over each p x p patch (float64), shape (gh, gw[, C])."""
+    h, w = x.shape[:2]
+    return x.reshape(h // p, p, w // p, p, *x.shape[2:]).astype(np.float64).mean(axis=(1, 3))
+
+
+def _patch_std(x: np.ndarray, p: int) -> np.ndarray:
+    h, w = x.shape[:2]
+    return x.reshape(h // p, p, w // p, p, *x.shape[2:]).astype(np.float64).std(axis=(1, 3))
+
+
+class OpenCVEncoder(Encoder):
+    """Colour and texture descriptor per patch, with OpenCV (no network, a few ms per frame).
+
+    The frame is converted to CIE L*a*b* (``cv2.cvtColor`` of the float RGB image in [0, 1]:
+    L* in [0, 100], a* and b* within about [-128, 127]). Texture statistics are taken on L*. The
+    features of a patch, F = 11, all in L*a*b* units so that no one of them dominates the PCA by its
+    unit alone:
+
+    ====  ===================================================================  ==============
+    idx   feature                                                              unit
+    ====  ===================================================================  ==============
+    0-2   mean L*, a*, b*                                                      L*a*b*
+    3-5   std of L*, a*, b*                                                    L*a*b*
+    6     mean gradient magnitude: 3 x 3 Sobel of L* / 8 (central difference)  L* / px
+    7     std of that gradient magnitude                                       L* / px
+    8     std of the 4-neighbour Laplacian of L* (the root of its variance)    L* / px^2
+    9     local contrast: mean of abs(L* - 3 x 3 box mean of L*)               L*
+    10    binary pattern rate: share of the right and lower neighbour          % (0-100)
+          pairs whose L* differs by more than ``edge_threshold``
+    ====  ===================================================================  ==============
+
+    Derivatives near the image border use OpenCV's reflected border (BORDER_REFLECT_101); the
+    pattern rate counts only pairs inside the image.
+
+    Attributes:
+        edge_threshold: L* difference that counts as an edge in the pattern rate (about 2.3 is the
+            just noticeable colour difference).
+    """
+
+    FEATURE_NAMES = ("L_mean", "a_mean", "b_mean", "L_std", "a_std", "b_std", "grad_mean", "grad_std",
+                     "laplacian_std", "local_contrast", "pattern_rate")
+
+    def __init__(self, *, patch: int = 8, edge_threshold: float = 2.0):
+        """Args:
+            patch: patch side [px].
+            edge_threshold: L* step that counts as an edge in feature 10 [L* units], > 0.
+        """
+        super().__init__(patch=patch)
+        if not (math.isfinite(edge_threshold) and edge_threshold > 0):
+            raise ValueError(f"edge_threshold = {edge_threshold!r}: expected a finite L* difference > 0")
+        self.edge_threshold = float(edge_threshold)
+        self.name = "opencv-lab-texture"
+
+    @property
+    def n_features(self) -> int:
+        return len(self.FEATURE_NAMES)
+
+    def settings(self) -> dict:
+        return {"patch": self.patch, "edge_threshold": self.edge_threshold}
+
+    def _encode(self, image: np.ndarray) -> np.ndarray:
+        p = self.patch
+        lab = cv2.cvtColor(image.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
+        L = np.ascontiguousarray(lab[..., 0])
+        gx = cv2.Sobel(L, cv2.CV_32F, 1, 0, ksize=3) * np.float32(0.125)
+        gy = cv2.Sobel(L, cv2.CV_32F, 0, 1, ksize=3) * np.float32(0.125)
+        grad = np.sqrt(gx * gx + gy * gy)
+        lap = cv2.Laplacian(L, cv2.CV_32F, ksize=1)
+        contrast = np.abs(L - cv2.blur(L, (3, 3)))
+        # edges to the right and below each pixel; the last column / row has no such pair
+        t = self.edge_threshold
+        right = np.zeros_like(L)
+        right[:, :-1] = np.abs(np.diff(L, axis=1)) > t
+        down = np.zeros_like(L)
+        down[:-1, :] = np.abs(np.diff(L, axis=0)) > t
+        has_right = np.ones_like(L)
+        has_right[:, -1] = 0
+        has_down = np.ones_like(L)
+        has_down[-1, :] = 0
+        pairs = _patch_mean(has_right + has_down, p)
+        rate = 100.0 * _patch_mean(right + down, p) / np.maximum(pairs, 1e-12)
+        out = [
+            _patch_mean(lab, p),
+            _patch_std(lab, p),
+            _patch_mean(grad, p)[..., None],
+            _patch_std(grad, p)[..., None],
+            _patch_std(lap, p)[..., None],
+            _patch_mean(contrast, p)[..., None],
+            rate[..., None],
+        ]
+        return np.concatenate(out, axis=-1)
+
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class TorchEncoder(Encoder):
+    """A torch module from a local file as the encoder (e.g. an exported DINO ViT).
+
+    The file is a TorchScript archive (``torch.jit.save``) or a full pickled module
+    (``torch.save(module)``; loading it runs its pickle, so use only files you trust). The module gets
+    the frame as a float tensor (1, 3, H, W), RGB scaled to [0, 1] then normalised by ``mean`` and
+    ``std`` per channel, H and W cut to whole patches; it must return a feature map (1, F, gh, gw)
+    with gh = H // patch, gw = W // patch. torch is imported here only.
+
+    Attributes:
+        path: the module file.
+        device: torch device the module runs on.
+    """
+
+    def __init__(self, path, *, patch: int, name: str | None = None, mean=IMAGENET_MEAN, std=IMAGENET_STD,
+                 device: str = "cpu"):
+        """Args:
+            path: module file (TorchScript or a full ``torch.save`` module).
+            patch: the module's patch side [px] (its output stride).
+            name: encoder name for calibrations; default ``"torch:<file name>"``.
+            mean: per-channel normalisation mean (RGB in [0, 1]), 3 values.
+            std: per-channel normalisation std, 3 values > 0.
+            device: torch device name.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError: the file holds no torch module, or bad mean / std.
+        """
+        import torch
+
+        super().__init__(patch=patch)
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"torch encoder file {str(self.path)!r} does not exist")
+        self.mean = tuple(float(v) for v in np.asarray(mean, dtype=np.float64).ravel())
+        self.std = tuple(float(v) for v in np.asarray(std, dtype=np.float64).ravel())
+        if len(self.mean) != 3 or not all(map(math.isfinite, self.mean)):
+            raise ValueError(f"mean = {mean!r}: expected 3 finite values (R, G, B)")
+        if len(self.std) != 3 or not all(math.isfinite(v) and v > 0 for v in self.std):
+            raise ValueError(f"std = {std!r}: expected 3 finite values > 0 (R, G, B)")
+        self.device = device
+        try:
+            module = torch.jit.load(str(self.path), map_location=device)
+        except (RuntimeError, ValueError):
+            try:
+                module = torch.load(str(self.path), map_location=device, weights_only=False)
+            except Exception as e:  # noqa: BLE001 - any unpickling failure means "not a module file"
+                raise ValueError(f"{self.path.name}: not a TorchScript or torch.save file ({type(e).__name__}: {e})") from e
+        if not isinstance(module, torch.nn.Module) and not isinstance(module, torch.jit.ScriptModule):
+            raise ValueError(f"{self.path.name} holds a {type(module).__name__}, not a torch module (save the whole "
+                             "module with torch.save(module) or torch.jit.save, not its state_dict)")
+        self._module = module.eval()
+        self._torch = torch
+        self._n_features: int | None = None
+        self.name = name if name is not None else f"torch:{self.path.name}"
+
+    @property
+    def n_features(self) -> int | None:
+        return self._n_features
+
+    def settings(self) -> dict:
+        return {"patch": self.patch, "mean": list(self.mean), "std": list(self.std)}
+
+    def _encode(self, image: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        gh, gw = image.shape[0] // self.patch, image.shape[1] // self.patch
+        x = torch.from_numpy(np.ascontiguousarray(image)).to(self.device, torch.float32).permute(2, 0, 1)[None] / 255.0
+        mean = torch.tensor(self.mean, dtype=torch.float32, device=self.device).view(1, 3, 1, 1)
+        std = torch.tensor(self.std, dtype=torch.float32, device=self.device).view(1, 3, 1, 1)
+        with torch.no_grad():
+            out = self._module((x - mean) / std)
+        if not isinstance(out, torch.Tensor):
+            raise ValueError(f"encoder {self.name!r} returned a {type(out).__name__}: expected a tensor (1, F, {gh}, {gw})")
+        if out.ndim != 4 or out.shape[0] != 1 or tuple(out.shape[2:]) != (gh, gw):
+            raise ValueError(f"encoder {self.name!r} output shape = {tuple(out.shape)}: expected (1, F, {gh}, {gw}) for "
+                             f"a {image.shape[0]} x {image.shape[1]} px image and {self.patch} px patches")
+        f = int(out.shape[1])
+        if self._n_features is not None and f != self._n_features:
+            raise ValueError(f"encoder {self.name!r} gave F = {f} features; it gave {self._n_features} before")
+        self._n_features = f
+        return out[0].permute(1, 2, 0).to("cpu", torch.float32).numpy()
+
+
+# ------------------------------------------------------------------------------------ calibration
+class CalibrationError(ValueError):
+    """A calibration file that cannot be used (names the file and the field)."""
+
+
+def _json_settings(settings: dict) -> dict:
+    return json.loads(json.dumps(settings, sort_keys=True))
+
+
+@dataclass(frozen=True)
+class SemanticCalibration:
+    """PCA to the 3-channel visual context xi and a Gaussian mixture over xi (full covariances).
+
+    Shapes use F = feature dimension, K = clusters. All arrays float64.
+
+    Attributes:
+        encoder_name: the encoder the features came from.
+        encoder_settings: its :meth:`Encoder.settings`.
+        n_features: F.
+        n_clusters: K.
+        n_samples: feature rows the calibration was fitted on.
+        pca_mean: feature mean, (F,).
+        pca_components: principal axes, rows orthonormal, (3, F); xi = (f - mean) @ components.T.
+        pca_explained_variance: variance along each axis [feature units^2], (3,).
+        pca_explained_variance_ratio: share of the total feature variance per axis, (3,).
+        gmm_weights: mixture weights, (K,), sum 1.
+        gmm_means: component means in xi, (K, 3).
+        gmm_covariances: component covariances, (K, 3, 3), positive definite.
+        gmm_precisions_cholesky: U_k with U_k U_k^T = covariances[k]^-1 (scikit-learn's
+            ``precisions_cholesky_``, upper triangular), (K, 3, 3).
+    """
+
+    encoder_name: str
+    encoder_settings: dict
+    n_features: int
+    n_clusters: int
+    n_samples: int
+    pca_mean: np.ndarray
+    pca_components: np.ndarray
+    pca_explained_variance: np.ndarray
+    pca_explained_variance_ratio: np.ndarray
+    gmm_weights: np.ndarray
+    gmm_means: np.ndarray
+    gmm_covariances: np.ndarray
+    gmm_precisions_cholesky: np.ndarray
+
+    ARRAYS = ("pca_mean", "pca_components", "pca_explained_variance", "pca_explained_variance_ratio",
+              "gmm_weights", "gmm_means", "gmm_covariances", "gmm_precisions_cholesky")
+
+    # ---------------------------------------------------------------- fit
+    @classmethod
+    def fit(cls, features, encoder: Encoder, *, n_clusters: int, seed: int = 0, n_init: int = 3) -> SemanticCalibration:
+        """Fit PCA (3 components) and a K-component full-covariance mixture with scikit-learn.
+
+        Args:
+            features: encoder features, shape (..., F) (e.g. (frames, gh, gw, F)), finite.
+            encoder: the encoder that made them (its name and settings are recorded).
+            n_clusters: K >= 1.
+            seed: random state of PCA and the mixture.
+            n_init: mixture initialisations (the best likelihood is kept).
+
+        Raises:
+            ValueError: too few rows, F < 3, non-finite features, bad K.
+        """
+        from sklearn.decomposition import PCA
+        from sklearn.mixture import GaussianMixture
+
+        X = _feature_rows(features)
+        n, f = X.shape
+        if encoder.n_features is not None and f != encoder.n_features:
+            raise ValueError(f"features have F = {f}; encoder {encoder.name!r} gives {encoder.n_features}")
+        if f < N_COMPONENTS:
+            raise ValueError(f"features have F = {f} < {N_COMPONENTS}: too few for {N_COMPONENTS} PCA components")
+        if isinstance(n_clusters, bool) or not isinstance(n_clusters, (int, np.integer)) or n_clusters < 1:
+            raise ValueError(f"n_clusters = {n_clusters!r}: expected an integer >= 1")
+        if n < max(N_COMPONENTS + 1, int(n_clusters)):
+            raise ValueError(f"{n} feature rows: too few to fit {N_COMPONENTS} components and {n_clusters} clusters")
+        pca = PCA(n_components=N_COMPONENTS, random_state=seed).fit(X)
+        xi = pca.transform(X)
+        gmm = GaussianMixture(int(n_clusters), covariance_type="full", random_state=seed, n_init=n_init).fit(xi)
+        return cls(
+            encoder_name=encoder.name, encoder_settings=_json_settings(encoder.settings()), n_features=f,
+            n_clusters=int(n_clusters), n_samples=n, pca_mean=pca.mean_.astype(np.float64),
+            pca_components=pca.components_.astype(np.float64),
+            pca_explained_variance=pca.explained_variance_.astype(np.float64),
+            pca_explained_variance_ratio=pca.explained_variance_ratio_.astype(np.float64),
+            gmm_weights=gmm.weights_.astype(np.float64), gmm_means=gmm.means_.astype(np.float64),
+            gmm_covariances=gmm.covariances_.astype(np.float64),
+            gmm_precisions_cholesky=gmm.precisions_cholesky_.astype(np.float64),
+        )  # fmt: skip
+
+    # ---------------------------------------------------------------- NumPy twins (float64)
+    def transform(self, features) -> np.ndarray:
+        """xi = (f - mean) @ components.T, NumPy float64, shape (N, 3) for features (..., F)."""
+        X = np.asarray(features, dtype=np.float64).reshape(-1, self.n_features)
+        return (X - self.pca_mean) @ self.pca_components.T
+
+    def predict_proba(self, xi) -> np.ndarray:
+        """P(k | xi), NumPy float64, shape (N, K) for xi (N, 3) (scikit-learn's formula)."""
+        x = np.asarray(xi, dtype=np.float64).reshape(-1, N_COMPONENTS)
+        y = np.einsum("nki,kij->nkj", x[:, None, :] - self.gmm_means[None], self.gmm_precisions_cholesky)
+        logdet = np.log(np.diagonal(self.gmm_precisions_cholesky, axis1=1, axis2=2)).sum(axis=1)
+        lp = np.log(self.gmm_weights) + logdet - 0.5 * N_COMPONENTS * math.log(2 * math.pi) - 0.5 * (y * y).sum(-1)
+        lp -= lp.max(axis=1, keepdims=True)
+        p = np.exp(lp)
+        return p / p.sum(axis=1, keepdims=True)
+
+    def log_const(self) -> np.ndarray:
+        """Per component ``log w_k + sum_j log U_k[j, j] - 3/2 log(2 pi)``, shape (K,) (the kernels' constant)."""
+        logdet = np.log(np.diagonal(self.gmm_precisions_cholesky, axis1=1, axis2=2)).sum(axis=1)
+        return np.log(self.gmm_weights) + logdet - 0.5 * N_COMPONENTS * math.log(2 * math.pi)
+
+    # ---------------------------------------------------------------- checks
+    def check_encoder(self, encoder: Encoder) -> None:
+        """Raise ValueError unless ``encoder`` is the one this calibration was fitted for.
+
+        Compares the name, the settings and, once the encoder knows it, the feature dimension.
+        """
+        if encoder.name != self.encoder_name:
+            raise ValueError(f"calibration is for encoder {self.encoder_name!r}, got encoder {encoder.name!r}")
+        s = _json_settings(encoder.settings())
+        if s != self.encoder_settings:
+            raise ValueError(f"calibration's encoder settings {self.encoder_settings} differ from the encoder's {s}")
+        if encoder.n_features is not None and encoder.n_features != self.n_features:
+            raise ValueError(f"calibration has n_features = {self.n_features}; encoder {encoder.name!r} gives "
+                             f"{encoder.n_features}")
+
+    # ---------------------------------------------------------------- file
+    def save(self, path) -> Path:
+        """Write the calibration as a plain ``.npz`` (arrays only, readable with allow_pickle=False)."""
+        path = Path(path)
+        arrays = {
+            "format": np.array(FORMAT),
+            "version": np.array(VERSION, dtype=np.int64),
+            "encoder_name": np.array(self.encoder_name),
+            "encoder_settings": np.array(json.dumps(self.encoder_settings, sort_keys=True)),
+            "n_features": np.array(self.n_features, dtype=np.int64),
+            "n_clusters": np.array(self.n_clusters, dtype=np.int64),
+            "n_samples": np.array(self.n_samples, dtype=np.int64),
+        }
+        arrays.update({k: np.asarray(getattr(self, k), dtype=np.float64) for k in self.ARRAYS})
+        with open(path, "wb") as fh:
+            np.savez(fh, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path, *, encoder: Encoder | None = None) -> SemanticCalibration:
+        """Read and check a calibration file; with ``encoder``, also check it matches that encoder.
+
+        Raises:
+            FileNotFoundError: no such file.
+            CalibrationError: not a readable ``.npz``, or a field missing, of the wrong format,
+                version, type or shape, non-finite, or covariances / factors that are not valid
+                (the message names the file and the field).
+            ValueError: the encoder does not match (:meth:`check_encoder`).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"semantic calibration {str(path)!r} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (ValueError, OSError, EOFError) as e:
+            raise CalibrationError(f"{path.name}: not a readable calibration .npz ({e})") from e
+        calib = cls._from_arrays(data, path.name)
+        if encoder is not None:
+            calib.check_encoder(encoder)
+        return calib
+
+    @classmethod
+    def _from_arrays(cls, data: dict, where: str) -> SemanticCalibration:
+        def err(msg: str) -> CalibrationError:
+            return CalibrationError(f"{where}: {msg}")
+
+        def field(name: str) -> np.ndarray:
+            if name not in data:
+                raise err(f"missing field {name!r}")
+            return data[name]
+
+        def text(name: str) -> str:
+            v = field(name)
+            if v.shape != () or v.dtype.kind != "U":
+                raise err(f"field {name!r} must be a text scalar, got dtype {v.dtype} shape {v.shape}")
+            return str(v)
+
+        def integer(name: str, low: int) -> int:
+            v = field(name)
+            if v.shape != () or v.dtype.kind not in "iu" or int(v) < low:
+                raise err(f"field {name!r} = {v!r}: expected an integer >= {low}")
+            return int(v)
+
+        fmt = text("format")
+        if fmt != FORMAT:
+            raise err(f"field 'format' = {fmt!r}: expected {FORMAT!r} (not a semantic calibration file)")
+        version = field("version")
+        if version.shape != () or version.dtype.kind not in "iu" or int(version) != VERSION:
+            raise err(f"field 'version' = {version!r}: this reader knows version {VERSION}")
+        name = text("encoder_name")
+        try:
+            settings = json.loads(text("encoder_settings"))
+        except json.JSONDecodeError as e:
+            raise err(f"field 'encoder_settings' is not JSON ({e})") from e
+        if not isinstance(settings, dict):
+            raise err(f"field 'encoder_settings' = {settings!r}: expected a JSON object")
+        f = integer("n_features", N_COMPONENTS)
+        k = integer("n_clusters", 1)
+        n = integer("n_samples", 1)
+        c = N_COMPONENTS
+        shapes = {"pca_mean": (f,), "pca_components": (c, f), "pca_explained_variance": (c,),
+                  "pca_explained_variance_ratio": (c,), "gmm_weights": (k,), "gmm_means": (k, c),
+                  "gmm_covariances": (k, c, c), "gmm_precisions_cholesky": (k, c, c)}
+        arr = {}
+        for key, shape in shapes.items():
+            v = field(key)
+            if v.dtype.kind not in "fiu":
+                raise err(f"field {key!r} has dtype {v.dtype}: expected numbers")
+            if v.shape != shape:
+                raise err(f"field {key!r} has shape {v.shape}; expected {shape} (n_features = {f}, n_clusters = {k})")
+            v = v.astype(np.float64)
+            if not np.isfinite(v).all():
+                raise err(f"field {key!r} has {int((~np.isfinite(v)).sum())} non-finite values")
+            arr[key] = v
+        gram = arr["pca_components"] @ arr["pca_components"].T
+        if np.abs(gram - np.eye(c)).max() > 1e-6:
+            raise err(f"field 'pca_components' rows are not orthonormal (max |C C^T - I| = {np.abs(gram - np.eye(c)).max():.3g})")
+        if (arr["pca_explained_variance"] < 0).any():
+            raise err(f"field 'pca_explained_variance' = {arr['pca_explained_variance'].tolist()}: must be >= 0")
+        ratio = arr["pca_explained_variance_ratio"]
+        if (ratio < 0).any() or ratio.sum() > 1 + 1e-9:
+            raise err(f"field 'pca_explained_variance_ratio' = {ratio.tolist()}: shares must be >= 0 and sum to <= 1")
+        w = arr["gmm_weights"]
+        if (w <= 0).any() or abs(w.sum() - 1.0) > 1e-6:
+            raise err(f"field 'gmm_weights' = {w.tolist()}: must be > 0 and sum to 1")
+        for j in range(k):
+            cov = arr["gmm_covariances"][j]
+            if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, np.abs(cov).max()):
+                raise err(f"field 'gmm_covariances'[{j}] is not symmetric")
+            ev = np.linalg.eigvalsh(cov)
+            if ev.min() <= 0:
+                raise err(f"field 'gmm_covariances'[{j}] is not positive definite (smallest eigenvalue {ev.min():.3g})")
+            u = arr["gmm_precisions_cholesky"][j]
+            if np.abs(np.tril(u, -1)).max() > 0 or (np.diag(u) <= 0).any():
+                raise err(f"field 'gmm_precisions_cholesky'[{j}] must be upper triangular with a positive diagonal")
+            resid = np.abs(u @ u.T @ cov - np.eye(c)).max()
+            if resid > 1e-6:
+                raise err(f"field 'gmm_precisions_cholesky'[{j}] is not the precision factor of gmm_covariances[{j}] "
+                          f"(max |U U^T Sigma - I| = {resid:.3g})")
+        return cls(encoder_name=name, encoder_settings=settings, n_features=f, n_clusters=k, n_samples=n, **arr)
+
+
+def _feature_rows(features) -> np.ndarray:
+    X = np.asarray(features, dtype=np.float64)
+    if X.ndim < 2:
+        raise ValueError(f"features.shape = {X.shape}: expected (..., F)")
+    X = X.reshape(-1, X.shape[-1])
+    if not np.isfinite(X).all():
+        raise ValueError(f"features have {int((~np.isfinite(X)).sum())} non-finite values")
+    return X
+
+
+# ------------------------------------------------------------------------------ report statistics
+def explained_variance_ratio(calibration: SemanticCalibration) -> np.ndarray:
+    """Share of the feature variance along each of the 3 PCA axes, shape (3,); their sum is what xi keeps."""
+    return calibration.pca_explained_variance_ratio.copy()
+
+
+def bic_over_k(features_or_xi, ks, *, calibration: SemanticCalibration | None = None, seed: int = 0) -> dict[int, float]:
+    """Bayesian information criterion of full-covariance mixtures over a range of K (lower is better).
+
+    Args:
+        features_or_xi: xi rows (N, 3), or encoder features (..., F) with ``calibration`` to reduce them.
+        ks: cluster counts to try.
+        calibration: PCA to apply first (its mixture is not used).
+        seed: random state of each fit.
+
+    Returns:
+        {K: BIC}.
+    """
+    from sklearn.mixture import GaussianMixture
+
+    X = _feature_rows(features_or_xi)
+    if calibration is not None:
+        X = calibration.transform(X)
+    if X.shape[1] != N_COMPONENTS:
+        raise ValueError(f"xi rows have {X.shape[1]} columns: expected {N_COMPONENTS} (pass calibration= for features)")
+    return {int(k): float(GaussianMixture(int(k), covariance_type="full", random_state=seed).fit(X).bic(X)) for k in ks}
+
+
+def confusion_table(true_labels, clusters, *, n_clusters: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Counts of true classes (rows) against assigned clusters (columns).
+
+    Args:
+        true_labels: true class per sample, shape (N,), integers.
+        clusters: cluster per sample (e.g. argmax of P(k | xi)), shape (N,), integers in [0, K).
+        n_clusters: K (default: the largest cluster + 1).
+
+    Returns:
+        (classes (C,) the sorted distinct true labels, table (C, K) int64 counts).
+    """
+    t = np.asarray(true_labels).ravel()
+    c = np.asarray(clusters).ravel()
+    if t.shape != c.shape:
+        raise ValueError(f"true_labels has {t.size} samples, clusters {c.size}")
+    if c.size and (c.min() < 0 or (n_clusters is not None and c.max() >= n_clusters)):
+        raise ValueError(f"clusters range over [{c.min()}, {c.max()}]: expected [0, {n_clusters})")
+    k = int(n_clusters) if n_clusters is not None else (int(c.max()) + 1 if c.size else 0)
+    classes, ti = np.unique(t, return_inverse=True)
+    table = np.zeros((len(classes), k), dtype=np.int64)
+    np.add.at(table, (ti, c.astype(np.int64)), 1)
+    return classes, table
+
+
+def cluster_purity(true_labels, clusters) -> float:
+    """Purity = sum over clusters of its majority-class count / N, in [0, 1] (1: no cluster mixes classes)."""
+    _, table = confusion_table(true_labels, clusters)
+    n = table.sum()
+    if n == 0:
+        raise ValueError("no samples: purity is undefined")
+    return float(table.max(axis=0).sum() / n)
+
+
+# ----------------------------------------------------------------------------------- semantic map
+class SemanticMap:
+    """Per-frame update of a terrain map's semantic layers from encoder features and depth.
+
+    :meth:`update` launches four kernels (:mod:`ado_warp.kernels.semantics`): PCA of the patch
+    features to xi, the mixture responsibilities of every patch, the projection of each patch
+    centre through its depth and the camera onto a map cell, and the fusion into the map's
+    ``features`` layer (latest frame wins: a cell that got patches this frame takes their mean xi)
+    with its ``responsibilities`` recomputed there. Device buffers are allocated once per frame size
+    and per map size and reused.
+
+    Attributes:
+        calibration: the PCA + mixture.
+        encoder: the encoder the features come from (checked against the calibration).
+        xi: the last frame's patch contexts, (gh gw, 3) float32 Warp array (row-major patches).
+        patch_responsibilities: the last frame's P(k | xi) per patch, (gh gw, K) float32.
+        patch_cells: map cell (ix, iy) each patch went to, (-1, -1) if skipped, (gh gw,) vec2i.
+    """
+
+    def __init__(self, calibration: SemanticCalibration, encoder: Encoder, *, device=None, max_depth: float = math.inf):
+        """Args:
+            calibration: fitted for ``encoder``.
+            encoder: gives the patch size and centres.
+            device: Warp device.
+            max_depth: patches whose depth exceeds this [m] are not projected (far patches cover many
+                cells with one coarse descriptor).
+        """
+        calibration.check_encoder(encoder)
+        if not (max_depth > 0):
+            raise ValueError(f"max_depth = {max_depth!r}: expected a depth > 0 m (inf for no limit)")
+        self.calibration = calibration
+        self.encoder = encoder
+        self.max_depth = float(max_depth)
+        self.device = wp.get_device(device)
+        d = self.device
+        c = calibration
+        self._mean = wp.array(c.pca_mean, dtype=wp.float64, device=d)
+        self._components = wp.array(c.pca_components, dtype=wp.float64, device=d)
+        self._means = wp.array(c.gmm_means, dtype=wp.vec3d, device=d)
+        self._prec_chol = wp.array(c.gmm_precisions_cholesky, dtype=wp.mat33d, device=d)
+        self._log_const = wp.array(c.log_const(), dtype=wp.float64, device=d)
+        self._camera = wp.zeros(1, dtype=sk.CameraModel, device=d)
+        self._frame_shape: tuple[int, int] | None = None
+        self._map_n: int | None = None
+        self.xi = self.patch_responsibilities = self.patch_cells = None
+
+    def _frame_buffers(self, shape: tuple[int, int]) -> None:
+        if self._frame_shape == shape:
+            return
+        d = self.device
+        gh, gw = self.encoder.grid_shape(shape)
+        n = gh * gw
+        self._features = wp.zeros((n, self.calibration.n_features), dtype=wp.float32, device=d)
+        self._depth = wp.zeros(shape, dtype=wp.float32, device=d)
+        self._centres = wp.array(self.encoder.patch_centres(shape).reshape(-1, 2), dtype=wp.vec2, device=d)
+        self.xi = wp.zeros((n, N_COMPONENTS), dtype=wp.float32, device=d)
+        self.patch_responsibilities = wp.zeros((n, self.calibration.n_clusters), dtype=wp.float32, device=d)
+        self.patch_cells = wp.zeros(n, dtype=wp.vec2i, device=d)
+        self._frame_shape = shape
+
+    def _map_buffers(self, n: int) -> None:
+        if self._map_n == n:
+            return
+        self._sums = wp.zeros((N_COMPONENTS, n, n), dtype=wp.int64, device=self.device)
+        self._counts = wp.zeros((n, n), dtype=wp.int32, device=self.device)
+        self._map_n = n
+
+    def _check_terrain(self, terrain) -> None:
+        k = self.calibration.n_clusters
+        if terrain.responsibilities.shape[0] != k:
+            raise ValueError(f"terrain map has {terrain.responsibilities.shape[0]} responsibility layers (n_clusters); "
+                             f"the calibration has K = {k}: make the map with n_clusters={k}")
+        if terrain.features.shape[0] != N_COMPONENTS or N_FEATURES != N_COMPONENTS:
+            raise ValueError(f"terrain map has {terrain.features.shape[0]} xi layers; expected {N_COMPONENTS}")
+        if terrain.device != self.device:
+            raise ValueError(f"terrain map is on {terrain.device}, the semantic map on {self.device}")
+
+    def _set_camera(self, pose, intrinsics) -> None:
+        T = np.asarray(pose, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"pose must be a finite world-from-camera transform of shape (4, 4), got shape {T.shape}")
+        R = T[:3, :3]
+        ortho = np.abs(R.T @ R - np.eye(3)).max()
+        if ortho > 1e-4 or np.linalg.det(R) < 0:
+            raise ValueError(f"pose rotation is not a rotation (max |R^T R - I| = {ortho:.3g}, det = {np.linalg.det(R):.3g})")
+        k = np.asarray(intrinsics, dtype=np.float64).ravel()
+        if k.shape != (4,) or not np.isfinite(k).all() or k[0] <= 0 or k[1] <= 0:
+            raise ValueError(f"intrinsics = {np.asarray(intrinsics).tolist()}: expected finite (fx, fy, cx, cy) [px], fx, fy > 0")
+        cam = sk.CameraModel()
+        cam.fx, cam.fy, cam.cx, cam.cy = (float(v) for v in k)
+        cam.rotation = wp.mat33(*R.astype(np.float32).ravel())
+        cam.position = wp.vec3(*T[:3, 3].astype(np.float32))
+        self._camera.assign([cam])
+
+    def update(self, terrain, features, depth, pose, intrinsics) -> None:
+        """Fuse one frame's patch features into the map's xi and responsibility layers.
+
+        Args:
+            terrain: the :class:`~ado_warp.terrain.TerrainMap` (``n_clusters`` = K, same device).
+            features: encoder features of the frame, shape (gh, gw, F); a patch with a non-finite
+                feature is skipped (its xi and responsibilities are NaN).
+            depth: depth image of the same frame along the optical axis [m], shape (H, W) with
+                ``encoder.grid_shape((H, W)) == (gh, gw)``; non-finite or <= 0 is no return.
+            pose: world-from-camera transform, (4, 4); camera x right, y down, z forward.
+            intrinsics: (fx, fy, cx, cy) [px]; pixel (u, v) has its centre at (u, v).
+
+        Raises:
+            ValueError: shapes that do not fit together, a bad pose or intrinsics, a map with
+                another K or on another device.
+        """
+        self._check_terrain(terrain)
+        dep = np.asarray(depth, dtype=np.float32)
+        if dep.ndim != 2:
+            raise ValueError(f"depth.shape = {dep.shape}: expected (H, W)")
+        feats = np.asarray(features, dtype=np.float32)
+        grid = self.encoder.grid_shape(dep.shape)
+        if feats.shape != (*grid, self.calibration.n_features):
+            raise ValueError(f"features.shape = {feats.shape}: expected {(*grid, self.calibration.n_features)} for a "
+                             f"{dep.shape[0]} x {dep.shape[1]} px depth image, {self.encoder.patch} px patches and "
+                             f"F = {self.calibration.n_features}")
+        self._set_camera(pose, intrinsics)
+        self._frame_buffers(dep.shape)
+        self._map_buffers(terrain.n)
+        self._features.assign(feats.reshape(-1, feats.shape[-1]))
+        self._depth.assign(dep)
+        self.run_kernels(terrain)
+
+    def update_image(self, terrain, image, depth, pose, intrinsics) -> np.ndarray:
+        """Encode an RGB frame and :meth:`update` with it; returns the features (gh, gw, F)."""
+        feats = self.encoder.encode(image)
+        self.calibration.check_encoder(self.encoder)
+        self.update(terrain, feats, depth, pose, intrinsics)
+        return feats
+
+    def run_kernels(self, terrain) -> None:
+        """The four launches of one frame on the buffers :meth:`update` filled (no host sync, no allocation)."""
+        d = self.device
+        n_patch = self._features.shape[0]
+        wp.launch(sk.pca_transform_kernel, dim=(n_patch, N_COMPONENTS), inputs=[self._mean, self._components, self._features],
+                  outputs=[self.xi], device=d)  # fmt: skip
+        mix = [self._means, self._prec_chol, self._log_const]
+        wp.launch(sk.responsibilities_kernel, dim=n_patch, inputs=[*mix, self.xi], outputs=[self.patch_responsibilities], device=d)
+        self._sums.zero_()
+        self._counts.zero_()
+        wp.launch(
+            sk.project_patches_kernel, dim=n_patch,
+            inputs=[self.max_depth, self._camera, terrain.meta, self._centres, self._depth, self.xi],
+            outputs=[self._sums, self._counts, self.patch_cells], device=d,
+        )  # fmt: skip
+        wp.launch(sk.fuse_cells_kernel, dim=(terrain.n, terrain.n), inputs=[*mix, self._sums, self._counts],
+                  outputs=[terrain.features, terrain.responsibilities], device=d)  # fmt: skip
