@@ -133,15 +133,23 @@ class Encoder(abc.ABC):
         return _check_features(feats, self.name)
 
 
-def _patch_mean(x: np.ndarray, p: int) -> np.ndarray:
-    """Mean of an (gh p, gw p[, C]) image over each p x p patch (float64), shape (gh, gw[, C])."""
+def _tiles(x: np.ndarray, p: int) -> np.ndarray:
+    """An image (gh p, gw p[, C]) as its patches, shape (gh, gw, p, p[, C]) (a view)."""
     h, w = x.shape[:2]
-    return x.reshape(h // p, p, w // p, p, *x.shape[2:]).astype(np.float64).mean(axis=(1, 3))
+    return x.reshape(h // p, p, w // p, p, *x.shape[2:]).swapaxes(1, 2)
 
 
-def _patch_std(x: np.ndarray, p: int) -> np.ndarray:
-    h, w = x.shape[:2]
-    return x.reshape(h // p, p, w // p, p, *x.shape[2:]).astype(np.float64).std(axis=(1, 3))
+def _filter_per_patch(x: np.ndarray, p: int, fn) -> np.ndarray:
+    """Apply a 3 x 3 OpenCV filter ``fn`` to every patch on its own, shape (gh, gw, p, p).
+
+    Each patch is padded by one pixel reflected about its edge (BORDER_REFLECT_101: pixel -1 is
+    pixel 1), the padded patches are laid side by side, filtered in one call, and cropped back, so
+    no filtered value sees a neighbouring patch.
+    """
+    t = np.pad(_tiles(x, p), ((0, 0), (0, 0), (1, 1), (1, 1)), mode="reflect")
+    gh, gw, q = t.shape[0], t.shape[1], p + 2
+    out = fn(np.ascontiguousarray(t.swapaxes(1, 2).reshape(gh * q, gw * q)))
+    return out.reshape(gh, q, gw, q).swapaxes(1, 2)[:, :, 1:-1, 1:-1]
 
 
 class OpenCVEncoder(Encoder):
@@ -165,8 +173,10 @@ class OpenCVEncoder(Encoder):
           pairs whose L* differs by more than ``edge_threshold``
     ====  ===================================================================  ==============
 
-    Derivatives near the image border use OpenCV's reflected border (BORDER_REFLECT_101); the
-    pattern rate counts only pairs inside the image.
+    Every feature depends on the patch's own pixels only: the 3 x 3 filters see the patch with its
+    edge reflected (BORDER_REFLECT_101), never the neighbouring patches, and the pattern rate counts
+    the 2 p (p - 1) neighbour pairs inside the patch (0 for p = 1). A patch beside a terrain
+    boundary thus describes its own ground, not the step to the next one.
 
     Attributes:
         edge_threshold: L* difference that counts as an edge in the pattern rate (about 2.3 is the
@@ -198,30 +208,23 @@ class OpenCVEncoder(Encoder):
         p = self.patch
         lab = cv2.cvtColor(image.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2Lab)
         L = np.ascontiguousarray(lab[..., 0])
-        gx = cv2.Sobel(L, cv2.CV_32F, 1, 0, ksize=3) * np.float32(0.125)
-        gy = cv2.Sobel(L, cv2.CV_32F, 0, 1, ksize=3) * np.float32(0.125)
-        grad = np.sqrt(gx * gx + gy * gy)
-        lap = cv2.Laplacian(L, cv2.CV_32F, ksize=1)
-        contrast = np.abs(L - cv2.blur(L, (3, 3)))
-        # edges to the right and below each pixel; the last column / row has no such pair
+        gx = _filter_per_patch(L, p, lambda im: cv2.Sobel(im, cv2.CV_32F, 1, 0, ksize=3)) * np.float32(0.125)
+        gy = _filter_per_patch(L, p, lambda im: cv2.Sobel(im, cv2.CV_32F, 0, 1, ksize=3)) * np.float32(0.125)
+        grad = np.sqrt(gx * gx + gy * gy, dtype=np.float64)
+        lap = _filter_per_patch(L, p, lambda im: cv2.Laplacian(im, cv2.CV_32F, ksize=1)).astype(np.float64)
+        tl = _tiles(L, p).astype(np.float64)
+        contrast = np.abs(tl - _filter_per_patch(L, p, lambda im: cv2.blur(im, (3, 3))))
         t = self.edge_threshold
-        right = np.zeros_like(L)
-        right[:, :-1] = np.abs(np.diff(L, axis=1)) > t
-        down = np.zeros_like(L)
-        down[:-1, :] = np.abs(np.diff(L, axis=0)) > t
-        has_right = np.ones_like(L)
-        has_right[:, -1] = 0
-        has_down = np.ones_like(L)
-        has_down[-1, :] = 0
-        pairs = _patch_mean(has_right + has_down, p)
-        rate = 100.0 * _patch_mean(right + down, p) / np.maximum(pairs, 1e-12)
+        edges = (np.abs(np.diff(tl, axis=3)) > t).sum(axis=(2, 3)) + (np.abs(np.diff(tl, axis=2)) > t).sum(axis=(2, 3))
+        rate = 100.0 * edges / max(2 * p * (p - 1), 1)
+        tlab = _tiles(lab, p).astype(np.float64)
         out = [
-            _patch_mean(lab, p),
-            _patch_std(lab, p),
-            _patch_mean(grad, p)[..., None],
-            _patch_std(grad, p)[..., None],
-            _patch_std(lap, p)[..., None],
-            _patch_mean(contrast, p)[..., None],
+            tlab.mean(axis=(2, 3)),
+            tlab.std(axis=(2, 3)),
+            grad.mean(axis=(2, 3))[..., None],
+            grad.std(axis=(2, 3))[..., None],
+            lap.std(axis=(2, 3))[..., None],
+            contrast.mean(axis=(2, 3))[..., None],
             rate[..., None],
         ]
         return np.concatenate(out, axis=-1)
