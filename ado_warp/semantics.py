@@ -642,11 +642,12 @@ def cluster_purity(true_labels, clusters) -> float:
 class SemanticMap:
     """Per-frame update of a terrain map's semantic layers from encoder features and depth.
 
-    :meth:`update` launches four kernels (:mod:`ado_warp.kernels.semantics`): PCA of the patch
+    :meth:`update` launches five kernels (:mod:`ado_warp.kernels.semantics`): PCA of the patch
     features to xi, the mixture responsibilities of every patch, the projection of each patch
-    centre through its depth and the camera onto a map cell, and the fusion into the map's
+    centre through its depth and the camera onto a map cell, the fusion into the map's
     ``features`` layer (latest frame wins: a cell that got patches this frame takes their mean xi)
-    with its ``responsibilities`` recomputed there. Device buffers are allocated once per frame size
+    with its ``responsibilities`` recomputed there, and the clearing of the cells' accumulators.
+    Every launch is one thread per patch (or per patch and component). Device buffers are allocated once per frame size
     and per map size and reused.
 
     Attributes:
@@ -773,19 +774,19 @@ class SemanticMap:
         return feats
 
     def run_kernels(self, terrain) -> None:
-        """The four launches of one frame on the buffers :meth:`update` filled (no host sync, no allocation)."""
+        """The five launches of one frame on the buffers :meth:`update` filled (no host sync, no allocation)."""
         d = self.device
         n_patch = self._features.shape[0]
         wp.launch(sk.pca_transform_kernel, dim=(n_patch, N_COMPONENTS), inputs=[self._mean, self._components, self._features],
                   outputs=[self.xi], device=d)  # fmt: skip
         mix = [self._means, self._prec_chol, self._log_const]
         wp.launch(sk.responsibilities_kernel, dim=n_patch, inputs=[*mix, self.xi], outputs=[self.patch_responsibilities], device=d)
-        self._sums.zero_()
-        self._counts.zero_()
+        # the accumulators are all zero here: allocated so, and cleared after each frame where it wrote
         wp.launch(
             sk.project_patches_kernel, dim=n_patch,
             inputs=[self.max_depth, self._camera, terrain.meta, self._centres, self._depth, self.xi],
             outputs=[self._sums, self._counts, self.patch_cells], device=d,
         )  # fmt: skip
-        wp.launch(sk.fuse_cells_kernel, dim=(terrain.n, terrain.n), inputs=[*mix, self._sums, self._counts],
+        wp.launch(sk.fuse_cells_kernel, dim=n_patch, inputs=[*mix, self.patch_cells, self._sums, self._counts],
                   outputs=[terrain.features, terrain.responsibilities], device=d)  # fmt: skip
+        wp.launch(sk.clear_cells_kernel, dim=n_patch, inputs=[self.patch_cells], outputs=[self._sums, self._counts], device=d)

@@ -17,7 +17,7 @@ Three stages, one launch each per camera frame (the host side is :class:`ado_war
   component (``log_const``). A non-finite xi gives a NaN row. The arithmetic is float64: a
   Mahalanobis term of a few hundred (a patch far from every cluster) would cost float32 its last
   four digits of a responsibility, and there are only K x 9 multiply-adds per patch.
-* :func:`project_patches_kernel` then :func:`fuse_cells_kernel`: each patch centre (u, v) [px]
+* :func:`project_patches_kernel`, :func:`fuse_cells_kernel`, :func:`clear_cells_kernel`: each patch centre (u, v) [px]
   with the depth at it goes through the pinhole and the camera pose to a world point, then to the
   map cell :func:`ado_warp.kernels.terrain.cell_index` gives (the same rule as the depth points
   of the elevation layer). The cells sum the xi of their patches in fixed point (:data:`XI_FIXED`,
@@ -26,6 +26,9 @@ Three stages, one launch each per camera frame (the host side is :class:`ado_war
   patches (**latest frame wins**: it replaces what the cell held, since the camera of a car
   driving towards ground sees it nearer, at a finer patch footprint, on every later frame) and
   recomputes the cell's responsibilities from that stored xi. Cells no patch reached keep theirs.
+  All three run one thread per patch, never over the whole grid: the accumulators are all zero
+  between frames (the clear kernel zeroes what the frame touched), so a frame costs O(patches)
+  whatever the map size.
 
 Camera conventions (:meth:`ado_warp.world.World.camera_pose`, ``camera_intrinsics``): camera axes x
 right, y down, z forward (optical axis); pixel (u, v) has its centre at (u, v); depth is along the
@@ -235,23 +238,29 @@ def fuse_cells_kernel(
     prec_chol: wp.array(dtype=wp.mat33d),
     log_const: wp.array(dtype=wp.float64),
     # In:
+    cells: wp.array(dtype=wp.vec2i),
     sums: wp.array3d(dtype=wp.int64),
     counts: wp.array2d(dtype=wp.int32),
     # Out:
     features_out: wp.array3d(dtype=wp.float32),
     responsibilities_out: wp.array3d(dtype=wp.float32),
 ):
-    """Latest frame wins: a cell with patches this frame takes their mean xi and its P(k | xi).
+    """Latest frame wins: the cell of each projected patch takes the mean xi of this frame's patches
+    there and its P(k | xi); one thread per patch (cells no patch reached are not visited).
 
-    Shapes: sums (3, ny, nx), counts (ny, nx), features_out (3, ny, nx) (the map's xi layer),
-    responsibilities_out (K, ny, nx). One thread per cell; cells without patches are left alone.
-    The responsibilities are those of the stored (float32) xi, so the two layers agree exactly with
-    :func:`responsibilities_kernel` applied to the xi layer.
+    Shapes: cells (N,) from :func:`project_patches_kernel`, sums (3, ny, nx), counts (ny, nx),
+    features_out (3, ny, nx) (the map's xi layer), responsibilities_out (K, ny, nx). Patches that
+    share a cell compute and write the same values from the same sums, so the order of their
+    threads does not matter. The responsibilities are those of the stored (float32) xi, so the two
+    layers agree with :func:`responsibilities_kernel` applied to the xi layer.
     """
-    iy, ix = wp.tid()
-    n = counts[iy, ix]
-    if n == 0:
+    i = wp.tid()
+    cell = cells[i]
+    if cell[0] < 0:
         return
+    iy = cell[1]
+    ix = cell[0]
+    n = counts[iy, ix]
     x = wp.vec3d()
     for c in range(N_XI):
         v = wp.float32(wp.float64(sums[c, iy, ix]) * wp.float64(XI_FIXED) / wp.float64(n))
@@ -260,3 +269,22 @@ def fuse_cells_kernel(
     lse = mixture_log_normaliser(x, means, prec_chol, log_const)
     for k in range(means.shape[0]):
         responsibilities_out[k, iy, ix] = wp.float32(wp.exp(component_log_density(x, means[k], prec_chol[k], log_const[k]) - lse))
+
+
+@wp.kernel
+def clear_cells_kernel(
+    # In:
+    cells: wp.array(dtype=wp.vec2i),
+    # Out:
+    sum_out: wp.array3d(dtype=wp.int64),
+    count_out: wp.array2d(dtype=wp.int32),
+):
+    """Zero the sums and counts of the cells this frame's patches went to, so the next frame starts
+    from all-zero accumulators without clearing the whole grid; one thread per patch."""
+    i = wp.tid()
+    cell = cells[i]
+    if cell[0] < 0:
+        return
+    for c in range(N_XI):
+        sum_out[c, cell[1], cell[0]] = wp.int64(0)
+    count_out[cell[1], cell[0]] = 0

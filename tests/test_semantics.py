@@ -213,6 +213,8 @@ def test_latest_frame_wins_and_layers_move_with_recentring(device, rng):
             ix, iy = (int(v) for v in (cells[r, c] if c >= 4 else (-1, -1)))
             if c >= 4:
                 np.testing.assert_allclose(now[:, iy, ix], xi2[r, c], atol=ATOL_FIXED)  # replaced
+    # the accumulators are back to zero after each frame (else this frame's means would include the last)
+    assert not sem._sums.numpy().any() and not sem._counts.numpy().any()
     untouched = ~np.isin(np.arange(32 * 32), [iy * 32 + ix for ix, iy in cells[:, 4:].reshape(-1, 2)]).reshape(32, 32)
     np.testing.assert_array_equal(now[:, untouched], first[:, untouched])  # kept (NaN stays NaN)
     # the xi layer moves with the map window (TerrainMap.recentre shifts every layer)
