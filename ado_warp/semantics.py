@@ -282,7 +282,7 @@ class TorchEncoder(Encoder):
                 module = torch.load(str(self.path), map_location=device, weights_only=False)
             except Exception as e:  # noqa: BLE001 - any unpickling failure means "not a module file"
                 raise ValueError(f"{self.path.name}: not a TorchScript or torch.save file ({type(e).__name__}: {e})") from e
-        if not isinstance(module, torch.nn.Module) and not isinstance(module, torch.jit.ScriptModule):
+        if not isinstance(module, torch.nn.Module):  # a TorchScript module is one too
             raise ValueError(f"{self.path.name} holds a {type(module).__name__}, not a torch module (save the whole "
                              "module with torch.save(module) or torch.jit.save, not its state_dict)")
         self._module = module.eval()
@@ -505,7 +505,7 @@ class SemanticCalibration:
         def integer(name: str, low: int) -> int:
             v = field(name)
             if v.shape != () or v.dtype.kind not in "iu" or int(v) < low:
-                raise err(f"field {name!r} = {v!r}: expected an integer >= {low}")
+                raise err(f"field {name!r} = {v.tolist()!r}: expected an integer >= {low}")
             return int(v)
 
         fmt = text("format")
@@ -513,7 +513,7 @@ class SemanticCalibration:
             raise err(f"field 'format' = {fmt!r}: expected {FORMAT!r} (not a semantic calibration file)")
         version = field("version")
         if version.shape != () or version.dtype.kind not in "iu" or int(version) != VERSION:
-            raise err(f"field 'version' = {version!r}: this reader knows version {VERSION}")
+            raise err(f"field 'version' = {version.tolist()!r}: this reader knows version {VERSION}")
         name = text("encoder_name")
         try:
             settings = json.loads(text("encoder_settings"))

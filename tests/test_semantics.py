@@ -334,7 +334,7 @@ BAD_FILES = {
                     r"field 'pca_components' has shape \(2, 11\); expected \(3, 11\)"),
     "non-PD covariance": (_not_pd, r"field 'gmm_covariances'\[1\] is not positive definite"),
     "wrong format": (lambda d: d.update(format=np.array("something-else")), "field 'format' = 'something-else'"),
-    "wrong version": (lambda d: d.update(version=np.array(7)), "field 'version' = array\\(7\\)"),
+    "wrong version": (lambda d: d.update(version=np.array(7)), "field 'version' = 7: this reader knows version 1"),
     "non-finite": (_nan_mean, "field 'gmm_means' has 1 non-finite values"),
     "inconsistent factor": (_bad_factor, r"field 'gmm_precisions_cholesky'\[0\] is not the precision factor"),
     "weights": (lambda d: d.update(gmm_weights=d["gmm_weights"] * 0.5), "field 'gmm_weights'"),
@@ -501,6 +501,7 @@ def _conv_module():
     return torch, torch.nn.Sequential(torch.nn.Conv2d(3, 5, kernel_size=8, stride=8), torch.nn.Tanh())
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")  # TorchScript files are still what exporters write
 @pytest.mark.parametrize("how", ["torchscript", "torch.save"])
 def test_torch_encoder_loads_a_local_module(how, tmp_path, rng):
     torch, net = _conv_module()
@@ -521,6 +522,7 @@ def test_torch_encoder_loads_a_local_module(how, tmp_path, rng):
     np.testing.assert_allclose(f, ref, atol=1e-5)
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")
 def test_torch_encoder_errors(tmp_path):
     torch, net = _conv_module()
     sd = tmp_path / "weights.pt"
