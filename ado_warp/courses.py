@@ -321,15 +321,17 @@ def default_course() -> Course:
     return course
 
 
-TRANSITION_SECTIONS = (3.5, 6.5)
-"""x [m] where the rough middle section of :func:`transition_course` starts and ends."""
+TRANSITION_SECTIONS = (4.0, 10.0)
+"""x [m] where the rough middle section of :func:`transition_course` starts and ends: 6 m, longer
+than a reactive switch takes to build up (its windows reach 4.5 s back), so the reactive
+orchestrator has rough ground left to drive on once it has switched."""
 
 
-def transition_course(seed: int = 0, *, length: float = 10.0, width: float = 3.0, resolution: float = 0.05) -> Course:
+def transition_course(seed: int = 0, *, length: float = 16.0, width: float = 3.0, resolution: float = 0.05) -> Course:
     """Flat concrete, then a rough section (sand dunes strewn with rocks), then flat concrete again.
 
     The course for model switching (paper Sec. VI-C, Fig. 5): a strip along +x of ``length`` x
-    ``width`` m. For x < 3.5 m and x >= 6.5 m (:data:`TRANSITION_SECTIONS`) the ground is flat
+    ``width`` m. For x < 4 m and x >= 10 m (:data:`TRANSITION_SECTIONS`) the ground is flat
     concrete; in between it is sand on smooth relief of at most 0.25 m span and 15 deg slope, strewn
     with small drivable rocks (:data:`ROCK_SMALL_HEIGHT`, no large ones; their cells are rock), so
     the route along the centre line crosses slip, sinkage and bumps that a kinematic model cannot
@@ -340,12 +342,12 @@ def transition_course(seed: int = 0, *, length: float = 10.0, width: float = 3.0
 
     Args:
         seed: random seed of the relief and rocks.
-        length: course length along x [m], at least 8.
+        length: course length along x [m], at least 12 (2 m of flat ground after the rough section).
         width: course width along y [m], at least 2.
         resolution: cell side [m].
     """
-    if not (np.isfinite(length) and length >= 8.0) or not (np.isfinite(width) and width >= 2.0):
-        raise ValueError(f"length = {length!r}, width = {width!r}: need at least 8 m and 2 m")
+    if not (np.isfinite(length) and length >= 12.0) or not (np.isfinite(width) and width >= 2.0):
+        raise ValueError(f"length = {length!r}, width = {width!r}: need at least 12 m and 2 m")
     nx = int(round(length / resolution)) + 1
     ny = int(round(width / resolution)) + 1
     xs = np.arange(nx) * resolution

@@ -446,53 +446,81 @@ def knee(rows: Sequence[Mapping], front: Sequence[int]) -> int | None:
     return front[order[0]]
 
 
-def sweep(errors: ErrorTable, C, grid: Mapping[str, Sequence[float]] | None = None, *, eta: float | None = None,
-          ado: AdoConfig | None = None) -> dict:
-    """:func:`simulate` every (alpha, beta, gamma) of a grid; the rows, the Pareto front and the knee.
+def sweep(errors: ErrorTable | Sequence[ErrorTable], C, grid: Mapping[str, Sequence[float]] | None = None, *,
+          eta: float | None = None, ado: AdoConfig | None = None) -> dict:
+    """:func:`simulate` every (alpha, beta, gamma[, switch_margin]) of a grid over one or several
+    drives; the rows, the Pareto front and the knee.
+
+    Over several drives (one :class:`ErrorTable` each, the same model library) each grid point is
+    simulated on every drive and its figures pooled over all scored decisions: e_mean and C_mean
+    are the means over the decisions of all drives (a long drive weighs more), ``switches`` the sum.
 
     Args:
-        errors: the error table.
+        errors: the error table, or a sequence of them.
         C: inference time per model [ms] (mapping or (M,)).
-        grid: ``{"alpha": [...], "beta": [...], "gamma": [...]}`` (default :data:`DEFAULT_GRID`).
+        grid: ``{"alpha": [...], "beta": [...], "gamma": [...]}`` and optionally ``"switch_margin"``
+            (default :data:`DEFAULT_GRID`; the margin defaults to ``ado.switch_margin``).
         eta: EMA learning rate (default ``ado.eta``).
         ado: the other ``[ado]`` settings.
 
     Returns:
-        ``rows``: one dict per grid point (alpha, beta, gamma, e_mean [m+rad], C_mean [ms],
-        scored, switches, ``share_<model>``, ``pareto`` bool), in grid order (alpha outermost);
-        ``pareto``: indices of the Pareto rows sorted by C_mean; ``knee``: the index of
+        ``rows``: one dict per grid point (alpha, beta, gamma, switch_margin, e_mean [m+rad],
+        C_mean [ms], scored, switches, ``share_<model>``, ``pareto`` bool), in grid order (alpha
+        outermost); ``pareto``: indices of the Pareto rows sorted by C_mean; ``knee``: the index of
         :func:`knee`; ``fixed``: per model the mean e and C of driving it alone, scored on the
-        same windows as the sweep's rows (the windows a decision drives).
+        same windows as the sweep's rows (the windows a decision drives); ``drives``: the number of
+        tables.
     """
+    tables = [errors] if isinstance(errors, ErrorTable) else list(errors)
+    if not tables:
+        raise ValueError("errors: need at least one error table")
+    models = tables[0].models
+    for t in tables[1:]:
+        if t.models != models:
+            raise ValueError(f"error tables of different model libraries: {list(models)} and {list(t.models)}")
     grid = dict(DEFAULT_GRID if grid is None else grid)
     for key in ("alpha", "beta", "gamma"):
         if key not in grid or len(grid[key]) == 0:
             raise ValueError(f"grid[{key!r}] is missing or empty")
-    c = _costs(C, errors.models)
+    base = ado if ado is not None else AdoConfig()
+    margins = tuple(grid.get("switch_margin", (base.switch_margin,)))
+    c = _costs(C, models)
     rows = []
-    for a, b, g in itertools.product(grid["alpha"], grid["beta"], grid["gamma"]):
-        r = simulate(errors, c, a, b, g, eta, ado=ado)
-        row = {"alpha": float(a), "beta": float(b), "gamma": float(g), "e_mean": r.e_mean, "C_mean": r.C_mean,
-               "scored": r.scored, "switches": r.switches}
-        row.update({f"share_{m}": s for m, s in r.share.items()})
+    for a, b, g, m in itertools.product(grid["alpha"], grid["beta"], grid["gamma"], margins):
+        cfg = _ado(base, switch_margin=float(m))
+        runs = [simulate(t, c, a, b, g, eta, ado=cfg) for t in tables]
+        n = sum(r.scored for r in runs)
+
+        def pooled(key):
+            return float(sum(getattr(r, key) * r.scored for r in runs if r.scored) / n) if n else math.nan
+
+        row = {"alpha": float(a), "beta": float(b), "gamma": float(g), "switch_margin": float(m),
+               "e_mean": pooled("e_mean"), "C_mean": pooled("C_mean"), "scored": n,
+               "switches": sum(r.switches for r in runs)}
+        row.update({f"share_{name}": (float(sum(r.share[name] * r.scored for r in runs if r.scored) / n) if n else math.nan)
+                    for name in models})
         rows.append(row)
     mask = pareto_front(np.array([[r["e_mean"], r["C_mean"]] for r in rows]))
     for r, p in zip(rows, mask):
         r["pareto"] = bool(p)
     front = sorted(np.flatnonzero(mask).tolist(), key=lambda i: (rows[i]["C_mean"], rows[i]["e_mean"], i))
-    drive = errors.drive[errors.drive >= 0]
     fixed = {}
-    for i, m in enumerate(errors.models):
-        ok = np.isfinite(errors.e[:, drive]).all(axis=0) if len(drive) else np.zeros(0, bool)
-        ev = errors.e[i, drive][ok] if len(drive) else np.zeros(0)
-        fixed[m] = {"e_mean": float(ev.mean()) if len(ev) else math.nan, "C_mean": float(c[i])}
-    return {"rows": rows, "pareto": front, "knee": knee(rows, front), "fixed": fixed}
+    for i, name in enumerate(models):
+        evs = []
+        for t in tables:
+            drive = t.drive[t.drive >= 0]
+            if len(drive):
+                ok = np.isfinite(t.e[:, drive]).all(axis=0)
+                evs.append(t.e[i, drive][ok])
+        ev = np.concatenate(evs) if evs else np.zeros(0)
+        fixed[name] = {"e_mean": float(ev.mean()) if len(ev) else math.nan, "C_mean": float(c[i])}
+    return {"rows": rows, "pareto": front, "knee": knee(rows, front), "fixed": fixed, "drives": len(tables)}
 
 
 # ----------------------------------------------------------------------------------------------
 # outputs: table, files and the Pareto plot
 
-CSV_FIELDS = ("alpha", "beta", "gamma", "e_mean", "C_mean", "scored", "switches", "pareto")
+CSV_FIELDS = ("alpha", "beta", "gamma", "switch_margin", "e_mean", "C_mean", "scored", "switches", "pareto")
 """Leading columns of ``sweep.csv`` (the ``share_<model>`` columns follow)."""
 
 
@@ -504,11 +532,12 @@ def pareto_table(result: Mapping, defaults: Mapping[str, float] | None = None) -
     """
     rows = result["rows"]
     shares = [k for k in rows[0] if k.startswith("share_")] if rows else []
-    head = ["alpha", "beta", "gamma", "e mean [m+rad]", "C mean [ms]", "switches", *[s[6:] for s in shares], ""]
+    head = ["alpha", "beta", "gamma", "margin", "e mean [m+rad]", "C mean [ms]", "switches", *[s[6:] for s in shares], ""]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
     def line(r, tag):
-        cells = [f"{r['alpha']:g}", f"{r['beta']:g}", f"{r['gamma']:g}", f"{r['e_mean']:.4f}", f"{r['C_mean']:.2f}",
+        cells = [f"{r['alpha']:g}", f"{r['beta']:g}", f"{r['gamma']:g}", f"{r.get('switch_margin', 0.0):g}",
+                 f"{r['e_mean']:.4f}", f"{r['C_mean']:.2f}",
                  str(r["switches"]), *[f"{100 * r[s]:.0f}%" for s in shares], tag]
         return "| " + " | ".join(cells) + " |"
 
@@ -527,10 +556,10 @@ def pareto_table(result: Mapping, defaults: Mapping[str, float] | None = None) -
         lines.append(line(rows[first], tag))
     if defaults is not None:
         for i, r in enumerate(rows):
-            if all(math.isclose(r[k], float(defaults[k]), rel_tol=1e-12, abs_tol=1e-15) for k in ("alpha", "beta", "gamma")):
+            if all(math.isclose(r.get(k, 0.0), float(defaults[k]), rel_tol=1e-12, abs_tol=1e-15) for k in defaults):
                 lines.append(line(r, "defaults" + (" (on the front)" if r["pareto"] else " (dominated)")))
     for m, f in result["fixed"].items():
-        lines.append(f"| {m} alone | | | {f['e_mean']:.4f} | {f['C_mean']:.2f} | 0 |" + " |" * len(shares) + " fixed |")
+        lines.append(f"| {m} alone | | | | {f['e_mean']:.4f} | {f['C_mean']:.2f} | 0 |" + " |" * len(shares) + " fixed |")
     return "\n".join(lines)
 
 
@@ -588,7 +617,7 @@ def plot_sweep(result: Mapping, path: str | Path, *, defaults: Mapping[str, floa
         text(f"knee a={r['alpha']:g} b={r['beta']:g} g={r['gamma']:g}", (p[0] + 12, p[1] - 10))
     if defaults is not None:
         for r in rows:
-            if all(math.isclose(r[k], float(defaults[k]), rel_tol=1e-12, abs_tol=1e-15) for k in ("alpha", "beta", "gamma")):
+            if all(math.isclose(r.get(k, 0.0), float(defaults[k]), rel_tol=1e-12, abs_tol=1e-15) for k in defaults):
                 x, y = px(r["C_mean"], r["e_mean"])
                 cv2.rectangle(img, (x - 6, y - 6), (x + 6, y + 6), (200, 80, 0), 2)
                 text("defaults", (x + 9, y + 16), 0.42, (200, 80, 0))

@@ -187,7 +187,7 @@ def test_replay_errors_of_a_recorded_drive_are_finite(tiny_run, tmp_path):
     res = sweep(tab, {"m1": 2.7}, {"alpha": (1.0,), "beta": (0.0,), "gamma": (0.01,)})
     paths = write_outputs(res, tmp_path, defaults={"alpha": 1.0, "beta": 0.0, "gamma": 0.01})
     assert json.loads(paths["json"].read_text())["rows"][0]["share_m1"] in (1.0, None)
-    assert paths["csv"].read_text().splitlines()[0].startswith("alpha,beta,gamma,e_mean,C_mean")
+    assert paths["csv"].read_text().splitlines()[0].startswith("alpha,beta,gamma,switch_margin,e_mean,C_mean")
     assert paths["png"].stat().st_size > 0
     with pytest.raises(ValueError, match="stride"):
         replay_errors(tiny_run, cfg, ["m1"], device="cpu", stride=0)
@@ -214,3 +214,24 @@ def test_sweep_script_runs_on_a_recorded_drive(tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     assert {p.name for p in out.iterdir()} >= {"sweep.csv", "sweep.json", "sweep_pareto.png"}
     assert script.main(["--run", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_sweep_pools_several_drives_over_their_decisions():
+    # drive A: m2 is better by 0.1 on every window; drive B: the models are equal
+    a = ErrorTable.from_cycles({"m1": [0.3] * 40, "m2": [0.2] * 40})
+    b = ErrorTable.from_cycles({"m1": [0.1] * 20, "m2": [0.1] * 20})
+    grid = {"alpha": (1.0,), "beta": (0.0,), "gamma": (0.0, 1.0)}
+    one = [sweep(t, {"m1": 1.0, "m2": 2.0}, grid) for t in (a, b)]
+    both = sweep([a, b], {"m1": 1.0, "m2": 2.0}, grid)
+    assert both["drives"] == 2
+    for i, row in enumerate(both["rows"]):
+        ra, rb = one[0]["rows"][i], one[1]["rows"][i]
+        assert row["scored"] == ra["scored"] + rb["scored"]
+        # pooled over decisions: (e_A n_A + e_B n_B) / (n_A + n_B)
+        want = (ra["e_mean"] * ra["scored"] + rb["e_mean"] * rb["scored"]) / (ra["scored"] + rb["scored"])
+        assert row["e_mean"] == pytest.approx(want, rel=1e-12)
+        assert row["switches"] == ra["switches"] + rb["switches"]
+    # the fixed models pool their windows too: m1 alone (0.3 x 40 + 0.1 x 20) / 60
+    assert both["fixed"]["m1"]["e_mean"] == pytest.approx((0.3 * 40 + 0.1 * 20) / 60, rel=1e-12)
+    with pytest.raises(ValueError, match="different model libraries"):
+        sweep([a, ErrorTable.from_cycles({"m1": [0.1], "m3": [0.1]})], {"m1": 1.0, "m2": 2.0, "m3": 3.0}, grid)
