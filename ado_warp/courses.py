@@ -324,10 +324,12 @@ def default_course() -> Course:
 TRANSITION_SECTIONS = (4.0, 10.0)
 """x [m] where the rough middle section of :func:`transition_course` starts and ends: 6 m, longer
 than a reactive switch takes to build up (its windows reach 4.5 s back), so the reactive
-orchestrator has rough ground left to drive on once it has switched."""
+orchestrator has rough ground left to drive on once it has switched; the flat ground after it
+(10 m on the default length) outlasts the 4.5 s until every window of the orchestrator starts
+past the rough section again."""
 
 
-def transition_course(seed: int = 0, *, length: float = 16.0, width: float = 3.0, resolution: float = 0.05) -> Course:
+def transition_course(seed: int = 0, *, length: float = 20.0, width: float = 3.0, resolution: float = 0.05) -> Course:
     """Flat concrete, then a rough section (sand dunes strewn with rocks), then flat concrete again.
 
     The course for model switching (paper Sec. VI-C, Fig. 5): a strip along +x of ``length`` x

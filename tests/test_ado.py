@@ -91,7 +91,9 @@ def test_a_failing_model_is_excluded_m1_drives_and_competence_is_untouched(monke
     monkeypatch.setitem(LATENCY_PROFILES, "test", {"m1": 5.0, "bad": 1.0})
     cfg = make_config(mppi={"samples": 32, "rate_hz": 10.0}, ado={"latency_profile": "test", "window_steps": 3})
     v, dt = cfg.vehicle, cfg.mppi.dt
-    stack = _stack(cfg, [M1(v, dt=dt), _Bad("bad", v, dt, mode)])
+    # the planner's "bad" returns NaN states (a model that raises cannot be captured in the planner's
+    # CUDA graph: that is a start-up error); its replay twin fails in the given mode
+    stack = _stack(cfg, [M1(v, dt=dt), _Bad("bad", v, dt, "nan")])
     ref = _stack(cfg, [M1(v, dt=dt)])  # M1 alone: what the fallback must command
     orch = Orchestrator(["m1", "bad"], cfg.ado)
     replay_bad = _Bad("bad", v, dt, mode)
