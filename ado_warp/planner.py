@@ -135,6 +135,14 @@ class MPPIPlanner:
         self.seed = wp.array([mp.seed], dtype=wp.int32, device=d)
         self.path = wp.zeros(PATH_WINDOW, dtype=wp.vec3, device=d)
         self.path_length = wp.zeros(1, dtype=wp.float32, device=d)
+        # on CUDA the command and the readouts go to pinned host memory inside the cycle (graph), and
+        # the cycle waits on its own stream only: a ``.numpy()`` read would use CUDA's default stream,
+        # which also waits for other streams' work (the orchestrator's replays)
+        self._pinned = d.is_cuda
+        if self._pinned:
+            self._host = {name: wp.zeros(a.shape, dtype=a.dtype, device="cpu", pinned=True)
+                          for name, a in (("command", self.command), ("stats", self.stats), ("critic_mean", self.critic_mean))}
+            self._host_np = {name: a.numpy() for name, a in self._host.items()}  # views of the pinned memory
         self._path = None
         self._path_index = 0
         self.geom = vehicle_geom(cfg.vehicle)
@@ -228,6 +236,9 @@ class MPPIPlanner:
             block_dim=mk.REDUCE_BLOCK,
             device=d,
         )
+        if self._pinned:
+            for name, dst in self._host.items():
+                wp.copy(dst, getattr(self, name))
 
     def _path_window(self, xy) -> np.ndarray:
         """PATH_WINDOW points of the path from the one nearest to xy (never moving backwards)."""
@@ -254,20 +265,29 @@ class MPPIPlanner:
             wp.capture_launch(self.graphs[self.active])
         else:
             self._launch_cycle(model)
-        cmd = self.command.numpy().astype(np.float64)
+        cmd = self._read("command").astype(np.float64)
         latency = time.perf_counter() - t0
         if not np.all(np.isfinite(cmd)):
             raise FloatingPointError(f"MPPI produced a non-finite command {cmd} with model {self.active}; state {x}")
         return CycleResult(command=cmd, latency=latency)
 
-    # ------------------------------------------------------------- readouts (host syncs; for logs)
+    def _read(self, name: str) -> np.ndarray:
+        """The last cycle's ``command``, ``stats`` or ``critic_mean`` on the host (CUDA: the pinned
+        copy, after waiting for this stream's work only)."""
+        if not self._pinned:
+            return getattr(self, name).numpy()
+        if name == "command":
+            wp.synchronize_stream(wp.get_stream(self.device))
+        return self._host_np[name]
+
+    # ------------------------------------------------------------- readouts (for logs; valid after step)
     def critic_costs(self) -> dict[str, float]:
         """Weighted mean cost of each critic in the last cycle."""
-        return dict(zip(mk.CRITIC_NAMES, (float(v) for v in self.critic_mean.numpy())))
+        return dict(zip(mk.CRITIC_NAMES, (float(v) for v in self._read("critic_mean"))))
 
     def weight_stats(self) -> dict[str, float]:
         """(min cost, softmax normaliser, effective sample size, temperature) of the last cycle."""
-        s = self.stats.numpy()
+        s = self._read("stats")
         return {"min_cost": float(s[0]), "normaliser": float(s[1]), "ess": float(s[2]), "temperature": float(s[3])}
 
     def nominal_plan(self) -> np.ndarray:
