@@ -113,8 +113,10 @@ def _wrap(a: float) -> float:
     return a - 2.0 * wp.pi * wp.floor((a + wp.pi) / (2.0 * wp.pi))
 
 
-# staging row layout (float64): t, model index, flags, state (NX), command (NU), latency, xi (xi_dim)
-_S_STATE = 3
+# staging row layout (float64): t, model index, flags, sequence number, state (NX), command (NU),
+# latency, xi (xi_dim)
+_S_SEQ = 3
+_S_STATE = 4
 _S_COMMAND = _S_STATE + NX
 _S_LATENCY = _S_COMMAND + NU
 _S_XI = _S_LATENCY + 1
@@ -137,8 +139,16 @@ def _append_kernel(
     xi_out: wp.array2d(dtype=wp.float32),
 ):
     """Write the staged record into the ring slot at the head (``ring_out[0]``) and advance the
-    head and the size (``ring_out[1]``): the slot is read on the device, so the launch can be captured."""
+    head and the size (``ring_out[1]``): the slot is read on the device, so the launch can be captured.
+
+    A record is written once: only if its sequence number is above the last one written
+    (``ring_out[2]``), so a captured launch that runs again before a new record is staged does nothing.
+    """
     cap = t_out.shape[0]
+    seq = int(stage[_S_SEQ])
+    if seq <= ring_out[2]:
+        return
+    ring_out[2] = seq
     slot = ring_out[0]
     t_out[slot] = stage[0]
     model_out[slot] = wp.int32(stage[1])
@@ -340,7 +350,7 @@ class History:
         self.latency = wp.zeros(cap, dtype=wp.float32, device=dev)
         self.xi = wp.zeros((cap, self.xi_dim), dtype=wp.float32, device=dev)
         self.flag = wp.zeros(cap, dtype=wp.int32, device=dev)
-        self._ring = wp.zeros(2, dtype=wp.int32, device=dev)  # head, size on the device (for captured windows)
+        self._ring = wp.zeros(3, dtype=wp.int32, device=dev)  # head, size, last sequence written (device side)
         # one staging row, written on the host; on CUDA in pinned memory, and the copy to the device
         # plus the append kernel are one captured graph (no host synchronisation per append; before
         # the row is rewritten, the last copy out of it must have run: an event says so)
@@ -354,7 +364,7 @@ class History:
             self._stage = wp.zeros(n_stage, dtype=wp.float64, device=dev)
             self._copied = wp.Event(dev)
             with wp.ScopedCapture(device=dev) as cap_:
-                self._launch_append()
+                self.launch_append()
             self._graph = cap_.graph
         self._times = np.zeros(cap, dtype=np.float64)  # host mirror of t (one float per append)
         self._head = 0  # next slot to write
@@ -366,7 +376,7 @@ class History:
     def clear(self) -> None:
         """Forget every record (e.g. at an episode reset, where the state jumps)."""
         self._head, self.size = 0, 0
-        self._ring.zero_()
+        self._ring.assign(np.array([0, 0, self.appended], np.int32))  # records staged before stay written
 
     @property
     def start(self) -> int:
@@ -392,7 +402,29 @@ class History:
         return self._times[self.order()].copy()
 
     def append(self, t: float, state, command, model_index: int, latency: float, xi=None) -> int:
-        """Append one executed cycle; returns its flags (0 = clean).
+        """Append one executed cycle now: :meth:`stage` it and :meth:`launch_append`; returns its flags.
+
+        On CUDA the device copy is asynchronous (pinned staging row, one captured graph); the
+        next append waits, if it must, until that copy has left the staging row.
+        """
+        if self._graph is not None and self.appended and not self._copied.is_complete:
+            wp.synchronize_event(self._copied)  # the last append's copy out of the staging row
+        flags = self.stage(t, state, command, model_index, latency, xi)
+        if self._graph is not None:
+            stream = wp.get_stream(self.device)
+            wp.capture_launch(self._graph, stream=stream)
+            stream.record_event(self._copied)
+        else:
+            self.launch_append()
+        return flags
+
+    def stage(self, t: float, state, command, model_index: int, latency: float, xi=None) -> int:
+        """Check one executed cycle and write it into the staging row; returns its flags (0 = clean).
+
+        The record reaches the device ring at the next :meth:`launch_append` (its own, or one
+        captured into another graph: the control stack's planner cycle runs it), which must come
+        before the staging row is written again; the host side (:meth:`times`, :attr:`size`)
+        counts it at once. :meth:`append` does both.
 
         Args:
             t: cycle time [s]; finite and later than the previous record's.
@@ -430,42 +462,36 @@ class History:
             flags |= FLAG_COMMAND
         if not math.isfinite(latency) or latency < 0.0:
             flags |= FLAG_LATENCY
-        slot = self._head
-        stage = self._stage_host
-        if self._graph is not None and self.appended and not self._copied.is_complete:
-            wp.synchronize_event(self._copied)  # the last append's copy out of the staging row
-        stage[_S_STATE : _S_STATE + NX] = state
-        stage[_S_COMMAND : _S_COMMAND + NU] = command
-        stage[_S_LATENCY] = latency
         if xi is None:
             flags |= FLAG_NO_XI
-            stage[_S_XI:] = np.nan
         else:
             xi = np.asarray(xi, dtype=np.float64).reshape(-1)
             if xi.shape != (self.xi_dim,):
                 raise ValueError(f"xi has shape {xi.shape}, expected ({self.xi_dim},)")
             if not np.isfinite(xi).all():
                 flags |= FLAG_XI
-            stage[_S_XI:] = xi
-        stage[0], stage[1], stage[2] = t, model_index, flags
+        slot = self._head
+        stage = self._stage_host  # written only once every check has passed
+        stage[_S_STATE : _S_STATE + NX] = state
+        stage[_S_COMMAND : _S_COMMAND + NU] = command
+        stage[_S_LATENCY] = latency
+        stage[_S_XI:] = np.nan if xi is None else xi
+        stage[0], stage[1], stage[2], stage[_S_SEQ] = t, model_index, flags, self.appended + 1
         if flags & (FLAG_STATE | FLAG_COMMAND | FLAG_LATENCY | FLAG_XI):
             self.flagged += 1
             if self.flagged == 1 or self.flagged % 1000 == 0:
                 _log.warning("history: record at t = %.3f s has non-finite entries (flags %d); %d flagged so far",
                              t, flags, self.flagged)
-        if self._graph is not None:
-            stream = wp.get_stream(self.device)
-            wp.capture_launch(self._graph, stream=stream)
-            stream.record_event(self._copied)
-        else:
-            self._launch_append()
         self._times[slot] = t
         self._head = (slot + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         self.appended += 1
         return flags
 
-    def _launch_append(self) -> None:
+    def launch_append(self) -> None:
+        """Enqueue the device side of the staged record (copy of the staging row, append kernel) on
+        the current stream: no host synchronisation, capturable; does nothing on the device when
+        no new record was staged since the last one."""
         if self._stage is not self._stage_cpu:
             wp.copy(self._stage, self._stage_cpu)
         wp.launch(

@@ -104,15 +104,19 @@ class MPPIPlanner:
         terrain: a :class:`ado_warp.terrain.TerrainMap` on the same device.
         device: Warp device (default: the terrain map's).
         use_graph: capture a CUDA graph per model (default: on CUDA devices).
+        pre_cycle: callables that enqueue device work at the start of every cycle, inside its
+            captured graph (e.g. the control stack's history append,
+            :meth:`ado_warp.history.History.launch_append`): capturable, no host synchronisation.
     """
 
-    def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None):
+    def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=()):
         self.cfg = cfg
         mp = cfg.mppi
         self.device = wp.get_device(device if device is not None else terrain.device)
         if abs(model.dt - mp.dt) > 1e-9:
             raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {mp.dt} s")
         self.terrain = terrain
+        self.pre_cycle = tuple(pre_cycle)
         self.models = {}
         self.graphs = {}
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph)
@@ -128,10 +132,12 @@ class MPPIPlanner:
         self.cost = wp.zeros(self.K, dtype=wp.float32, device=d)
         self.critic = wp.zeros((self.K, mk.N_CRITICS), dtype=wp.float32, device=d)
         self.weights = wp.zeros(self.K, dtype=wp.float32, device=d)
-        self.stats = wp.zeros(4, dtype=wp.float32, device=d)
+        # the cycle's outputs for the host, contiguous so that one copy brings them back
+        self._readout = wp.zeros(NU + 4 + mk.N_CRITICS, dtype=wp.float32, device=d)
+        self.command = self._readout[:NU]
+        self.stats = self._readout[NU : NU + 4]
+        self.critic_mean = self._readout[NU + 4 :]
         self.temperature = wp.array([mp.temperature], dtype=wp.float32, device=d)
-        self.command = wp.zeros(NU, dtype=wp.float32, device=d)
-        self.critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=d)
         self.seed = wp.array([mp.seed], dtype=wp.int32, device=d)
         self.path = wp.zeros(PATH_WINDOW, dtype=wp.vec3, device=d)
         self.path_length = wp.zeros(1, dtype=wp.float32, device=d)
@@ -140,9 +146,9 @@ class MPPIPlanner:
         # which also waits for other streams' work (the orchestrator's replays)
         self._pinned = d.is_cuda
         if self._pinned:
-            self._host = {name: wp.zeros(a.shape, dtype=a.dtype, device="cpu", pinned=True)
-                          for name, a in (("command", self.command), ("stats", self.stats), ("critic_mean", self.critic_mean))}
-            self._host_np = {name: a.numpy() for name, a in self._host.items()}  # views of the pinned memory
+            self._readout_h = wp.zeros(self._readout.shape, dtype=wp.float32, device="cpu", pinned=True)
+            r = self._readout_h.numpy()  # views of the pinned memory
+            self._host_np = {"command": r[:NU], "stats": r[NU : NU + 4], "critic_mean": r[NU + 4 :]}
         self._path = None
         self._path_index = 0
         self.geom = vehicle_geom(cfg.vehicle)
@@ -210,6 +216,8 @@ class MPPIPlanner:
     # ------------------------------------------------------------- cycle
     def _launch_cycle(self, model) -> None:
         d = self.device
+        for hook in self.pre_cycle:
+            hook()
         wp.launch(mk.advance_seed_kernel, dim=1, inputs=[self.seed], device=d)
         wp.launch(mk.sample_controls_kernel, dim=self.K, inputs=[self.sampling, self.seed, self.nominal], outputs=[self.controls], device=d)
         model.rollout(self.x0, self.controls, self.terrain, self.states)
@@ -237,8 +245,7 @@ class MPPIPlanner:
             device=d,
         )
         if self._pinned:
-            for name, dst in self._host.items():
-                wp.copy(dst, getattr(self, name))
+            wp.copy(self._readout_h, self._readout)
 
     def _path_window(self, xy) -> np.ndarray:
         """PATH_WINDOW points of the path from the one nearest to xy (never moving backwards)."""

@@ -23,15 +23,16 @@ orchestrator's counterfactual work, off the cycle's critical path).
 **History.** The stack appends every executed cycle to :attr:`ControlStack.history`
 (:class:`ado_warp.history.History`): the state estimate at the cycle time, the command actually
 applied over the cycle, the index of the model that ran and the planner latency [ms] (no visual
-context). A cycle's record is appended during the next cycle, after its command is ready (or by
-:meth:`ControlStack.flush`), because only then is the applied command known: a driver that
-applies the command late (compute latency) reports what the car got with
-:meth:`ControlStack.set_applied`; otherwise the returned command counts as applied from the
-cycle time on.
+context). A cycle's record is appended during the next cycle (or by :meth:`ControlStack.flush`),
+because only then is the applied command known: a driver that applies the command late (compute
+latency) reports what the car got with :meth:`ControlStack.set_applied`; otherwise the returned
+command counts as applied from the cycle time on. The next cycle stages the record on the host
+(:meth:`ado_warp.history.History.stage`) and its planner graph appends it on the device
+(the history's append is the planner's ``pre_cycle`` work): no launch or copy of its own.
 
-**Critical path.** The command's latency is the map update, the chooser's ``choose`` and the MPPI
-cycle (:attr:`StackOutput.latency` is the planner's part, :attr:`StackOutput.choose_time` the
-chooser's); the history append and ``after_cycle`` follow the command
+**Critical path.** The command's latency is the record staging, the map update, the chooser's
+``choose`` and the MPPI cycle (:attr:`StackOutput.latency` is the planner's part,
+:attr:`StackOutput.choose_time` the chooser's); the chooser's ``after_cycle`` follows the command
 (:attr:`StackOutput.post_time`).
 
 **Safety.** A cycle whose command is non-finite (``FloatingPointError`` of the planner), in which
@@ -101,8 +102,7 @@ class StackOutput:
         chosen: the model the chooser picked (differs from ``model`` after a fallback to M1).
         choose_time: wall time of the chooser's call [s] (the orchestrator's work on this cycle).
         fallback: why the cycle was rerun with M1 ("" when it was not).
-        post_time: wall time after the command was ready [s]: the history append and the
-            chooser's ``after_cycle``.
+        post_time: wall time after the command was ready [s]: the chooser's ``after_cycle``.
     """
 
     command: np.ndarray
@@ -182,7 +182,13 @@ class ControlStack:
         self.known_heights = known_heights
         if known_heights is not None:
             terrain.fill_from(known_heights)
-        self.planner = MPPIPlanner(cfg, models[0], terrain, device=device)
+        dev = wp.get_device(device if device is not None else terrain.device)
+        if history_capacity is None:
+            span = cfg.ado.window_steps * cfg.mppi.dt + 1.0 / cfg.ado.inactive_rate_hz + HISTORY_MARGIN_S
+            history_capacity = int(math.ceil(span * cfg.mppi.rate_hz))
+        self.history = History(history_capacity, xi_dim=1, device=dev)
+        # the record staged at a cycle's start reaches the device ring inside that cycle's graph
+        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=(self.history.launch_append,))
         for m in models[1:]:
             self.planner.add_model(m)
         self.planner.set_path(route)
@@ -192,11 +198,8 @@ class ControlStack:
         self.cycles = 0
         self.frames = 0
         self._next_frame = 0.0
-        if history_capacity is None:
-            span = cfg.ado.window_steps * cfg.mppi.dt + 1.0 / cfg.ado.inactive_rate_hz + HISTORY_MARGIN_S
-            history_capacity = int(math.ceil(span * cfg.mppi.rate_hz))
-        self.history = History(history_capacity, xi_dim=1, device=self.planner.device)
         self._pending: dict | None = None
+        self._unlaunched = False  # a staged record whose planner cycle has not run yet
         p = self.planner
         # the warm start, noise counter and temperature a cycle starts from (restored for a rerun)
         self._saved = [(a, wp.empty_like(a)) for a in (p.nominal, p.seed, p.temperature)]
@@ -228,10 +231,22 @@ class ControlStack:
             p, self._pending = self._pending, None
             self.history.append(p["t"], p["state"], p["command"], p["model"], p["latency_ms"])
 
+    def _stage_pending(self) -> None:
+        """Stage the last cycle's record; this cycle's planner graph appends it on the device."""
+        if self._unlaunched:  # a cycle stopped before its planner ran: append its record first
+            self.history.launch_append()
+            wp.synchronize_stream(wp.get_stream(self.history.device))
+            self._unlaunched = False
+        if self._pending is not None:
+            p, self._pending = self._pending, None
+            self.history.stage(p["t"], p["state"], p["command"], p["model"], p["latency_ms"])
+            self._unlaunched = True
+
     def _run_planner(self, name: str, state: np.ndarray):
         if name != self.planner.active:
             self.planner.set_model(name)
         res = self.planner.step(state)
+        self._unlaunched = False
         stats = self.planner.weight_stats()
         if not stats["min_cost"] < NONFINITE_COST:
             raise FloatingPointError(f"no sample of model {name} had a finite rollout (min cost {stats['min_cost']:.3g}): "
@@ -244,7 +259,7 @@ class ControlStack:
 
         The first cycle refuses a map with no known cell (the message of
         :meth:`~ado_warp.terrain.TerrainMap.check_usable`). The previous cycle's record is
-        appended to :attr:`history` once this cycle's command is ready.
+        appended to :attr:`history` by this cycle's planner graph.
 
         Raises:
             ValueError: an empty map at the first cycle, depth points on a known map, or a chooser
@@ -254,6 +269,7 @@ class ControlStack:
                 whatever M1's cycle raised is raised too.
         """
         state = np.asarray(state, dtype=np.float64)
+        self._stage_pending()
         frame = depth_points is not None
         if frame:
             if self.known_heights is not None:
@@ -298,7 +314,6 @@ class ControlStack:
             observe(self.planner.active, res.latency)
         self.cycles += 1
         q0 = time.perf_counter()  # the command is ready: what follows is off the critical path
-        self.flush()
         self._pending = {"t": float(t), "state": state.copy(), "command": res.command.copy(),
                          "model": self.model_index(self.planner.active), "latency_ms": res.latency * 1e3}
         after = getattr(self.chooser, "after_cycle", None)

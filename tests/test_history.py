@@ -203,3 +203,29 @@ def test_clear_forgets_the_records(device):
     assert win.valid.numpy()[0] == 1
     np.testing.assert_allclose(win.truth.numpy()[0, 0, 0], 12.0)  # the state at 0.04 s of the new records
     np.testing.assert_array_equal(h.model.numpy()[h.order()], [2, 2, 2])
+
+
+def test_a_staged_record_is_appended_once_however_often_the_append_runs(device):
+    import warp as wp
+
+    h = History(4, xi_dim=1, device=device)
+    s = np.arange(NX, dtype=np.float64)
+    h.stage(0.0, s, [0.5, 0.1], 2, 3.0)
+    assert h.size == 1 and h.times().tolist() == [0.0]  # counted on the host at once
+    for _ in range(3):  # e.g. a captured planner cycle replayed, or a rerun after a fallback
+        h.launch_append()
+    h.stage(0.02, s + 1.0, [0.6, 0.2], 1, 4.0)
+    h.launch_append()
+    h.launch_append()
+    wp.synchronize_device(h.device)
+    ring = h._ring.numpy()
+    assert ring.tolist() == [2, 2, 2]  # head, size, last sequence written: two records, each once
+    np.testing.assert_allclose(h.state.numpy()[:2], [s, s + 1.0], atol=1e-6)
+    np.testing.assert_allclose(h.command.numpy()[:2], [[0.5, 0.1], [0.6, 0.2]], atol=1e-6)
+    assert h.model.numpy()[:2].tolist() == [2, 1] and h.t.numpy()[:2].tolist() == [0.0, 0.02]
+    # append() = stage + launch; after clear() the old staged record is not written again
+    h.append(0.04, s, [0.0, 0.0], 0, 1.0)
+    h.clear()
+    h.launch_append()
+    wp.synchronize_device(h.device)
+    assert h.size == 0 and h._ring.numpy().tolist() == [0, 0, 3]
