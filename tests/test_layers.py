@@ -24,13 +24,14 @@ def test_training_and_the_data_readers_do_not_reach_the_planner_or_the_simulator
     assert "ado_warp.data_io" in mods and "ado_warp.models.train.train" in mods
     for m in mods:
         # train.py reads the data set only through the readers (its loaders import them when called)
-        assert m not in ("ado_warp.planner", "ado_warp.sim", "ado_warp.world", "ado_warp.stack", "ado_warp.dataset"), m
+        assert m not in ("ado_warp.planner", "ado_warp.sim", "ado_warp.world", "ado_warp.stack", "ado_warp.dataset",
+                         "ado_warp.dataset_plan"), m
 
 
 def test_readers_replay_and_metrics_stay_below_the_planner_and_the_simulator():
     mods = _loaded("ado_warp.data_io", "ado_warp.replay", "ado_warp.metrics")
     assert not mods & {"ado_warp.planner", "ado_warp.sim", "ado_warp.world", "ado_warp.stack", "ado_warp.dataset",
-                       "ado_warp.evaluation", "ado_warp.report", "ado_warp.model_cards"}, sorted(mods)
+                       "ado_warp.dataset_plan", "ado_warp.evaluation", "ado_warp.report", "ado_warp.model_cards"}, sorted(mods)
 
 
 def test_the_statistics_load_without_the_report_and_the_cards_above_them():
@@ -43,11 +44,21 @@ def test_the_statistics_load_without_the_report_and_the_cards_above_them():
 
 def test_data_readers_import_only_plain_data_and_the_log_reader():
     mods = _loaded("ado_warp.data_io")
-    assert mods <= {"ado_warp", "ado_warp.data_io", "ado_warp.state", "ado_warp.terrain_classes", "ado_warp.mcap_log"}, sorted(mods)
+    assert mods <= {"ado_warp", "ado_warp.data_io", "ado_warp.state", "ado_warp.terrain_classes", "ado_warp.mcap_log",
+                    "ado_warp.mcap_reader", "ado_warp.mcap_schemas"}, sorted(mods)
+
+
+def test_the_log_reader_and_the_schemas_sit_below_the_writer():
+    # mcap_schemas (wire format) <- mcap_reader (readers) <- mcap_log (RunLogger, re-exports the readers)
+    assert _loaded("ado_warp.mcap_reader") <= {"ado_warp", "ado_warp.mcap_reader", "ado_warp.mcap_schemas", "ado_warp.state"}
+    assert "ado_warp.mcap_log" not in _imports_anywhere("ado_warp.mcap_reader")
+    assert not _imports_anywhere("ado_warp.mcap_schemas") & {"ado_warp.mcap_log", "ado_warp.mcap_reader"}
+    # only the writer's command schema reaches the kernels (for the critic names), inside a function
+    assert "ado_warp.kernels.mppi" not in _loaded("ado_warp.mcap_log")
 
 
 SIMULATED_WORLD = {"ado_warp.world", "ado_warp.sim", "ado_warp.courses", "ado_warp.routes", "ado_warp.verti_bench",
-                   "ado_warp.dataset"}
+                   "ado_warp.dataset", "ado_warp.dataset_plan"}
 
 
 def test_the_stack_never_imports_the_world():
@@ -82,12 +93,13 @@ def _imports_anywhere(module: str) -> set[str]:
     return {m for m in out if m.startswith("ado_warp")}
 
 
-ABOVE_THE_READERS = {"ado_warp.dataset", "ado_warp.planner", "ado_warp.sim", "ado_warp.world", "ado_warp.stack",
-                     "ado_warp.evaluation", "ado_warp.report", "ado_warp.model_cards"}
+ABOVE_THE_READERS = {"ado_warp.dataset", "ado_warp.dataset_plan", "ado_warp.planner", "ado_warp.sim", "ado_warp.world",
+                     "ado_warp.stack", "ado_warp.evaluation", "ado_warp.report", "ado_warp.model_cards"}
 
 
-@pytest.mark.parametrize("module", ["ado_warp.models.train.train", "ado_warp.models.train.nets", "ado_warp.data_io",
-                                    "ado_warp.replay", "ado_warp.metrics"])
+@pytest.mark.parametrize("module", ["ado_warp.models.train.train", "ado_warp.models.train.data",
+                                    "ado_warp.models.train.settings", "ado_warp.models.train.nets", "ado_warp.data_io",
+                                    "ado_warp.replay", "ado_warp.metrics", "ado_warp.mcap_reader", "ado_warp.mcap_schemas"])
 def test_no_lazy_import_reaches_up(module):
     """Also the imports inside functions (``load_split``, ``windows`` of the training loaders)."""
     pytest.importorskip("torch")
@@ -96,4 +108,14 @@ def test_no_lazy_import_reaches_up(module):
 
 def test_the_data_generator_and_the_stack_do_not_import_the_simulator_driver():
     assert "ado_warp.sim" not in _imports_anywhere("ado_warp.dataset")
+    # the plan (courses, splits, runs) sits below the generator and drives nothing
+    assert not _imports_anywhere("ado_warp.dataset_plan") & {"ado_warp.dataset", "ado_warp.sim", "ado_warp.stack",
+                                                            "ado_warp.world", "ado_warp.planner", "ado_warp.models"}
     assert not _imports_anywhere("ado_warp.stack") & SIMULATED_WORLD
+
+
+def test_the_training_data_and_settings_sit_below_the_stages():
+    # settings <- data (mosaics, windows) <- train (losses, stages; re-exports both)
+    pytest.importorskip("torch")
+    assert not _imports_anywhere("ado_warp.models.train.settings")
+    assert "ado_warp.models.train.train" not in _imports_anywhere("ado_warp.models.train.data")
