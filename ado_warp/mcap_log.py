@@ -7,28 +7,30 @@ The log format is defined in three modules: this one writes, :mod:`ado_warp.mcap
 Every message is JSON (MCAP message encoding ``json``) with a ``jsonschema`` schema. Topics
 that Foxglove draws use the standard Foxglove schema names, so a log opens with no extension:
 
-=================  =======================  ==================================================
-topic              schema                   content
-=================  =======================  ==================================================
-``/pose``          foxglove.PoseInFrame     body pose in frame ``world``
-``/tf``            foxglove.FrameTransform  ``world`` -> ``base_link``
-``/state``         ado_warp.State           the named state fields of :mod:`ado_warp.state`
-``/command``       ado_warp.Command         ``speed``, ``steer``, ``model``, ``latency_ms``,
-                                            ``cost_<critic>`` and any extra keys
-``/plan``          foxglove.SceneUpdate     one LINE_STRIP entity; the raw (H, NX) float32
-                                            states ride in its metadata (``states_f32_b64``)
-``/route``         foxglove.SceneUpdate     one LINE_STRIP entity, float64 points (x, y, z)
-``/map``           foxglove.Grid            float32 layers (NaN = unknown), interleaved
-``/terrain``       foxglove.Grid            the true course (``elevation``, ``label``) at t = 0
-anything else      ado_warp.<topic>         :meth:`RunLogger.log_json` (summary, ADO scores)
-=================  =======================  ==================================================
+=================  ========================  =================================================
+topic              schema                    content
+=================  ========================  =================================================
+``/pose``          foxglove.PoseInFrame      body pose in frame ``world``
+``/tf``            foxglove.FrameTransform   ``world`` -> ``base_link``
+``/state``         ado_warp.State            the named state fields of :mod:`ado_warp.state`
+``/command``       ado_warp.Command          ``speed``, ``steer``, ``model``, ``latency_ms``,
+                                             ``cost_<critic>`` and any extra keys
+``/plan``          foxglove.SceneUpdate      one LINE_STRIP entity; the raw (H, NX) float32
+                                             states ride in its metadata (``states_f32_b64``)
+``/route``         foxglove.SceneUpdate      one LINE_STRIP entity, float64 points (x, y, z)
+``/map``           foxglove.Grid             float32 layers (NaN = unknown), interleaved
+``/terrain``       foxglove.Grid             the true course (``elevation``, ``label``) at t = 0
+``/camera/rgb``    foxglove.CompressedImage  an RGB image as PNG (lossless), base64 in JSON
+anything else      ado_warp.<topic>          :meth:`RunLogger.log_json` (summary, ADO scores)
+=================  ========================  =================================================
 
 Times are simulated time t [s] >= 0: each message's MCAP ``log_time`` and ``publish_time`` are
 ``round(t * 1e9)`` [ns], and Foxglove ``timestamp`` fields are ``{sec, nsec}`` of the same
 instant, so times read back are quantised to 1 ns. Numbers are written with Python's shortest
 round-trip repr, so float32 arrays (states, commands, plans) read back bit-exact; JSON has no
 NaN or infinity, so non-finite numbers in JSON bodies are written as ``null`` and read back by
-the array readers as NaN. Grid layers are binary (base64) and keep NaN exactly.
+the array readers as NaN. Grid layers are binary (base64) and keep NaN exactly; images are PNG,
+so they read back exactly too.
 
 A damaged log (a chunk that does not decompress or fails its CRC) raises :class:`LogReadError`,
 which names the file, the byte offset and topics of the damaged chunk and carries the messages read
@@ -58,7 +60,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from ado_warp import mcap_reader as _reader  # its public names are re-exported (__all__)
-from ado_warp.mcap_reader import LogReadError, commands, grids, polylines, read_run, states, trajectories
+from ado_warp.mcap_reader import LogReadError, commands, grids, images, polylines, read_run, states, trajectories
 from ado_warp.mcap_schemas import (
     BODY_FRAME,
     LINE_STRIP,
@@ -473,6 +475,44 @@ class RunLogger:
             "cell_center_origin": {"x": ox, "y": oy},
         }
         self._write([(topic, "foxglove.Grid", SCHEMAS["foxglove.Grid"], ns, body)])
+
+    def log_image(self, t: float, rgb: np.ndarray, *, topic: str = "/camera/rgb", frame_id: str = "camera") -> None:
+        """Log an RGB image as a foxglove.CompressedImage (PNG, lossless; base64 in the JSON body).
+
+        The PNG is made by ``cv2.imencode`` from the image converted to OpenCV's BGR order, so the
+        file holds standard RGB and :func:`~ado_warp.mcap_reader.images` reads it back exactly.
+
+        Args:
+            t: simulated time [s].
+            rgb: image, uint8 of shape (H, W, 3) (H, W >= 1), channels red, green, blue.
+            topic: topic name.
+            frame_id: the camera's frame (optical centre; +x right, +y down in the image).
+
+        Raises:
+            ValueError: ``rgb`` not uint8 of shape (H, W, 3), a ``frame_id`` that is not a
+                non-empty string, or a bad time.
+        """
+        import cv2
+
+        ns = _time_ns(topic, t)
+        img = np.asarray(rgb)
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3 or min(img.shape[:2]) < 1:
+            raise ValueError(
+                f"topic {topic!r}: rgb must be a uint8 array of shape (H, W, 3) with H, W >= 1, "
+                f"got shape {img.shape} dtype {img.dtype}"
+            )
+        if not isinstance(frame_id, str) or not frame_id:
+            raise ValueError(f"topic {topic!r}: frame_id must be a non-empty string, got {frame_id!r}")
+        ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise ValueError(f"topic {topic!r}: OpenCV could not encode the rgb image of shape {img.shape} as PNG")
+        body = {
+            "timestamp": _stamp(ns),
+            "frame_id": frame_id,
+            "data": base64.b64encode(png.tobytes()).decode("ascii"),
+            "format": "png",
+        }
+        self._write([(topic, "foxglove.CompressedImage", SCHEMAS["foxglove.CompressedImage"], ns, body)])
 
     def log_json(self, topic: str, t: float, obj: Mapping[str, Any]) -> None:
         """Log a free-form JSON object (summary, events, ADO selections and scores).

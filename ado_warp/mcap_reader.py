@@ -41,6 +41,7 @@ __all__ = [
     "grids",
     "trajectories",
     "polylines",
+    "images",
 ]
 
 
@@ -357,4 +358,43 @@ def polylines(path: str | Path, topic: str = "/route", *, strict: bool = True) -
         except (KeyError, TypeError, ValueError) as e:
             raise LogReadError(path, f"topic {topic!r}: not a readable line SceneUpdate ({e})", topics=[topic]) from None
         out.append((t, xyz))
+    return out
+
+
+IMAGE_FORMATS = ("png", "jpeg", "webp")
+"""The foxglove.CompressedImage formats :func:`images` decodes (those Foxglove supports)."""
+
+
+def images(path: str | Path, topic: str = "/camera/rgb", *, strict: bool = True) -> list[tuple[float, np.ndarray]]:
+    """Images logged by :meth:`RunLogger.log_image` (any foxglove.CompressedImage in a format of
+    ``IMAGE_FORMATS``).
+
+    Args:
+        path: run log.
+        topic: image topic.
+        strict: a damaged log raises :class:`LogReadError`; False returns what was read before
+            the damage, with a warning.
+
+    Returns:
+        A list of (t [s], image uint8 of shape (H, W, 3), channels red, green, blue), in time
+        order; a PNG reads back exactly as it was logged.
+
+    Raises:
+        LogReadError: a message that is not a decodable compressed image (the topic named).
+    """
+    import cv2
+
+    out = []
+    for _, t, _, body in _iter_topic(path, [topic], strict):
+        try:
+            fmt = body["format"]
+            if fmt not in IMAGE_FORMATS:
+                raise ValueError(f"format {fmt!r} is none of {IMAGE_FORMATS}")
+            raw = np.frombuffer(base64.b64decode(body["data"], validate=True), np.uint8)
+            bgr = cv2.imdecode(raw, cv2.IMREAD_COLOR) if raw.size else None
+            if bgr is None:
+                raise ValueError(f"OpenCV cannot decode the {len(raw)} bytes of data as {fmt}")
+        except (KeyError, TypeError, ValueError) as e:
+            raise LogReadError(path, f"topic {topic!r}: not a readable foxglove.CompressedImage ({e})", topics=[topic]) from None
+        out.append((t, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
     return out

@@ -129,6 +129,15 @@ SCHEMAS: dict[str, dict] = {
             "entities": {"type": "array", "items": _ENTITY},
         },
     },
+    "foxglove.CompressedImage": {
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
     "ado_warp.State": {
         "type": "object",
         "properties": {"timestamp": _TIME, **{name: _NUM for name in STATE_NAMES}},

@@ -5,6 +5,8 @@ from __future__ import annotations
 import base64
 import json
 import math
+import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from ado_warp.mcap_log import (
     commands,
     euler_to_quaternion,
     grids,
+    images,
     polylines,
     read_run,
     states,
@@ -430,6 +433,106 @@ def test_state_shape_is_checked(tmp_path):
             log.log_state(0.0, np.zeros(NX - 1))
         with pytest.raises(ValueError, match="'/plan'"):
             log.log_trajectory(0.0, np.zeros((5, 3)))
+
+
+def _png_chunks(png: bytes) -> dict[bytes, bytes]:
+    """{chunk type: data} of a PNG file (IDAT chunks joined), read by the PNG specification."""
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    out: dict[bytes, bytes] = {}
+    i = 8
+    while i < len(png):
+        (n,), kind = struct.unpack(">I", png[i : i + 4]), png[i + 4 : i + 8]
+        out[kind] = out.get(kind, b"") + png[i + 8 : i + 8 + n]
+        i += 12 + n  # length, type, data, CRC
+    return out
+
+
+def test_image_round_trip_is_exact(tmp_path):
+    path = tmp_path / "i.mcap"
+    rng = np.random.default_rng(5)
+    a = rng.integers(0, 256, size=(6, 9, 3), dtype=np.uint8)
+    b = rng.integers(0, 256, size=(4, 5, 3), dtype=np.uint8)
+    with RunLogger(path) as log:
+        log.log_image(0.25, a)
+        log.log_image(0.5, b[:, ::-1])  # a non-contiguous view
+        log.log_image(0.5, a, topic="/camera/left", frame_id="left_camera")
+    got = images(path)
+    assert [t for t, _ in got] == [0.25, 0.5]
+    for (_, img), want in zip(got, (a, b[:, ::-1])):
+        assert img.dtype == np.uint8 and img.shape == want.shape and np.array_equal(img, want)  # PNG is lossless
+    ((_, left),) = images(path, "/camera/left")
+    assert np.array_equal(left, a)
+    (_, msg), _ = read_run(path)["topics"]["/camera/rgb"]
+    assert msg["format"] == "png" and msg["frame_id"] == "camera"
+    assert msg["timestamp"] == {"sec": 0, "nsec": 250_000_000}
+    assert read_run(path)["topics"]["/camera/left"][0][1]["frame_id"] == "left_camera"
+
+
+def test_image_png_holds_the_channels_in_rgb_order(tmp_path):
+    # One pixel (R, G, B) = (200, 30, 7): whatever PNG row filter the encoder picks, a single
+    # pixel has no left or upper neighbour (all predictors 0), so the inflated IDAT is the
+    # filter byte followed by the raw R, G, B bytes.
+    path = tmp_path / "p.mcap"
+    with RunLogger(path) as log:
+        log.log_image(0.0, np.array([[[200, 30, 7]]], np.uint8))
+    ((_, msg),) = read_run(path)["topics"]["/camera/rgb"]
+    chunks = _png_chunks(base64.b64decode(msg["data"]))
+    width, height, depth, colour = struct.unpack(">IIBB", chunks[b"IHDR"][:10])
+    assert (width, height, depth, colour) == (1, 1, 8, 2)  # colour type 2 = truecolour RGB
+    assert zlib.decompress(chunks[b"IDAT"])[1:] == bytes([200, 30, 7])
+
+
+@pytest.mark.parametrize(
+    "bad, what",
+    [
+        (np.zeros((4, 5, 3), np.float32), r"shape \(4, 5, 3\) dtype float32"),
+        (np.zeros((4, 5), np.uint8), r"shape \(4, 5\) dtype uint8"),
+        (np.zeros((4, 5, 4), np.uint8), r"shape \(4, 5, 4\) dtype uint8"),
+        (np.zeros((0, 5, 3), np.uint8), r"shape \(0, 5, 3\) dtype uint8"),
+        (np.zeros((4, 5, 3), np.uint16), r"shape \(4, 5, 3\) dtype uint16"),
+        ([[[1, 2, 3]]], r"shape \(1, 1, 3\) dtype int64"),  # a list is not silently narrowed to uint8
+    ],
+)
+def test_image_rejects_bad_rgb_naming_shape_and_dtype(tmp_path, bad, what):
+    path = tmp_path / "b.mcap"
+    with RunLogger(path) as log:
+        with pytest.raises(ValueError, match=rf"'/camera/rgb': rgb must be a uint8 array of shape \(H, W, 3\).*{what}"):
+            log.log_image(0.0, bad)
+        with pytest.raises(ValueError, match="frame_id"):
+            log.log_image(0.0, np.zeros((2, 2, 3), np.uint8), frame_id="")
+        with pytest.raises(ValueError, match="'/camera/rgb'"):
+            log.log_image(float("nan"), np.zeros((2, 2, 3), np.uint8))
+    assert images(path) == []  # nothing was written
+
+
+def test_images_reader_names_the_topic_of_a_bad_message(tmp_path):
+    path = tmp_path / "r.mcap"
+    with RunLogger(path) as log:
+        log.log_json("/camera/rgb", 0.0, {"format": "png", "data": base64.b64encode(b"not a png").decode()})
+        log.log_json("/camera/bmp", 0.0, {"format": "bmp", "data": ""})
+    with pytest.raises(LogReadError, match="'/camera/rgb'.*cannot decode the 9 bytes"):
+        images(path)
+    with pytest.raises(LogReadError, match="'/camera/bmp'.*format 'bmp'"):
+        images(path, "/camera/bmp")
+
+
+def test_image_schema_declares_every_field_written(tmp_path):
+    path = tmp_path / "s.mcap"
+    with RunLogger(path) as log:
+        log.log_image(0.0, np.zeros((2, 3, 3), np.uint8))
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    ((ch, schema),) = [(c, summary.schemas[c.schema_id]) for c in summary.channels.values()]
+    assert (ch.topic, ch.message_encoding, schema.name, schema.encoding) == (
+        "/camera/rgb", "json", "foxglove.CompressedImage", "jsonschema")
+    body_schema = json.loads(schema.data)
+    assert body_schema["type"] == "object" and body_schema["title"] == "foxglove.CompressedImage"
+    props = body_schema["properties"]
+    ((_, body),) = read_run(path)["topics"]["/camera/rgb"]
+    assert set(body) == {"timestamp", "frame_id", "data", "format"} == set(props)
+    assert props["data"] == {"type": "string", "contentEncoding": "base64"}
+    assert props["frame_id"] == props["format"] == {"type": "string"}
+    assert set(props["timestamp"]["properties"]) == set(body["timestamp"]) == {"sec", "nsec"}
 
 
 def test_public_names():
