@@ -1,4 +1,5 @@
-"""Command line: ``ado-warp sim`` (the main job), ``ado-warp models`` and ``ado-warp eval-models``."""
+"""Command line: ``ado-warp sim`` (the main job), ``ado-warp models``, ``ado-warp eval-models`` and
+``ado-warp calibrate-semantics``."""
 
 from __future__ import annotations
 
@@ -180,6 +181,99 @@ def _eval_models(args) -> int:
     return 0
 
 
+def _seed_list(text: str) -> list[int]:
+    """``--courses`` / ``--holdout``: comma-separated course seeds (integers >= 0), at least one, no repeats."""
+    try:
+        seeds = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated course seeds, e.g. 1,2,3") from None
+    if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected one or more distinct course seeds >= 0, e.g. 1,2,3")
+    return seeds
+
+
+def _clusters_arg(text: str) -> int | str:
+    """``--clusters``: K >= 1 or auto (the BIC minimum on the calibration courses)."""
+    if text == "auto":
+        return text
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0
+    if k < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a cluster count K >= 1 or auto")
+    return k
+
+
+def _k_range_arg(text: str) -> tuple[int, int]:
+    """``--k-range``: LO-HI, 1 <= LO <= HI."""
+    try:
+        lo, hi = (int(t) for t in text.split("-"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected LO-HI, e.g. 2-10") from None
+    if not 1 <= lo <= hi:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 1 <= LO <= HI, e.g. 2-10")
+    return lo, hi
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
+    return v
+
+
+def _calibrate_semantics(args) -> int:
+    import shlex
+
+    from ado_warp.calibrate_semantics import calibrate_semantics, make_encoder
+    from ado_warp.config import replace_in
+    from ado_warp.textures import texture_folder
+
+    both = sorted(set(args.courses) & set(args.holdout))
+    if both:
+        raise ConfigError(f"--holdout {','.join(map(str, args.holdout))}: seeds {both} are also in --courses (held-out "
+                          "courses must be others)")
+    cfg = load_config(args.config)
+    if args.texture_root is not None:
+        try:
+            texture_folder(args.texture_root)
+        except ValueError as e:
+            raise ConfigError(f"--texture-root {args.texture_root}: {e}") from None
+        cfg = replace_in(cfg, "sim", texture_root=str(args.texture_root))
+    try:
+        encoder = make_encoder(args.encoder, patch=args.patch)
+    except (FileNotFoundError, ValueError) as e:
+        raise ConfigError(f"--encoder {args.encoder} / --patch {args.patch}: {e}") from None
+    if args.patch > min(cfg.sim.camera_width, cfg.sim.camera_height):
+        raise ConfigError(f"--patch {args.patch}: larger than the {cfg.sim.camera_width} x {cfg.sim.camera_height} px camera")
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("calibrate-%Y%m%d-%H%M%S")
+    command = "ado-warp calibrate-semantics " + shlex.join(args.argv)
+    result = calibrate_semantics(
+        out, courses=args.courses, holdout=args.holdout, frames=args.frames, clusters=args.clusters,
+        k_range=args.k_range, encoder=encoder, cfg=cfg, seed=args.seed, progress=not args.no_progress,
+        command=command.rstrip(),
+    )  # fmt: skip
+    r = result.report
+    evr = r["explained_variance_ratio"]
+    print(f"encoder:            {r['encoder']['name']} {r['encoder']['settings']} (F = {r['encoder']['n_features']})")
+    print(f"textures:           {r['textures']}")
+    print(f"patches:            {r['patches']['calibration']} calibration (courses {r['calibration_courses']}), "
+          f"{r['patches']['holdout']} held out (courses {r['holdout_courses']})")
+    print(f"clusters K:         {r['n_clusters']} ({'BIC minimum' if r['clusters_chosen_by'] == 'bic' else 'given'}; "
+          f"BIC minimum over K = {args.k_range[0]}..{args.k_range[1]} on the calibration courses: K = {r['bic_min_k']})")
+    print(f"explained variance: {' + '.join(f'{v:.3f}' for v in evr)} = {r['explained_variance_total']:.3f}")
+    print(f"held-out purity:    {r['purity_holdout']:.3f} (calibration courses {r['purity_calibration']:.3f})")
+    print(f"wall time:          {r['wall_time_s']:.1f} s")
+    for role, f in result.files.items():
+        print(f"{role + ':':<20}{f}")
+    print(f"results in {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ado-warp", description="Adaptive Dynamics Orchestration for MPPI, in NVIDIA Warp.",
                                 epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -235,11 +329,49 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-progress", action="store_true", help="no progress bars")
     e.add_argument("--verbose", action="store_true", help="show Warp's module compile messages")
     e.set_defaults(func=_eval_models)
+
+    from ado_warp.calibrate_semantics import DEFAULT_COURSES, DEFAULT_FRAMES, DEFAULT_HOLDOUT, DEFAULT_K_RANGE
+
+    c = sub.add_parser(
+        "calibrate-semantics", epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="fit the semantic pipeline's PCA + mixture offline on RGB-D frames of procedural courses",
+        description="Collect RGB-D frames at seeded random drivable poses on procedural mixed courses, encode them "
+                    "into patch features, label each patch by the course class its centre ray hits, fit the PCA "
+                    "(3 components) + Gaussian mixture (K) on the calibration courses and evaluate it on held-out "
+                    "courses (purity, confusion, explained variance, BIC over K). Writes semantics.npz (load with "
+                    "SemanticCalibration.load), report.json, report.md, pipeline.png (after the paper's Fig. 3) "
+                    "and bic.png.",
+    )  # fmt: skip
+    c.add_argument("--clusters", type=_clusters_arg, default="auto", metavar="K|auto",
+                   help="mixture components K, or auto: the BIC minimum over --k-range on the calibration courses "
+                        "(default auto)")
+    c.add_argument("--k-range", type=_k_range_arg, default=DEFAULT_K_RANGE, metavar="LO-HI",
+                   help="K range of the BIC scan (default {}-{})".format(*DEFAULT_K_RANGE))
+    c.add_argument("--frames", type=_positive_int, default=DEFAULT_FRAMES, metavar="N",
+                   help=f"RGB-D frames per course (default {DEFAULT_FRAMES})")
+    c.add_argument("--courses", type=_seed_list, default=list(DEFAULT_COURSES), metavar="SEEDS",
+                   help="calibration mixed-course seeds, comma-separated (default {})".format(",".join(map(str, DEFAULT_COURSES))))
+    c.add_argument("--holdout", type=_seed_list, default=list(DEFAULT_HOLDOUT), metavar="SEEDS",
+                   help="held-out mixed-course seeds, none of --courses (default {}; 0 is the default course's "
+                        "layout)".format(",".join(map(str, DEFAULT_HOLDOUT))))
+    c.add_argument("--texture-root", default=None, metavar="DIR",
+                   help="Verti-Bench data folder whose textures/ photos colour the ground (default: sim.texture_root, "
+                        "procedural textures)")
+    c.add_argument("--encoder", default="opencv", metavar="opencv|FILE.pt",
+                   help="opencv (colour and texture statistics, default) or a torch module file (TorchScript or "
+                        "torch.save; needs torch)")
+    c.add_argument("--patch", type=_positive_int, default=8, metavar="P", help="patch side [px] (default 8)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the poses and the fits (default 0)")
+    c.add_argument("--config", default=None, metavar="FILE.toml", help="settings file ([sim] camera, noise, textures)")
+    c.add_argument("--out", default=None, help="output folder (default: a new runs/calibrate-<time> folder)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bars")
+    c.set_defaults(func=_calibrate_semantics)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[2:] if argv is None else argv[1:])
     try:
         return args.func(args)
     except (ConfigError, FileNotFoundError, ValueError) as e:
