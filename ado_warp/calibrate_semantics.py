@@ -234,8 +234,9 @@ def collect_frames(seeds, encoder: Encoder, *, frames: int, cfg: Config | None =
     """RGB-D frames at seeded random drivable poses on mixed courses, encoded and labelled per patch.
 
     Args:
-        seeds: mixed-course seeds (:func:`ado_warp.courses.make_mixed_course`); the world of each
-            has ``sim.seed`` = its course seed (texture and noise realisation).
+        seeds: mixed-course seeds (:func:`ado_warp.courses.make_mixed_course`), whose world has
+            ``sim.seed`` = the course seed (texture and noise realisation), or
+            :class:`~ado_warp.course.Course` objects, whose world has ``cfg.sim.seed``; names must differ.
         encoder: the image encoder.
         frames: frames per course, >= 1.
         cfg: settings (camera, noise, textures: ``cfg.sim``; the car: ``cfg.vehicle``); default the built-in ones.
@@ -255,18 +256,20 @@ def collect_frames(seeds, encoder: Encoder, *, frames: int, cfg: Config | None =
     from ado_warp.routes import drivable_mask
 
     cfg = cfg if cfg is not None else Config()
-    seeds = [int(s) for s in seeds]
-    if not seeds:
+    items = [(s, int(cfg.sim.seed)) if isinstance(s, Course) else (int(s), int(s)) for s in seeds]
+    if not items:
         raise ValueError("no course seeds given")
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
         raise ValueError(f"frames = {frames!r}: expected an integer >= 1 (frames per course)")
     feats, labels, points, frame_of, info, images, grids, shares = [], [], [], [], [], [], [], []
     courses: dict[str, Course] = {}
     grid_shape = (0, 0)
-    bar = tqdm(total=len(seeds) * frames, desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(items) * frames, desc=desc, unit="frame", disable=not progress, dynamic_ncols=True)
     try:
-        for s in seeds:
-            course = make_mixed_course(s)
+        for spec, s in items:
+            course = spec if isinstance(spec, Course) else make_mixed_course(spec)
+            if course.name in courses:
+                raise ValueError(f"course {course.name!r} given twice")
             courses[course.name] = course
             world = _world(course, cfg, s)
             drivable = drivable_mask(course)
@@ -444,6 +447,7 @@ def calibrate_semantics(out_dir, *, courses=DEFAULT_COURSES, holdout=DEFAULT_HOL
         "explained_variance_total": round(float(evr.sum()), 6),
         "bic_calibration": {str(kk): round(v, 2) for kk, v in bic.items()},
         "bic_min_k": int(k_bic),
+        "bic_min_at_range_end": bool(k_bic == hi and lo < hi),
         "bic_holdout": {str(kk): round(v, 2) for kk, v in bic_held.items()},
         "purity_holdout": round(purity_held, 6),
         "purity_calibration": round(purity_calib, 6),
@@ -475,7 +479,8 @@ def _markdown(r: dict) -> str:
         f"{r['frames_per_course']} frames per course, seed {r['seed']}",
         f"- patches: {r['patches']['calibration']} calibration, {r['patches']['holdout']} held out",
         f"- K = {r['n_clusters']} ({'BIC minimum on the calibration courses' if r['clusters_chosen_by'] == 'bic' else 'given'}; "
-        f"BIC minimum at K = {r['bic_min_k']})",
+        f"BIC minimum at K = {r['bic_min_k']}"
+        + (", the end of the range scanned: the BIC has no minimum inside it)" if r["bic_min_at_range_end"] else ")"),
         f"- explained variance ratio of the 3 PCA axes: {', '.join(f'{v:.3f}' for v in r['explained_variance_ratio'])} "
         f"(total {r['explained_variance_total']:.3f})",
         f"- **held-out purity {r['purity_holdout']:.3f}** (calibration courses: {r['purity_calibration']:.3f})",
@@ -663,7 +668,8 @@ def plot_bic(out_png, bic: dict[int, float], bic_holdout: dict[int, float] | Non
         cv2.polylines(img, [pts], False, colour, 2, _AA)
         for p in pts:
             cv2.circle(img, tuple(int(c) for c in p), 3, colour, -1, _AA)
-        cv2.putText(img, f"{label}: BIC {lo:.0f} .. {hi:.0f}", (m + 8, m // 2 + 18 + 18 * row), _FONT, 0.45, colour, 1, _AA)
+        cv2.putText(img, f"{label}: BIC {lo:.0f} .. {hi:.0f}", (w - m - 250, m // 2 + 18 + 18 * row), _FONT, 0.45, colour, 1,
+                    _AA)
     b = bic[k_min]
     v = np.array([bic[k] for k in ks])
     y = (h - m) - (b - v.min()) / max(float(np.ptp(v)), 1e-12) * (h - 1.5 * m)

@@ -264,7 +264,8 @@ def _calibrate_semantics(args) -> int:
     print(f"patches:            {r['patches']['calibration']} calibration (courses {r['calibration_courses']}), "
           f"{r['patches']['holdout']} held out (courses {r['holdout_courses']})")
     print(f"clusters K:         {r['n_clusters']} ({'BIC minimum' if r['clusters_chosen_by'] == 'bic' else 'given'}; "
-          f"BIC minimum over K = {args.k_range[0]}..{args.k_range[1]} on the calibration courses: K = {r['bic_min_k']})")
+          f"BIC minimum over K = {args.k_range[0]}..{args.k_range[1]} on the calibration courses: K = {r['bic_min_k']}"
+          + (", the end of the range: no minimum inside it)" if r["bic_min_at_range_end"] else ")"))
     print(f"explained variance: {' + '.join(f'{v:.3f}' for v in evr)} = {r['explained_variance_total']:.3f}")
     print(f"held-out purity:    {r['purity_holdout']:.3f} (calibration courses {r['purity_calibration']:.3f})")
     print(f"wall time:          {r['wall_time_s']:.1f} s")
