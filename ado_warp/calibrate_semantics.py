@@ -35,22 +35,20 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from ado_warp.config import Config, replace_in
 from ado_warp.course import Course
-from ado_warp.semantics import (
-    Encoder,
-    OpenCVEncoder,
-    SemanticCalibration,
-    bic_over_k,
-    cluster_purity,
-    confusion_table,
-    explained_variance_ratio,
-)
 from ado_warp.terrain_classes import CLASSES, NUM_CLASSES
+
+if TYPE_CHECKING:
+    from ado_warp.semantics import Encoder, SemanticCalibration
+
+# ado_warp.semantics (and with it Warp) is imported inside the functions that need it, so that the
+# command line can read this module's defaults without loading Warp
 
 __all__ = [
     "DEFAULT_COURSES",
@@ -87,7 +85,8 @@ _SEED_TAG = 0xCA1B  # mixed into the seed of the pose generator
 
 
 # ---------------------------------------------------------------------------------------- poses
-def view_pose(course: Course, rng: np.random.Generator, target_class: int | None, drivable: np.ndarray) -> tuple[float, float, float]:
+def view_pose(course: Course, rng: np.random.Generator, target_class: int | None,
+              drivable: np.ndarray) -> tuple[float, float, float]:
     """A drivable car pose (x [m], y [m], yaw [rad]) whose camera looks towards a cell of ``target_class``.
 
     A cell of the class is drawn at random, then a distance in :data:`VIEW_DISTANCE` and a bearing;
@@ -317,9 +316,10 @@ def make_encoder(spec: str = "opencv", *, patch: int = 8) -> Encoder:
         ValueError: a bad patch size or module file.
         FileNotFoundError: no such module file.
     """
+    from ado_warp.semantics import OpenCVEncoder, TorchEncoder
+
     if spec == "opencv":
         return OpenCVEncoder(patch=patch)
-    from ado_warp.semantics import TorchEncoder
 
     return TorchEncoder(spec, patch=patch)
 
@@ -349,6 +349,8 @@ def _cluster_of(calibration: SemanticCalibration, features: np.ndarray) -> np.nd
 
 
 def _confusion_dict(labels: np.ndarray, clusters: np.ndarray, k: int) -> dict:
+    from ado_warp.semantics import confusion_table
+
     classes, table = confusion_table(labels, clusters, n_clusters=k)
     return {"classes": [CLASSES[int(c)].name for c in classes], "clusters": list(range(k)), "counts": table.tolist()}
 
@@ -380,6 +382,8 @@ def calibrate_semantics(out_dir, *, courses=DEFAULT_COURSES, holdout=DEFAULT_HOL
     Raises:
         ValueError: overlapping or empty seed lists, a bad K or K range, too few patches.
     """
+    from ado_warp.semantics import OpenCVEncoder, SemanticCalibration, bic_over_k, cluster_purity, explained_variance_ratio
+
     t0 = time.perf_counter()
     cfg = cfg if cfg is not None else Config()
     encoder = encoder if encoder is not None else OpenCVEncoder()
@@ -473,7 +477,8 @@ def _markdown(r: dict) -> str:
         f"`{r['command']}`" if r["command"] else "",
         "",
         f"- encoder: {r['encoder']['name']} {r['encoder']['settings']} (F = {r['encoder']['n_features']}), "
-        f"camera {r['camera']['width']} x {r['camera']['height']} px ({r['camera']['grid'][0]} x {r['camera']['grid'][1]} patches)",
+        f"camera {r['camera']['width']} x {r['camera']['height']} px "
+        f"({r['camera']['grid'][0]} x {r['camera']['grid'][1]} patches)",
         f"- textures: {r['textures']}",
         f"- calibration courses (mixed, seeds): {r['calibration_courses']}; held out: {r['holdout_courses']}; "
         f"{r['frames_per_course']} frames per course, seed {r['seed']}",

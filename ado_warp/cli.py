@@ -351,7 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--frames", type=_positive_int, default=DEFAULT_FRAMES, metavar="N",
                    help=f"RGB-D frames per course (default {DEFAULT_FRAMES})")
     c.add_argument("--courses", type=_seed_list, default=list(DEFAULT_COURSES), metavar="SEEDS",
-                   help="calibration mixed-course seeds, comma-separated (default {})".format(",".join(map(str, DEFAULT_COURSES))))
+                   help="calibration mixed-course seeds, comma-separated (default {})".format(
+                       ",".join(map(str, DEFAULT_COURSES))))
     c.add_argument("--holdout", type=_seed_list, default=list(DEFAULT_HOLDOUT), metavar="SEEDS",
                    help="held-out mixed-course seeds, none of --courses (default {}; 0 is the default course's "
                         "layout)".format(",".join(map(str, DEFAULT_HOLDOUT))))
