@@ -214,3 +214,19 @@ def test_shipped_calibration_loads_and_fits_the_opencv_encoder():
     rgb, _, _ = w.rgbd_frame()
     p = cal.predict_proba(cal.transform(enc.encode(rgb)))
     assert p.shape == (48, cal.n_clusters) and np.allclose(p.sum(1), 1.0)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit:DeprecationWarning")  # TorchEncoder tries TorchScript first
+def test_cli_takes_a_torch_module_file_as_the_encoder(tmp_path):
+    torch = pytest.importorskip("torch")
+    from ado_warp.semantics import TorchEncoder
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, kernel_size=8, stride=8), torch.nn.Tanh())  # (1, 4, H/8, W/8)
+    path = tmp_path / "enc.pt"
+    torch.save(net, path)
+    out = tmp_path / "cal"
+    assert main(["calibrate-semantics", *SMALL, "--encoder", str(path), "--out", str(out)]) == 0
+    enc = TorchEncoder(path, patch=8)
+    cal = SemanticCalibration.load(out / "semantics.npz", encoder=enc)
+    assert cal.encoder_name == "torch:enc.pt" and cal.n_features == 4
