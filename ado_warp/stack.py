@@ -103,6 +103,8 @@ class StackOutput:
         choose_time: wall time of the chooser's call [s] (the orchestrator's work on this cycle).
         fallback: why the cycle was rerun with M1 ("" when it was not).
         post_time: wall time after the command was ready [s]: the chooser's ``after_cycle``.
+        history_time: wall time of staging the last cycle's record into the history [s] (its
+            device append runs inside the planner's graph).
     """
 
     command: np.ndarray
@@ -115,6 +117,7 @@ class StackOutput:
     choose_time: float = 0.0
     fallback: str = ""
     post_time: float = 0.0
+    history_time: float = 0.0
 
 
 def camera_update(terrain, state: np.ndarray, points, *, elapsed: float) -> None:
@@ -269,7 +272,9 @@ class ControlStack:
                 whatever M1's cycle raised is raised too.
         """
         state = np.asarray(state, dtype=np.float64)
+        h0 = time.perf_counter()
         self._stage_pending()
+        history_time = time.perf_counter() - h0
         frame = depth_points is not None
         if frame:
             if self.known_heights is not None:
@@ -331,4 +336,5 @@ class ControlStack:
             choose_time=choose_time,
             fallback=fallback,
             post_time=post_time,
+            history_time=history_time,
         )

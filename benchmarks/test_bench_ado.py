@@ -11,12 +11,13 @@ H = 30, M1 in control on a rough map:
 
 Each timed call is one cycle 20 ms of robot time after the last, the car moving at 1 m/s over the
 scene's fixed map (no depth frames), after a warm-up drive that fills the history with more than
-one counterfactual window. ``ado`` runs its cycles back to back (the replays overlap the next
-cycles on the GPU: the worst case); ``ado-paced`` starts each cycle 20 ms of wall time after the
-previous one, as on the robot (the untimed wait is pytest-benchmark's setup), so the replays run
-in the gap. ``extra_info`` holds the medians of the stack's parts: ``planner_ms`` (the MPPI
-cycle), ``choose_ms`` (the orchestrator's critical-path work: collect and select) and ``post_ms``
-(after the command: the history append and the replay launch).
+one counterfactual window. ``back-to-back`` runs the cycles one after the other (with ADO the
+replays overlap the next cycles on the GPU: the worst case); ``paced`` starts each cycle 20 ms of
+wall time after the previous one, as on the robot (the untimed wait is pytest-benchmark's setup),
+so the replays run in the gap. ``extra_info`` holds the medians of the stack's parts:
+``planner_ms`` (the MPPI cycle), ``history_ms`` (staging the last record; its device append runs
+in the planner's graph), ``choose_ms`` (the selection) and ``post_ms`` (after the command: folding
+in the returned errors and launching the replays).
 """
 
 import time
@@ -64,9 +65,10 @@ class _Drive:
         self._next = time.perf_counter() + self.dt
 
 
-@pytest.mark.parametrize("scenario", ["planner", "stack", "ado", "ado-paced"])
-def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario):
-    if device == "cpu" and scenario.startswith("ado"):
+@pytest.mark.parametrize("paced", [False, True], ids=["back-to-back", "paced"])
+@pytest.mark.parametrize("scenario", ["planner", "stack", "ado"])
+def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario, paced):
+    if device == "cpu" and (scenario == "ado" or paced):
         pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
     cfg, terrain, _, x0 = make_scene(device)
     cfg = replace_in(cfg, "ado", gamma=1e3)  # J is dominated by C: M1 stays in control
@@ -82,18 +84,17 @@ def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario
     for _ in range(WARMUP_CYCLES if ado else 20):
         drive()
     drive.outputs.clear()
-    if scenario == "planner":
-        x = drive.x.copy()
-        benchmark(lambda: stack.planner.step(x))
-    elif scenario == "ado-paced":
-        benchmark.pedantic(drive, setup=drive.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
+    x = drive.x.copy()
+    target = (lambda: stack.planner.step(x)) if scenario == "planner" else drive
+    if paced:
+        benchmark.pedantic(target, setup=drive.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
     else:
-        benchmark(drive)
+        benchmark(target)
     info = {}
     if drive.outputs:
         med = lambda xs: round(float(np.median(xs)) * 1e3, 4)  # noqa: E731
-        info = {"planner_ms": med([o.latency for o in drive.outputs]), "choose_ms": med([o.choose_time for o in drive.outputs]),
-                "post_ms": med([o.post_time for o in drive.outputs])}
+        info = {"planner_ms": med([o.latency for o in drive.outputs]), "history_ms": med([o.history_time for o in drive.outputs]),
+                "choose_ms": med([o.choose_time for o in drive.outputs]), "post_ms": med([o.post_time for o in drive.outputs])}
         if ado:
             info.update(launches=stack.chooser.launches, deferred=stack.chooser.deferred,
                         replay_gpu_ms=round(stack.chooser.replay_time * 1e3, 4))

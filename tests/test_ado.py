@@ -159,7 +159,7 @@ def _ado_log(path):
 @pytest.mark.parametrize("gamma", [1000.0, 0.0])
 def test_reactive_on_the_transition_course(tmp_path, gamma):
     cfg = make_config(mppi={"samples": 32}, sim={"max_time": 6.0, "course": "transition"},
-                      ado={"latency_profile": "orin_nx", "gamma": gamma})
+                      ado={"latency_profile": "orin_nx", "gamma": gamma, "switch_margin": 0.0})
     res = run_sim(cfg, device="cpu", out_dir=tmp_path, progress=False, ado="reactive")
     log = _ado_log(tmp_path / "run.mcap")
     assert len(log) == res.cycles and sum(res.cycles_per_model.values()) == res.cycles

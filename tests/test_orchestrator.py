@@ -302,7 +302,7 @@ def test_hysteresis_keeps_the_active_model_within_the_margin():
     o.E[1, 0] = 0.07
     assert o.select()[0] == "m2"
     # without the margin the first change already switches
-    p = Orchestrator(LIB, cfg(latency_profile="orin_nx", gamma=0.01))
+    p = Orchestrator(LIB, cfg(latency_profile="orin_nx", gamma=0.01, switch_margin=0.0))
     p.select()
     p.E[:] = [[0.2], [0.09], [0.5]]
     assert p.select()[0] == "m2"

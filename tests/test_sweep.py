@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from ado_warp.config import replace_in
+from ado_warp.config import AdoConfig, replace_in
 from ado_warp.sweep import (
     ErrorTable,
     applied_commands,
@@ -20,6 +20,9 @@ from ado_warp.sweep import (
     sweep,
     write_outputs,
 )
+
+ARGMIN = AdoConfig(switch_margin=0.0)
+"""The paper's rule (no hysteresis), which the hand-computed selections follow."""
 
 C = {"m1": 2.70, "m2": 12.5, "m3": 17.4}  # the orin_nx profile [ms]
 W = 200  # cycles of the synthetic table at 50 Hz (4 s)
@@ -76,7 +79,7 @@ def test_gamma_zero_explores_then_settles_on_the_lowest_e_model_at_the_cycle_by_
     101: 0.093608; 102: 0.113928 > E3 = 0.1 - 0.034056 * 0.95^80 = 0.099438 (windows to 100) -> M3
     from cycle 102 on (M1, now inactive, only gets worse).
     """
-    r = simulate(_table(), C, alpha=1.0, beta=0.0, gamma=0.0, eta=0.05)
+    r = simulate(_table(), C, alpha=1.0, beta=0.0, gamma=0.0, eta=0.05, ado=ARGMIN)
     want = np.where(np.arange(W) < 102, 0, 2)
     want[[2, 9]] = 2
     want[6] = 1
@@ -103,7 +106,7 @@ def test_a_lagged_table_scores_the_window_each_decision_drives():
 def test_simulate_matches_the_numpy_reference_with_variance_and_cost():
     tab = _table()
     for a, b, g in [(1.0, 3.0, 0.005), (0.5, 1.0, 0.002), (2.0, 0.0, 0.01)]:
-        np.testing.assert_array_equal(simulate(tab, C, a, b, g).selected, _reference_selection(tab, a, b, g))
+        np.testing.assert_array_equal(simulate(tab, C, a, b, g, ado=ARGMIN).selected, _reference_selection(tab, a, b, g))
 
 
 def test_sweep_front_is_non_dominated_and_dominates_the_rest():
