@@ -175,6 +175,7 @@ class ReactiveADO:
         m = len(names)
         self._no_scores = np.full(m, math.nan)
         self._at_select = (self._no_scores,) * 4
+        self._selected = False
         if self._async:
             self.stream = wp.Stream(dev)
             self._snapshot = _MapSnapshot(self.terrain)
@@ -327,11 +328,9 @@ class ReactiveADO:
         if self.fixed is not None:
             name, self.reason = self.fixed, "fixed model"
             self.orch.active = name
-            J = self._no_scores
         else:
             name, self.reason = self.orch.select()
-            J = self.orch.last_scores
-        self._at_select = (J, self.orch.E[:, 0].copy(), self.orch.V[:, 0].copy(), self.orch.C.copy())
+        self._selected = True  # after_cycle keeps E, V, C as this selection saw them (for snapshot)
         self.own_time = time.perf_counter() - t0
         return name
 
@@ -339,6 +338,11 @@ class ReactiveADO:
         """Fold in the replays that have come back, then replay the due models on the history
         (call once the cycle's command is out; see the module docstring)."""
         t0 = time.perf_counter()
+        if self._selected:  # before anything is folded in: what the selection of this cycle saw
+            o = self.orch
+            J = self._no_scores if self.fixed is not None else o.last_scores
+            self._at_select = (J, o.E[:, 0].copy(), o.V[:, 0].copy(), o.C.copy())
+            self._selected = False
         self.results = self._collect() if self._async else []
         self._exclude_next.extend(r for r in self.results if r.excluded)
         self.launch_time = 0.0

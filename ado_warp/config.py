@@ -190,9 +190,9 @@ class AdoConfig:
                               'profile, e.g. "orin_nx" (the paper\'s Jetson Orin NX figures)')
     budget_ms: float = _f(20.0, 0.01, 1e5, "ms", "control period budget: a model whose inference time C "
                           "exceeds it is replaced by the fastest one that meets it (20 ms = 50 Hz)")
-    switch_margin: float = _f(0.2, 0.0, 10.0, "", "hysteresis: the active model stays while its J is within this "
-                              "fraction of the minimum J (0 = always the argmin, as in the paper; 0.2 from the "
-                              "sweep of four recorded drives, README)")
+    switch_margin: float = _f(0.1, 0.0, 10.0, "", "hysteresis: the active model stays while its J is within this "
+                              "fraction of the minimum J (0 = always the argmin, as in the paper; 0.1 from the "
+                              "sweep of four recorded drives and closed loops, README)")
     initial_error: float = _f(0.0, 0.0, 1e6, "m+rad", "E of every model and cluster before any evidence")
     initial_variance: float = _f(0.0, 0.0, 1e6, "(m+rad)^2", "V of every model and cluster before any evidence")
 

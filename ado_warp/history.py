@@ -446,8 +446,12 @@ class History:
         if self.size and t <= self._times[(self._head - 1) % self.capacity]:
             prev = self._times[(self._head - 1) % self.capacity]
             raise ValueError(f"t = {t!r} s is not after the previous record's t = {prev!r} s")
-        state = np.asarray(state, dtype=np.float64).reshape(-1)
-        command = np.asarray(command, dtype=np.float64).reshape(-1)
+        state = np.asarray(state, dtype=np.float64)
+        command = np.asarray(command, dtype=np.float64)
+        if state.ndim != 1:
+            state = state.reshape(-1)
+        if command.ndim != 1:
+            command = command.reshape(-1)
         if state.shape != (NX,):
             raise ValueError(f"state has shape {state.shape}, expected ({NX},)")
         if command.shape != (NU,):
@@ -455,27 +459,27 @@ class History:
         if isinstance(model_index, bool) or not isinstance(model_index, (int, np.integer)) or model_index < 0:
             raise ValueError(f"model_index = {model_index!r}: expected an integer >= 0")
         latency = float(latency)
-        flags = 0
-        if not np.isfinite(state).all():
-            flags |= FLAG_STATE
-        if not np.isfinite(command).all():
-            flags |= FLAG_COMMAND
-        if not math.isfinite(latency) or latency < 0.0:
-            flags |= FLAG_LATENCY
-        if xi is None:
-            flags |= FLAG_NO_XI
-        else:
+        if xi is not None:
             xi = np.asarray(xi, dtype=np.float64).reshape(-1)
             if xi.shape != (self.xi_dim,):
                 raise ValueError(f"xi has shape {xi.shape}, expected ({self.xi_dim},)")
-            if not np.isfinite(xi).all():
-                flags |= FLAG_XI
         slot = self._head
         stage = self._stage_host  # written only once every check has passed
         stage[_S_STATE : _S_STATE + NX] = state
         stage[_S_COMMAND : _S_COMMAND + NU] = command
         stage[_S_LATENCY] = latency
         stage[_S_XI:] = np.nan if xi is None else xi
+        flags = 0 if xi is not None else FLAG_NO_XI
+        # one finiteness test of the whole row; the flags are worked out only for a bad one
+        if not np.isfinite(stage[_S_STATE : _S_XI if xi is None else None]).all() or latency < 0.0:
+            if not np.isfinite(state).all():
+                flags |= FLAG_STATE
+            if not np.isfinite(command).all():
+                flags |= FLAG_COMMAND
+            if not math.isfinite(latency) or latency < 0.0:
+                flags |= FLAG_LATENCY
+            if xi is not None and not np.isfinite(xi).all():
+                flags |= FLAG_XI
         stage[0], stage[1], stage[2], stage[_S_SEQ] = t, model_index, flags, self.appended + 1
         if flags & (FLAG_STATE | FLAG_COMMAND | FLAG_LATENCY | FLAG_XI):
             self.flagged += 1

@@ -128,7 +128,7 @@ class Orchestrator:
         skipped: windows skipped per model (non-finite error or responsibilities), (M,) int64.
         latency_skipped: timings skipped per model (non-finite or negative), (M,) int64.
         active: the model chosen by the last :meth:`select` (None before).
-        last_scores: J of every model at the last :meth:`select`, (M,) float64 (NaN before).
+        last_scores: J of every model at the last :meth:`select`, a list of M floats (NaN before).
 
     Args:
         models: model names, library order, unique; the first is the fallback.
@@ -171,7 +171,7 @@ class Orchestrator:
         self.latency_skipped = np.zeros(m, np.int64)
         self.active: str | None = None
         self.last_reason = ""
-        self.last_scores = np.full(m, math.nan)
+        self.last_scores = [math.nan] * m
         self._uniform = np.full(k, 1.0 / k)
         self._c_known = False  # every C finite (checked once: C only changes through finite timings)
         self._excluded: dict[str, str] = {}
@@ -287,12 +287,15 @@ class Orchestrator:
         Args:
             p_future: P(k | xi_future), (K,), normalised here; None = uniform (reactive for K = 1).
         """
+        return np.array(self._score_list(p_future))
+
+    def _score_list(self, p_future) -> list[float]:
         alpha, beta, gamma = self._weights
         if p_future is None and self.clusters == 1:  # the reactive score: 3 numbers, no NumPy temporaries
-            return np.array([alpha * e + beta * v + gamma * c
-                             for e, v, c in zip(self.E[:, 0].tolist(), self.V[:, 0].tolist(), self.C.tolist())])
+            return [alpha * e + beta * v + gamma * c
+                    for e, v, c in zip(self.E[:, 0].tolist(), self.V[:, 0].tolist(), self.C.tolist())]
         p = self._p(p_future)
-        return (alpha * self.E + beta * self.V + gamma * self.C[:, None]) @ p
+        return ((alpha * self.E + beta * self.V + gamma * self.C[:, None]) @ p).tolist()
 
     def begin_cycle(self) -> None:
         """Start a control cycle: the exclusions of the previous one are lifted."""
@@ -322,8 +325,8 @@ class Orchestrator:
             RuntimeError: a model has no latency yet (measured profile, not timed at start-up).
             NoModelAvailable: every model is excluded this cycle.
         """
-        J = self.scores(p_future)
-        self.last_scores = J
+        j = self._score_list(p_future)
+        self.last_scores = j
         C = self.C
         names = self.models
         if not self._c_known:
@@ -332,7 +335,7 @@ class Orchestrator:
                 raise RuntimeError(f"no inference time for model(s) {unknown}: time each captured cycle at start-up "
                                    "(record_latency) or use a platform latency_profile")
             self._c_known = True
-        j, c = J.tolist(), C.tolist()
+        c = C.tolist()
         jmin = min(j)
         tied = [i for i in range(len(j)) if j[i] <= jmin + _TIE_RTOL * max(1.0, abs(jmin))]
         best = min(tied, key=lambda i: (c[i], i))

@@ -58,10 +58,10 @@ class _Drive:
         return out
 
     def wait_for_period(self):
-        """Sleep until one control period after the previous cycle started (wall time)."""
-        now = time.perf_counter()
-        if now < self._next:
-            time.sleep(self._next - now)
+        """Wait until one control period after the previous cycle started (wall time), spinning:
+        a sleeping process wakes with cold caches and clocks, which would time the wake-up."""
+        while time.perf_counter() < self._next:
+            pass
         self._next = time.perf_counter() + self.dt
 
 

@@ -16,7 +16,9 @@ from ado_warp.terrain_classes import CONCRETE
 def test_closed_loop_climbs_a_ramp(tmp_path):
     """A 15 deg concrete ramp after a 1.5 m run-up: M1-MPPI reaches the goal near the top, and the
     chassis pitch on the incline is the slope's (-15 deg, nose up), the roll small."""
-    cfg = make_config(mppi={"samples": 128}, sim={"max_time": 15.0})
+    # no compute latency in the loop: the outcome must not depend on how fast this machine runs
+    # the CPU planner (under a loaded test run a measured latency of 50+ ms changed the drive)
+    cfg = make_config(mppi={"samples": 128}, sim={"max_time": 15.0, "latency": "off"})
     course = ramp_course(15.0, run_up=1.5, ramp_length=2.5)
     res = run_sim(cfg, course=course, device="cpu", out_dir=tmp_path, progress=False)
     assert res.outcome == "goal", res.table()
@@ -42,7 +44,7 @@ def test_route_turning_into_unseen_ground_is_driven(tmp_path):
     """The planner must not stand still in front of unseen ground: within 4 s it follows the turn
     and covers over 2 m of the route. (With the unknown-cell cost on every step of the 4.5 s
     horizon, standing on the known footprint was cheaper than any motion into the unseen turn.)"""
-    cfg = make_config(mppi={"samples": 128}, sim={"max_time": 4.0})
+    cfg = make_config(mppi={"samples": 128}, sim={"max_time": 4.0, "latency": "off"})
     course = corner_course()
     res = run_sim(cfg, course=course, device="cpu", out_dir=tmp_path, progress=False)
     _, s = states(tmp_path / "run.mcap")
