@@ -69,7 +69,7 @@ from ado_warp.kernels.layout import NU, NX
 from ado_warp.orchestrator import Orchestrator
 from ado_warp.replay import WindowScorer
 
-__all__ = ["CALIBRATION_CYCLES", "ReactiveADO", "ReplayResult"]
+__all__ = ["CALIBRATION_CYCLES", "ProactiveADO", "ReactiveADO", "ReplayResult"]
 
 _log = logging.getLogger(__name__)
 
@@ -174,7 +174,9 @@ class ReactiveADO:
         self._inflight: list[tuple[str, int, bool, str]] = []
         m = len(names)
         self._no_scores = np.full(m, math.nan)
-        self._at_select = (self._no_scores,) * 4
+        self._at_select = (self._no_scores, np.full((m, orchestrator.clusters), math.nan),
+                           np.full((m, orchestrator.clusters), math.nan), self._no_scores, None)
+        self._p_seen = None
         self._selected = False
         if self._async:
             self.stream = wp.Stream(dev)
@@ -183,8 +185,10 @@ class ReactiveADO:
             self._start = wp.Event(dev, enable_timing=True)
             self._done = wp.Event(dev, enable_timing=True)
             self._valid_h = wp.zeros(w, dtype=wp.int32, device="cpu", pinned=True)
+            self._xi_h = wp.zeros((w, h.xi_dim), dtype=wp.float32, device="cpu", pinned=True)
             self._e_h = {name: wp.zeros(w, dtype=wp.float64, device="cpu", pinned=True) for name in names}
             self._valid_np = self._valid_h.numpy()  # views of the pinned memory the graphs write
+            self._xi_np = self._xi_h.numpy()
             self._e_np = {name: a.numpy() for name, a in self._e_h.items()}
             self._graphs: dict[str, object] = {}
             self._capture()
@@ -215,6 +219,7 @@ class ReactiveADO:
             try:
                 self._gather()
                 wp.copy(self._valid_h, self._windows.valid)
+                wp.copy(self._xi_h, self._windows.xi)
             finally:
                 self._graphs[""] = wp.capture_end(stream=self.stream)
             for name in self.models:
@@ -282,7 +287,16 @@ class ReactiveADO:
         idx = last - np.arange(self.max_windows)[::-1]
         return times[idx[idx >= 0]]
 
-    def _score(self, name: str, rows: int, e_h: np.ndarray, valid_h: np.ndarray, active: bool) -> ReplayResult:
+    def _window_weights(self, xi_h: np.ndarray, rows: int):
+        """Responsibilities of the newest ``rows`` windows for :meth:`Orchestrator.update` (None: reactive)."""
+        return None
+
+    def _p_future(self):
+        """P(k | xi_future) for :meth:`Orchestrator.select` (None: reactive)."""
+        return None
+
+    def _score(self, name: str, rows: int, e_h: np.ndarray, valid_h: np.ndarray, active: bool,
+               xi_h: np.ndarray | None = None) -> ReplayResult:
         """Check a replay's errors (the newest ``rows`` windows) and fold them into the competence.
 
         A valid window with a non-finite error means the model returned non-finite states: the
@@ -293,7 +307,7 @@ class ReactiveADO:
             return self._failed(name, e_h, active,
                                 f"replay returned non-finite states in {int(bad.sum())} of {int((valid_h == 1).sum())} valid windows")
         e_h[valid_h != 1] = math.nan
-        self.orch.update(name, e_h)
+        self.orch.update(name, e_h, weights=None if xi_h is None else self._window_weights(xi_h, rows))
         if active:
             self.active_errors.extend(float(x) for x in e_h if math.isfinite(x))
         return ReplayResult(name, e_h, active)
@@ -312,7 +326,7 @@ class ReactiveADO:
             if error:
                 out.append(self._failed(name, np.full(rows, math.nan), active, error))
             else:
-                out.append(self._score(name, rows, self._e_np[name], self._valid_np, active))
+                out.append(self._score(name, rows, self._e_np[name], self._valid_np, active, self._xi_np))
         self.replay_time = wp.get_event_elapsed_time(self._start, self._done, synchronize=False) * 1e-3
         self._inflight = []
         return out
@@ -329,7 +343,7 @@ class ReactiveADO:
             name, self.reason = self.fixed, "fixed model"
             self.orch.active = name
         else:
-            name, self.reason = self.orch.select()
+            name, self.reason = self.orch.select(self._p_future())
         self._selected = True  # after_cycle keeps E, V, C as this selection saw them (for snapshot)
         self.own_time = time.perf_counter() - t0
         return name
@@ -341,7 +355,7 @@ class ReactiveADO:
         if self._selected:  # before anything is folded in: what the selection of this cycle saw
             o = self.orch
             J = self._no_scores if self.fixed is not None else o.last_scores
-            self._at_select = (J, o.E[:, 0].copy(), o.V[:, 0].copy(), o.C.copy())
+            self._at_select = (J, o.E.copy(), o.V.copy(), o.C.copy(), self._p_seen)
             self._selected = False
         self.results = self._collect() if self._async else []
         self._exclude_next.extend(r for r in self.results if r.excluded)
@@ -382,7 +396,7 @@ class ReactiveADO:
 
     def _run_sync(self, jobs, active) -> list[ReplayResult]:
         self._gather()
-        valid_h = self._windows.valid.numpy()
+        valid_h, xi_h = self._windows.valid.numpy(), self._windows.xi.numpy()
         out = []
         for name, rows in jobs:
             try:
@@ -392,7 +406,7 @@ class ReactiveADO:
                 out.append(self._failed(name, np.full(rows, math.nan), name == active,
                                         f"replay raised {type(ex).__name__}: {ex}"))
                 continue
-            out.append(self._score(name, rows, e_h, valid_h, name == active))
+            out.append(self._score(name, rows, e_h, valid_h, name == active, xi_h))
         return out
 
     def _launch(self, jobs, active) -> None:
@@ -419,21 +433,79 @@ class ReactiveADO:
 
     def snapshot(self) -> dict:
         """J, E, V, C of every model as the last :meth:`choose` saw them (JSON-ready), the choice,
-        its reason, the windows replayed since and the models excluded."""
+        its reason, the windows replayed since and the models excluded. E and V are the
+        competence over all terrain (the last cluster column: the only one when reactive); a
+        proactive chooser adds ``E_k``, ``V_k`` per model and cluster and ``p_future``."""
         names = list(self.orch.models)
-        J, E, V, C = self._at_select
+        J, E, V, C, p = self._at_select
 
         def f(x):
             x = float(x)
             return x if math.isfinite(x) else None
 
-        return {
+        out = {
             "active": self.orch.active,
             "reason": self.reason,
             "J": {n: f(J[i]) for i, n in enumerate(names)},
-            "E": {n: f(E[i]) for i, n in enumerate(names)},
-            "V": {n: f(V[i]) for i, n in enumerate(names)},
+            "E": {n: f(E[i, -1]) for i, n in enumerate(names)},
+            "V": {n: f(V[i, -1]) for i, n in enumerate(names)},
             "C": {n: f(C[i]) for i, n in enumerate(names)},
             "replayed": {r.model: len(r.errors) for r in self.results},
             "excluded": self.orch.excluded,
         }
+        if self.orch.clusters > 1:
+            out["E_k"] = {n: [f(v) for v in E[i, :-1]] for i, n in enumerate(names)}
+            out["V_k"] = {n: [f(v) for v in V[i, :-1]] for i, n in enumerate(names)}
+            out["p_future"] = None if p is None else [f(v) for v in p]
+        return out
+
+
+class ProactiveADO(ReactiveADO):
+    """Proactive ADO (paper Sec. IV-B, Eq. 3): the reactive orchestrator with a terrain-conditioned
+    competence map and a score weighted by the terrain ahead.
+
+    The stack must have a semantic map (``ControlStack(semantics=...)``: its history records the
+    context P(k | xi) of each cycle's cell, its :attr:`~ado_warp.stack.ControlStack.context` the
+    clusters along each nominal). The orchestrator has K + 1 clusters: K terrain clusters and a
+    last column over all terrain, the reactive competence.
+
+    * **Update** (extended Eqs. 1-2): a window whose start record has a context updates cluster k
+      with weight P(k | xi at its start) and the all-terrain column with weight 1; a window
+      without one (ground the camera had not seen) updates the all-terrain column only.
+    * **Selection** (Eq. 3): J_i = sum_k p_k [alpha E_ik + beta V_ik + gamma C_i] with p the
+      previous cycle's P(k | xi_future) along its nominal (steps weighted by lambda^j), whose
+      unknown share goes to the all-terrain column: on unseen ground the score is the reactive one.
+
+    Args:
+        orchestrator: with ``clusters`` = K + 1.
+        stack: a :class:`~ado_warp.stack.ControlStack` with a semantic map.
+        replay_models, fixed, max_windows, replay_terrain: as :class:`ReactiveADO`.
+
+    Raises:
+        ValueError: a stack without a semantic map, or an orchestrator of another cluster count.
+    """
+
+    def __init__(self, orchestrator: Orchestrator, stack, replay_models: Sequence | Mapping, **kwargs):
+        if getattr(stack, "context", None) is None:
+            raise ValueError("proactive ADO needs a stack with a semantic map (ControlStack(semantics=...))")
+        k = stack.context.clusters
+        if orchestrator.clusters != k + 1:
+            raise ValueError(f"orchestrator has {orchestrator.clusters} clusters; proactive ADO with {k} terrain "
+                             f"clusters needs {k + 1} (the last: all terrain)")
+        super().__init__(orchestrator, stack, replay_models, **kwargs)
+
+    def _window_weights(self, xi_h: np.ndarray, rows: int) -> np.ndarray:
+        p = np.asarray(xi_h[-rows:], np.float64)
+        known = np.isfinite(p).all(axis=1)
+        w = np.zeros((rows, p.shape[1] + 1))
+        w[known, :-1] = np.clip(p[known], 0.0, 1.0)
+        w[:, -1] = 1.0
+        return w
+
+    def _p_future(self):
+        p = np.asarray(self.stack.context.p_future, np.float64).copy()
+        if not np.isfinite(p).all() or (p < 0.0).any() or p.sum() <= 0.0:
+            p = np.zeros(len(p))
+            p[-1] = 1.0  # no usable context (e.g. before the first cycle): the reactive score
+        self._p_seen = p
+        return p

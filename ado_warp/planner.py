@@ -107,9 +107,13 @@ class MPPIPlanner:
         pre_cycle: callables that enqueue device work at the start of every cycle, inside its
             captured graph (e.g. the control stack's history append,
             :meth:`ado_warp.history.History.launch_append`): capturable, no host synchronisation.
+        post_cycle: callables that enqueue device work after the nominal update, inside the graph
+            and before the cycle's read-back (e.g. the terrain context along the new nominal);
+            ``post_cycle(planner)`` gets the planner.
     """
 
-    def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=()):
+    def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=(),
+                 post_cycle=()):
         self.cfg = cfg
         mp = cfg.mppi
         self.device = wp.get_device(device if device is not None else terrain.device)
@@ -117,6 +121,7 @@ class MPPIPlanner:
             raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {mp.dt} s")
         self.terrain = terrain
         self.pre_cycle = tuple(pre_cycle)
+        self.post_cycle = tuple(post_cycle)
         self.models = {}
         self.graphs = {}
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph)
@@ -244,6 +249,8 @@ class MPPIPlanner:
             block_dim=mk.REDUCE_BLOCK,
             device=d,
         )
+        for hook in self.post_cycle:
+            hook(self)
         if self._pinned:
             wp.copy(self._readout_h, self._readout)
 

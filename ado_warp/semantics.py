@@ -54,11 +54,15 @@ def check_image(image) -> np.ndarray:
     return image
 
 
+class NonFiniteFeatures(ValueError):
+    """An encoder returned non-finite features for a frame (the frame cannot be used)."""
+
+
 def _check_features(features: np.ndarray, encoder: str) -> np.ndarray:
     bad = ~np.isfinite(features)
     if bad.any():
         r, c, f = (int(v) for v in np.argwhere(bad)[0])
-        raise ValueError(f"encoder {encoder!r} gave {int(bad.sum())} non-finite features (first: patch row {r}, "
+        raise NonFiniteFeatures(f"encoder {encoder!r} gave {int(bad.sum())} non-finite features (first: patch row {r}, "
                          f"column {c}, feature {f} = {features[r, c, f]})")
     return features
 

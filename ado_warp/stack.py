@@ -56,16 +56,18 @@ import numpy as np
 import warp as wp
 
 from ado_warp.config import Config
+from ado_warp.context import TerrainContext
 from ado_warp.history import History
 from ado_warp.kernels.mppi import NONFINITE_COST
 from ado_warp.planner import MPPIPlanner
+from ado_warp.semantics import NonFiniteFeatures, check_image
 
 _log = logging.getLogger(__name__)
 
 HISTORY_MARGIN_S = 1.0
 """History held beyond one counterfactual window plus one inactive-model period [s]."""
 
-__all__ = ["ModelChooser", "FixedModel", "StackOutput", "ControlStack", "camera_update"]
+__all__ = ["ModelChooser", "FixedModel", "RGBFrame", "StackOutput", "ControlStack", "camera_update"]
 
 
 @runtime_checkable
@@ -120,6 +122,23 @@ class StackOutput:
     history_time: float = 0.0
 
 
+@dataclass(frozen=True)
+class RGBFrame:
+    """A colour frame and what projects it onto the map.
+
+    Attributes:
+        image: RGB, (H, W, 3) uint8.
+        depth: depth along the optical axis [m] of the same pixels, (H, W) (inf: no return).
+        pose: world-from-camera transform (4, 4) (camera x right, y down, z forward).
+        intrinsics: (fx, fy, cx, cy) [px].
+    """
+
+    image: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    intrinsics: tuple
+
+
 def camera_update(terrain, state: np.ndarray, points, *, elapsed: float) -> None:
     """The map update of one depth frame: age the map, fuse the points and the vehicle footprint,
     keep the window centred on the robot (and lay the footprint again after a shift).
@@ -156,6 +175,10 @@ class ControlStack:
         history_capacity: records of :attr:`history` (default: one counterfactual window
             ``ado.window_steps * mppi.dt``, one inactive-model period and :data:`HISTORY_MARGIN_S`
             at the control rate).
+        semantics: a :class:`ado_warp.semantics.SemanticMap` (proactive ADO): each RGB frame given
+            to :meth:`step` is projected onto the map's semantic layers (``terrain`` must have its
+            K cluster layers), every history record gets the context of its cell (``xi_dim`` = K)
+            and :attr:`context` the clusters along each new nominal (:mod:`ado_warp.context`).
 
     Raises:
         ValueError: no model, or two models of one name.
@@ -173,6 +196,7 @@ class ControlStack:
         known_heights: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
         camera_rate_hz: float | None = None,
         history_capacity: int | None = None,
+        semantics=None,
     ):
         models = list(models.values()) if isinstance(models, Mapping) else list(models)
         if not models:
@@ -189,9 +213,19 @@ class ControlStack:
         if history_capacity is None:
             span = cfg.ado.window_steps * cfg.mppi.dt + 1.0 / cfg.ado.inactive_rate_hz + HISTORY_MARGIN_S
             history_capacity = int(math.ceil(span * cfg.mppi.rate_hz))
-        self.history = History(history_capacity, xi_dim=1, device=dev)
+        self.semantics = semantics
+        k = int(terrain.responsibilities.shape[0]) if semantics is not None else 1
+        self.history = History(history_capacity, xi_dim=k, device=dev)
         # the record staged at a cycle's start reaches the device ring inside that cycle's graph
-        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=(self.history.launch_append,))
+        pre, post = [self.history.launch_append], []
+        self.context = None
+        if semantics is not None:
+            self.context = TerrainContext(terrain, self.history, cfg.ado.lam)
+            pre.append(self.context.record)
+            post.append(self.context.future)
+        self.semantic_frames = 0
+        self.semantic_failures = 0
+        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post)
         for m in models[1:]:
             self.planner.add_model(m)
         self.planner.set_path(route)
@@ -245,6 +279,21 @@ class ControlStack:
             self.history.stage(p["t"], p["state"], p["command"], p["model"], p["latency_ms"])
             self._unlaunched = True
 
+    def _semantic_update(self, rgb: RGBFrame) -> None:
+        if self.semantics is None:
+            raise ValueError("rgb: this stack has no semantic map (semantics=None)")
+        check_image(rgb.image)
+        depth = np.asarray(rgb.depth)
+        if depth.shape != rgb.image.shape[:2]:
+            raise ValueError(f"rgb.depth has shape {depth.shape}; the image is {rgb.image.shape[:2]}")
+        try:
+            self.semantics.update_image(self.terrain, rgb.image, depth, rgb.pose, rgb.intrinsics)
+        except NonFiniteFeatures as e:
+            self.semantic_failures += 1
+            _log.warning("stack: colour frame skipped (%s); %d skipped so far", e, self.semantic_failures)
+            return
+        self.semantic_frames += 1
+
     def _run_planner(self, name: str, state: np.ndarray):
         if name != self.planner.active:
             self.planner.set_model(name)
@@ -256,9 +305,15 @@ class ControlStack:
                                      f"its command {res.command} would be meaningless")
         return res, stats
 
-    def step(self, t: float, state, depth_points=None) -> StackOutput:
+    def step(self, t: float, state, depth_points=None, rgb=None) -> StackOutput:
         """One cycle at time ``t`` [s] from ``state`` (NX,), with the depth frame's world points
-        (N, 3) [m] when one is due (:meth:`camera_due`), else None.
+        (N, 3) [m] when one is due (:meth:`camera_due`), else None; with a semantic map, ``rgb``
+        is the same frame's :class:`RGBFrame` (or None).
+
+        A colour frame the semantic pipeline cannot use (non-finite features) is logged and
+        skipped (counted in :attr:`semantic_failures`): the cells it would have reached stay as
+        they were, unknown ground falls back to the reactive score. A frame of the wrong shape
+        is an error of the driver and raises.
 
         The first cycle refuses a map with no known cell (the message of
         :meth:`~ado_warp.terrain.TerrainMap.check_usable`). The previous cycle's record is
@@ -282,6 +337,8 @@ class ControlStack:
             camera_update(self.terrain, state, depth_points, elapsed=self.camera_period if self.frames > 0 else 0.0)
             self.frames += 1
             self._next_frame += self.camera_period
+        if rgb is not None:
+            self._semantic_update(rgb)
         elif self.known_heights is not None and self.terrain.recentre(state[:2]):
             self.terrain.fill_from(self.known_heights)
         if self.cycles == 0:

@@ -1,0 +1,78 @@
+"""The terrain context of proactive ADO on the device: what the semantic layers of the map say about
+the executed cycles and about the trajectory ahead (paper Sec. IV-B, Eq. 3).
+
+:class:`TerrainContext` owns two launches that the control stack hands to its planner, so both run
+inside the planner's captured graph and need no launch or synchronisation of their own:
+
+* :meth:`TerrainContext.record` (a ``pre_cycle`` hook, after the history append): the newest
+  history record's ``xi`` = ``P(k | xi)`` of the map cell under its position, or none (NaN and the
+  no-context flag) where the semantic map has not seen the ground
+  (:func:`ado_warp.kernels.proactive.record_context_kernel`). The replay windows carry the context
+  of their start record, which weighs the per-cluster update (Sec. IV-B).
+* :meth:`TerrainContext.future` (a ``post_cycle`` hook, after the nominal update): ``P(k |
+  xi_future)`` along the new nominal trajectory, the steps weighted by ``lam^j``, plus the share
+  of unknown ground as a last entry (:func:`ado_warp.kernels.proactive.future_clusters_kernel`),
+  copied to pinned host memory in the same graph; :attr:`TerrainContext.p_future` reads it after
+  the cycle (the next cycle's selection uses it).
+
+Imports: numpy, warp and the proactive kernels (the map and the history come in as objects).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ado_warp.kernels import proactive as pk
+
+__all__ = ["TerrainContext"]
+
+
+class TerrainContext:
+    """The device-side terrain context of one control stack.
+
+    Args:
+        terrain: the planner's :class:`~ado_warp.terrain.TerrainMap` (its ``responsibilities`` have
+            K layers, its ``features`` the xi layers).
+        history: the stack's :class:`~ado_warp.history.History` (``xi_dim`` = K).
+        lam: the discount per model step (``ado.lam``) that weighs the nominal's steps.
+
+    Raises:
+        ValueError: the history's xi_dim is not the map's cluster count, or a device mismatch.
+    """
+
+    def __init__(self, terrain, history, lam: float):
+        k = int(terrain.responsibilities.shape[0])
+        if history.xi_dim != k:
+            raise ValueError(f"history.xi_dim = {history.xi_dim}: the map has {k} cluster layers")
+        if history.device != terrain.device:
+            raise ValueError(f"history on {history.device}, map on {terrain.device}")
+        self.terrain, self.history, self.clusters, self.lam = terrain, history, k, float(lam)
+        self.device = terrain.device
+        self._p = wp.zeros(k + 1, dtype=wp.float32, device=self.device)
+        self._pinned = self.device.is_cuda
+        if self._pinned:
+            self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
+            self._p_np = self._p_h.numpy()
+
+    def record(self) -> None:
+        """Enqueue the context of the newest history record (capturable)."""
+        t, h = self.terrain, self.history
+        wp.launch(pk.record_context_kernel, dim=1,
+                  inputs=[t.meta, t.features, t.responsibilities, h._ring, h.state], outputs=[h.xi, h.flag],
+                  device=self.device)
+
+    def future(self, planner) -> None:
+        """Enqueue ``P(k | xi_future)`` along the planner's nominal trajectory (capturable)."""
+        t = self.terrain
+        wp.launch(pk.future_clusters_kernel, dim=1,
+                  inputs=[self.lam, t.meta, t.features, t.responsibilities, planner.states], outputs=[self._p],
+                  device=self.device)
+        if self._pinned:
+            wp.copy(self._p_h, self._p)
+
+    @property
+    def p_future(self) -> np.ndarray:
+        """``P(k | xi_future)`` (K,) and the unknown share, (K + 1,) float32, of the last planner
+        cycle (read after it: on CUDA the pinned copy, no synchronisation)."""
+        return self._p_np if self._pinned else self._p.numpy()
