@@ -42,6 +42,7 @@ import numpy as np
 
 from ado_warp.config import Config, replace_in
 from ado_warp.course import Course
+from ado_warp.plot import cluster_bgr
 from ado_warp.terrain_classes import CLASSES, NUM_CLASSES
 
 if TYPE_CHECKING:
@@ -511,15 +512,6 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _AA = cv2.LINE_AA
 PANEL_SCALE = 4
 """Image panels of the pipeline picture are the camera frame scaled by this (nearest neighbour)."""
-CLUSTER_BGR = ((230, 159, 0), (0, 114, 213), (115, 158, 0), (167, 121, 204), (66, 228, 240), (180, 180, 30),
-               (0, 84, 146), (200, 200, 200), (40, 40, 40), (128, 0, 255), (0, 200, 120), (255, 60, 60))
-"""Display colours (B, G, R) of clusters 0, 1, ... (repeating past 12)."""
-
-
-def _cluster_bgr(k: int) -> tuple[int, int, int]:
-    return CLUSTER_BGR[int(k) % len(CLUSTER_BGR)]
-
-
 def _figure_frame(fs: FrameSet) -> int:
     """The held-out frame shown in the picture: the most true classes among its patches, then the most patches."""
     best, key = 0, (-1, -1)
@@ -563,7 +555,7 @@ def _map_panel(course: Course, fs: FrameSet, cluster_of_patch: np.ndarray, frame
     px = ((fs.points[sel, 0] - x0) / course.resolution + 0.5) * s
     py = ((y1 - fs.points[sel, 1]) / course.resolution + 0.5) * s
     for u, v, k in zip(px, py, cluster_of_patch[sel]):
-        cv2.circle(img, (int(u), int(v)), 2, _cluster_bgr(k), -1, _AA)
+        cv2.circle(img, (int(u), int(v)), 2, cluster_bgr(k), -1, _AA)
     x, y, yaw = fs.frames[frame]["pose"]
     c = (int(((x - x0) / course.resolution + 0.5) * s), int(((y1 - y) / course.resolution + 0.5) * s))
     tip = (int(c[0] + 18 * math.cos(yaw)), int(c[1] - 18 * math.sin(yaw)))
@@ -614,7 +606,7 @@ def plot_pipeline(out_png, calibration: SemanticCalibration, encoder: Encoder, f
     p, grid, shape = encoder.patch, fs.grid_shape, rgb.shape
     truth = _grid_image(lut[fs.labels[sel]], keep, grid, p, shape)
     false = _grid_image(fc_bgr, keep, grid, p, shape)
-    clus = _grid_image(np.array([_cluster_bgr(k) for k in cl], np.uint8).reshape(-1, 3), keep, grid, p, shape)
+    clus = _grid_image(np.array([cluster_bgr(k) for k in cl], np.uint8).reshape(-1, 3), keep, grid, p, shape)
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     top = np.concatenate([_panel(bgr, "RGB"), _panel(truth, "true class per patch"), _panel(false, "PCA xi (false colour)"),
                           _panel(clus, f"cluster (K = {calibration.n_clusters})")], axis=1)
@@ -634,7 +626,7 @@ def plot_pipeline(out_png, calibration: SemanticCalibration, encoder: Encoder, f
     y = 40
     cv2.putText(legend, "clusters", (220, y - 14), _FONT, 0.5, (0, 0, 0), 1, _AA)
     for k in range(calibration.n_clusters):
-        cv2.rectangle(legend, (220, y), (238, y + 14), _cluster_bgr(k), -1)
+        cv2.rectangle(legend, (220, y), (238, y + 14), cluster_bgr(k), -1)
         cv2.putText(legend, f"k{k}", (246, y + 12), _FONT, 0.45, (0, 0, 0), 1, _AA)
         y += 22
     pose = ", ".join(f"{v:.2f}" for v in info["pose"])

@@ -30,8 +30,13 @@ def _sim(args) -> int:
         raise ConfigError(f"--model {args.model!r}: known models are {sorted(REGISTRY)}")
     cfg = sim_config(load_config(args.config), samples=args.samples, seed=args.seed, course=args.course, max_time=args.max_time,
                      latency="off" if args.no_latency else None, latency_profile=args.latency_profile)
-    if args.competence is not None and args.ado != "reactive":
-        raise ConfigError(f"--competence {args.competence}: needs --ado reactive")
+    if args.competence is not None and args.ado == "off":
+        raise ConfigError(f"--competence {args.competence}: needs --ado reactive or proactive")
+    for opt, val in (("--semantics", args.semantics), ("--encoder", args.encoder)):
+        if val is not None and args.ado != "proactive":
+            raise ConfigError(f"{opt} {val}: needs --ado proactive")
+        if val is not None and not Path(val).is_file():
+            raise ConfigError(f"{opt} {val}: no such file")
     vb = {k: v for k, v in (("size", args.vb_size), ("max_relief", args.vb_relief)) if v is not None}
     spec, every = cfg.sim.course, args.pair == "all"
     if every:
@@ -54,7 +59,7 @@ def _sim(args) -> int:
         try:
             out = base / f"pair-{pair}" if every else base
             result = run_sim(cfg, course=course, model=args.model, device=args.device, out_dir=out, progress=not args.no_progress,
-                             ado=args.ado, competence=args.competence)
+                             ado=args.ado, competence=args.competence, semantics=args.semantics, encoder=args.encoder)
         except ValueError as e:
             if not every:
                 raise
@@ -68,6 +73,8 @@ def _sim(args) -> int:
         print(f"summary: {result.files['summary']}")
         if "competence" in result.files:
             print(f"competence: {result.files['competence']}")
+        if "semantics" in result.files:
+            print(f"semantic map: {result.files['semantics']}")
         print(f"results in {result.out_dir}")
     ok = [p for p, r in done.items() if not isinstance(r, Exception) and r.reached_goal]
     if every:
@@ -287,10 +294,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default=None, help="cpu | cuda:0 (default: CUDA when present, else CPU)")
     s.add_argument("--samples", type=int, default=None, help="MPPI samples K (default 2000)")
     s.add_argument("--model", default="m1", help="dynamics model with --ado off (default m1)")
-    s.add_argument("--ado", default="off", choices=["off", "reactive"],
-                   help="off: drive --model; reactive: choose among m1, m2, m3 every cycle (default off)")
+    s.add_argument("--ado", default="off", choices=["off", "reactive", "proactive"],
+                   help="off: drive --model; reactive: choose among m1, m2, m3 every cycle; proactive: the same, "
+                        "weighted by the terrain clusters ahead (colour camera, semantic map) (default off)")
     s.add_argument("--competence", default=None, metavar="FILE",
-                   help="start from this competence file (a run's competence.json; --ado reactive)")
+                   help="start from this competence file (a run's competence.json; --ado reactive|proactive)")
+    s.add_argument("--semantics", default=None, metavar="FILE",
+                   help="semantic calibration of --ado proactive (default: the shipped OpenCV-encoder one; "
+                        "make one with ado-warp calibrate-semantics)")
+    s.add_argument("--encoder", default=None, metavar="FILE.pt",
+                   help="the torch encoder module of a calibration made with one (--ado proactive)")
     s.add_argument("--latency-profile", default=None, metavar="measured|orin_nx",
                    help="inference times for C and the loop latency: measured on this device or a platform profile "
                         "(default ado.latency_profile, measured)")

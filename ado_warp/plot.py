@@ -57,6 +57,16 @@ PLAN_BGR = (255, 0, 255)
 MARKER_RADIUS_PX = 8
 """Radius of the start and goal discs [px]."""
 
+CLUSTER_BGR = ((230, 159, 0), (0, 114, 213), (115, 158, 0), (167, 121, 204), (66, 228, 240), (180, 180, 30),
+               (0, 84, 146), (200, 200, 200), (40, 40, 40), (128, 0, 255), (0, 200, 120), (255, 60, 60))
+"""Display colours (B, G, R) of semantic clusters 0, 1, ... (repeating past 12)."""
+
+
+def cluster_bgr(k: int) -> tuple[int, int, int]:
+    """Display colour (B, G, R) of semantic cluster ``k`` (:data:`CLUSTER_BGR`)."""
+    return CLUSTER_BGR[int(k) % len(CLUSTER_BGR)]
+
+
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _AA = cv2.LINE_AA
 _BLACK = (0, 0, 0)
@@ -160,11 +170,17 @@ def _label(img, text: str, anchor, map_w: int, map_h: int, side: tuple[int, int]
     _text(img, text, (x, y), scale=scale)
 
 
-def _terrain_image(course: Course, w: int, h: int) -> tuple[np.ndarray, float | None]:
-    """Terrain classes shaded by elevation, y up, size (h, w, 3) uint8, and the contour interval [m]."""
+def _terrain_image(course: Course, w: int, h: int, clusters: np.ndarray | None = None) -> tuple[np.ndarray, float | None]:
+    """Terrain classes (or, where ``clusters`` >= 0, semantic cluster colours; the classes faded
+    elsewhere) shaded by elevation, y up, size (h, w, 3) uint8, and the contour interval [m]."""
     heights = course.heights.astype(np.float64)
     lut = np.array([c.color_bgr for c in CLASSES], dtype=np.float32)
     colors = lut[course.labels]  # (ny, nx, 3)
+    if clusters is not None:
+        seen = clusters >= 0
+        colors = 0.35 * colors + 0.65 * 235.0  # unseen ground: the class colour, faded
+        clut = np.array(CLUSTER_BGR, dtype=np.float32)
+        colors[seen] = clut[clusters[seen] % len(CLUSTER_BGR)]
     # Hillshade: Lambert shading of the (3x exaggerated) surface normal under a light from the
     # north-west, scaled so that flat ground keeps its class colour.
     dz_dy, dz_dx = np.gradient(heights * _SHADE_EXAGGERATION, course.resolution)
@@ -279,11 +295,17 @@ def _legend(
     has_planned: bool,
     has_events: bool,
     interval: float | None,
+    clusters: np.ndarray | None = None,
 ) -> list[tuple]:
     """Legend rows: (kind, payload, text) in drawing order."""
-    rows: list[tuple] = [("header", None, "terrain")]
-    present = set(np.unique(course.labels).tolist())
-    rows += [("swatch", c.color_bgr, c.name.replace("_", " ")) for c in CLASSES if c.index in present]
+    if clusters is None:
+        rows: list[tuple] = [("header", None, "terrain")]
+        present = set(np.unique(course.labels).tolist())
+        rows += [("swatch", c.color_bgr, c.name.replace("_", " ")) for c in CLASSES if c.index in present]
+    else:
+        rows = [("header", None, "semantic cluster (seen)")]
+        rows += [("swatch", cluster_bgr(k), f"cluster {k}") for k in np.unique(clusters[clusters >= 0]).tolist()]
+        rows.append(("note", None, "pale: class, not seen"))
     rows.append(("header", None, "markers"))
     rows.append(("disc", START_BGR, "start"))
     rows.append(("disc", GOAL_BGR, "goal"))
@@ -346,6 +368,7 @@ def plot_run(
     scale_px_per_m: float | None = None,
     driven_speed: np.ndarray | None = None,
     driven_model: Sequence[str] | None = None,
+    clusters: np.ndarray | None = None,
 ) -> Path:
     """Render a course top-down with the driven path and write it as a PNG.
 
@@ -370,6 +393,8 @@ def plot_run(
         driven_speed: speed along the driven path [m/s], shape (N,); colours the path by speed.
         driven_model: name of the model in control at each driven position, length N; colours
             the path by model (takes precedence over ``driven_speed``).
+        clusters: the semantic map instead of the terrain classes: the cluster seen at each
+            course cell, shape of ``course.labels``, int (-1 = not seen).
 
     Returns:
         The path of the written PNG. Image size: width = map width + ``LEGEND_W_PX``, height =
@@ -403,7 +428,12 @@ def plot_run(
         if len(e) != 3:
             raise ValueError(f"each event must be (x [m], y [m], label), got {e!r}")
 
-    terrain, interval = _terrain_image(course, map_w, map_h)
+    if clusters is not None:
+        clusters = np.asarray(clusters)
+        if clusters.shape != course.labels.shape:
+            raise ValueError(f"clusters has shape {clusters.shape}, expected the course grid {course.labels.shape}")
+        clusters = clusters.astype(np.int64)
+    terrain, interval = _terrain_image(course, map_w, map_h, clusters)
     speed_range = None
     if speed is not None and np.isfinite(speed).any():
         speed_range = (float(np.nanmin(speed)), float(np.nanmax(speed)))
@@ -415,6 +445,7 @@ def plot_run(
         has_planned=bool(planned),
         has_events=bool(events),
         interval=interval,
+        clusters=clusters,
     )
     legend_h = 10 + _ROW_H * len(rows) + 16
     width, height = map_w + LEGEND_W_PX, TITLE_H_PX + max(map_h, legend_h)

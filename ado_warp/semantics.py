@@ -322,6 +322,28 @@ class TorchEncoder(Encoder):
 
 
 # ------------------------------------------------------------------------------------ calibration
+def encoder_for(calibration: SemanticCalibration, module_file=None) -> Encoder:
+    """The encoder a calibration was fitted for: the OpenCV descriptor with its recorded settings,
+    or, for a torch encoder, the module in ``module_file`` (its path is not part of the calibration).
+
+    Raises:
+        ValueError: a torch calibration without ``module_file``, or an encoder that does not match it.
+        FileNotFoundError: no such module file.
+    """
+    s = dict(calibration.encoder_settings)
+    if module_file is None:
+        if calibration.encoder_name != "opencv-lab-texture":
+            raise ValueError(f"the calibration was fitted with encoder {calibration.encoder_name!r}: give its "
+                             "torch module file (--encoder FILE)")
+        enc = OpenCVEncoder(**s)
+    else:
+        name = Path(module_file).name
+        enc = TorchEncoder(module_file, patch=int(s.get("patch", 14)), mean=s.get("mean", IMAGENET_MEAN),
+                           std=s.get("std", IMAGENET_STD), name=calibration.encoder_name if name in calibration.encoder_name else None)
+    calibration.check_encoder(enc)
+    return enc
+
+
 class CalibrationError(ValueError):
     """A calibration file that cannot be used (names the file and the field)."""
 

@@ -34,16 +34,18 @@ import numpy as np
 import warp as wp
 from tqdm import tqdm
 
-from ado_warp.ado import ReactiveADO
+from ado_warp.ado import ProactiveADO, ReactiveADO
 from ado_warp.config import Config, ConfigError, config_to_dict, replace_in
 from ado_warp.course import Course
 from ado_warp.courses import global_route, load_course
 from ado_warp.mcap_log import RunLogger
+import ado_warp.models as _models
 from ado_warp.models import REGISTRY, make_model
 from ado_warp.orchestrator import LATENCY_PROFILES, MEASURED, Orchestrator
 from ado_warp.plot import plot_run
 from ado_warp.provenance import run_provenance
-from ado_warp.stack import ControlStack
+from ado_warp.semantics import SemanticCalibration, SemanticMap, encoder_for
+from ado_warp.stack import ControlStack, RGBFrame
 from ado_warp.state import NU, PITCH, ROLL, X, Y
 from ado_warp.terrain import TerrainMap
 from ado_warp.world import World
@@ -52,9 +54,13 @@ PLAN_LOG_EVERY = 5
 """Log the nominal plan every this many cycles (10 Hz at 50 Hz)."""
 MAP_LOG_PERIOD = 1.0
 """Log the elevation map every this many seconds of sim time."""
+CAMERA_LOG_PERIOD = 1.0
+"""Colour frames logged on ``/camera/rgb`` every this many seconds of sim time (``ado = "proactive"``)."""
+DEFAULT_SEMANTICS = Path(_models.__file__).resolve().parent / "weights" / "semantics_opencv.npz"
+"""The shipped semantic calibration (OpenCV encoder; ``ado-warp calibrate-semantics`` made it)."""
 ROUTE_LIFT = 0.05
 """Height of the logged global route above the true terrain [m], so Foxglove draws it on top."""
-ADO_MODES = ("off", "reactive")
+ADO_MODES = ("off", "reactive", "proactive")
 """``run_sim(ado=...)``: one fixed model, or the reactive orchestrator."""
 LATENCY_MODES = ("on", "off")
 """``sim.latency``: compute latency in the closed loop, or commands applied at the cycle start."""
@@ -98,6 +104,8 @@ class SimResult:
         orchestrator_ms, counterfactual_ms: the mean per cycle of those two parts [ms].
         cycle_period_ms: mean time between cycle starts [ms] (sim time; above the control period
             when cycles overrun under compute latency).
+        semantic_frames, semantic_failures: colour frames projected onto the semantic map, and
+            frames skipped (the encoder gave non-finite features), with ``ado = "proactive"``.
     """
 
     outcome: str
@@ -133,6 +141,8 @@ class SimResult:
     orchestrator_ms: float = math.nan
     counterfactual_ms: float = math.nan
     cycle_period_ms: float = math.nan
+    semantic_frames: int = 0
+    semantic_failures: int = 0
 
     @property
     def reached_goal(self) -> bool:
@@ -158,6 +168,8 @@ class SimResult:
             ("planning cycles", str(self.cycles)),
             ("compute latency in loop", f"{self.latency} ({self.latency_profile}); mean cycle period {self.cycle_period_ms:.1f} ms"),
             ("ADO", self.ado),
+            *([("semantic frames", f"{self.semantic_frames} projected, {self.semantic_failures} skipped")]
+              if self.ado == "proactive" else []),
             ("cycles per model", ", ".join(f"{k} {v}" for k, v in self.cycles_per_model.items())),
             ("model switches", str(self.switches)),
             ("mean e / var e (in control)", f"{self.mean_e:.4f} m+rad / {self.var_e:.3g} ({self.windows_active} windows)"),
@@ -186,6 +198,8 @@ def run_sim(
     progress: bool = True,
     ado: str = "off",
     competence: str | Path | None = None,
+    semantics: str | Path | None = None,
+    encoder: str | Path | None = None,
 ) -> SimResult:
     """Drive the course closed-loop with MPPI and one model or the reactive orchestrator; write
     log, plot and summary (and ``competence.json`` with ``ado = "reactive"``).
@@ -198,9 +212,14 @@ def run_sim(
         out_dir: output folder (default: a new ``runs/sim-<time>`` under the current directory);
             created only once the start-up (course, route, world, map, model, planner) succeeded.
         progress: show a progress bar.
-        ado: "off" (drive ``model``) or "reactive" (choose among the registered models each cycle).
+        ado: "off" (drive ``model``), "reactive" (choose among the registered models each cycle)
+            or "proactive" (the same, weighted by the terrain clusters ahead: colour camera,
+            semantic map, per-cluster competence).
         competence: a competence file (:meth:`ado_warp.orchestrator.Orchestrator.save`) to start
-            from (prior knowledge; only with ``ado = "reactive"``).
+            from (prior knowledge; with ``ado`` "reactive" or "proactive", of the same cluster count).
+        semantics: the semantic calibration file of ``ado = "proactive"`` (default
+            :data:`DEFAULT_SEMANTICS`, the shipped OpenCV-encoder calibration).
+        encoder: the torch module file of a calibration made with a torch encoder.
 
     A KeyboardInterrupt (Ctrl-C) during the drive ends it with outcome "interrupted"; the log,
     plot and summary of what was driven are still written.
@@ -211,7 +230,9 @@ def run_sim(
     if cfg.sim.latency not in LATENCY_MODES:
         raise ConfigError(f"sim.latency = {cfg.sim.latency!r}: expected one of {list(LATENCY_MODES)}")
     if competence is not None and ado == "off":
-        raise ConfigError("competence: a prior competence file needs ado = 'reactive'")
+        raise ConfigError("competence: a prior competence file needs ado = 'reactive' or 'proactive'")
+    if ado != "proactive" and (semantics is not None or encoder is not None):
+        raise ConfigError("semantics / encoder: a semantic calibration is used by ado = 'proactive' only")
     device = device or default_device()
     if course is None:
         course = load_course(cfg.sim.course, seed=cfg.sim.seed)
@@ -221,22 +242,34 @@ def run_sim(
     world = World(course, cfg.vehicle, cfg.sim)
     world.reset()
     state = world.state()
-    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=state[:2], device=device)
+    smap = None
+    if ado == "proactive":
+        cal = SemanticCalibration.load(semantics if semantics is not None else DEFAULT_SEMANTICS)
+        smap = SemanticMap(cal, encoder_for(cal, encoder), device=device, max_depth=cfg.sim.camera_max_range)
+    n_clusters = smap.calibration.n_clusters if smap is not None else 1
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=state[:2], n_clusters=n_clusters, device=device)
     names = [model] if ado == "off" else list(REGISTRY)
     if ado == "off" and cfg.ado.latency_profile != MEASURED and model not in LATENCY_PROFILES.get(cfg.ado.latency_profile, {}):
         raise ConfigError(f"ado.latency_profile = {cfg.ado.latency_profile!r} has no latency for model {model!r}")
     dyn = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names]
-    stack = ControlStack(cfg, dyn, terrain, route=route, camera_rate_hz=cfg.sim.camera_rate_hz)
+    stack = ControlStack(cfg, dyn, terrain, route=route, camera_rate_hz=cfg.sim.camera_rate_hz, semantics=smap)
     planner = stack.planner
+    clusters = n_clusters + 1 if ado == "proactive" else 1  # K terrain clusters and one over all terrain
     if competence is not None:
         orch = Orchestrator.load(competence, names, cfg.ado)
+        if orch.clusters != clusters:
+            raise ConfigError(f"competence {competence}: {orch.clusters} cluster(s); ado = {ado!r} with this "
+                              f"calibration needs {clusters}")
     else:
-        orch = Orchestrator(names, cfg.ado)
-    chooser = ReactiveADO(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names],
-                          fixed=model if ado == "off" else None)
+        orch = Orchestrator(names, cfg.ado, clusters=clusters)
+    replay = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names]
+    if ado == "proactive":
+        chooser = ProactiveADO(orch, stack, replay)
+    else:
+        chooser = ReactiveADO(orch, stack, replay, fixed=model if ado == "off" else None)
     stack.chooser = chooser
     profile = None if cfg.ado.latency_profile == MEASURED else LATENCY_PROFILES[cfg.ado.latency_profile]
-    if ado == "reactive" and profile is None:
+    if ado != "off" and profile is None:
         chooser.calibrate(state)
     latency_on = cfg.sim.latency == "on"
     sections = list((course.meta or {}).get("sections", []))
@@ -247,8 +280,10 @@ def run_sim(
     pose_period = 1.0 / cfg.sim.pose_rate_hz
     next_pose = 0.0
     next_map_log = 0.0
+    next_image_log = 0.0
+    seen = SeenClusters(course) if smap is not None else None
     latencies, ess, xy, attitude = [], [], [state[:2].copy()], []
-    driven_model = [names[0] if ado == "reactive" else model]
+    driven_model = [names[0] if ado != "off" else model]
     held = np.zeros(NU)  # the command in effect before the first cycle's arrives: standstill
     starts, effective, own, counter = [], [], [], []
     cycles_per_model = {n: 0 for n in names}
@@ -274,13 +309,24 @@ def run_sim(
                 if t >= next_pose - 1e-9:  # the pose estimate (motion capture) at its own rate; held between samples
                     state = world.state()
                     next_pose += pose_period * max(1, math.floor((t - next_pose) / pose_period + 1e-9) + 1)
-                res = stack.step(t, state, world.depth_points() if stack.camera_due(t) else None)
+                points, rgb = None, None
+                if stack.camera_due(t):
+                    if smap is not None:  # one RGB-D frame: the depth points and the colour of the same rays
+                        image, depth, pose = world.rgbd_frame()
+                        points = world.frame_points(depth, pose)
+                        rgb = RGBFrame(image, depth, pose, world.camera_intrinsics())
+                        if t >= next_image_log:
+                            log.log_image(t, image)
+                            next_image_log += CAMERA_LOG_PERIOD
+                    else:
+                        points = world.depth_points()
+                res = stack.step(t, state, points, rgb)
                 latencies.append(res.latency)
                 starts.append(t)
                 plan_s = profile[res.model] * 1e-3 if profile is not None else res.latency
                 # with ado off the replays only measure e for the summary: not part of the controller
                 own_s, launch_s, replay_s = ((chooser.own_time, chooser.launch_time, chooser.replay_time)
-                                             if ado == "reactive" else (0.0, 0.0, 0.0))
+                                             if ado != "off" else (0.0, 0.0, 0.0))
                 own.append(own_s + launch_s)
                 counter.append(replay_s)
                 effective.append(plan_s + own_s + launch_s + replay_s)
@@ -306,7 +352,7 @@ def run_sim(
                 log.log_command(t + lat, res.command, extra={"model": res.model, "latency_ms": res.latency * 1e3, "ess": ws["ess"],
                                                              "temperature": ws["temperature"], "loop_latency_ms": lat * 1e3,
                                                              "cycle_start": float(t), **costs})
-                if ado == "reactive":
+                if ado != "off":
                     snap = chooser.snapshot()
                     snap.update(model=res.model, fallback=res.fallback, planner_ms=res.latency * 1e3,
                                 orchestrator_ms=chooser.own_time * 1e3, launch_ms=chooser.launch_time * 1e3,
@@ -319,6 +365,11 @@ def run_sim(
                 if t >= next_map_log:
                     log.log_grid(t, {"elevation": terrain.heights_numpy(), "variance": terrain.variance.numpy().copy()},
                                  tuple(terrain.origin), terrain.resolution, fields=("elevation", "variance"))
+                    if smap is not None:
+                        layers = semantic_layers(terrain)
+                        log.log_grid(t, layers, tuple(terrain.origin), terrain.resolution, topic="/map/semantics",
+                                     fields=tuple(layers))
+                        seen.add(terrain)
                     next_map_log += MAP_LOG_PERIOD
                 if lat > 0.0:
                     world.step(held, lat)
@@ -374,7 +425,7 @@ def run_sim(
             ess_in_band=float(np.mean((ess_arr >= band[0] * (1 - 1e-3)) & (ess_arr <= band[1] * (1 + 1e-3)))) if ess else math.nan,
             cycles=cycle,
             device=str(wp.get_device(device)) + f" ({wp.get_device(device).name})",
-            model=model if ado == "off" else "ado reactive (" + ", ".join(names) + ")",
+            model=model if ado == "off" else f"ado {ado} (" + ", ".join(names) + ")",
             samples=cfg.mppi.samples,
             course=course.name,
             wall_time=time.perf_counter() - wall0,
@@ -393,9 +444,11 @@ def run_sim(
             orchestrator_ms=mean_ms(own),
             counterfactual_ms=mean_ms(counter),
             cycle_period_ms=float(np.mean(np.diff(starts + [float(world.time)])) * 1e3) if starts else math.nan,
+            semantic_frames=stack.semantic_frames,
+            semantic_failures=stack.semantic_failures,
         )
         result.files = {"log": str(out / "run.mcap"), "plot": str(out / "course.png"), "summary": str(out / "summary.json")}
-        if ado == "reactive":
+        if ado != "off":
             result.files["competence"] = str(orch.save(out / "competence.json"))
         log.log_json("/summary", world.time, asdict(result))
     plot_run(
@@ -403,13 +456,51 @@ def run_sim(
         out / "course.png",
         driven_xy=xy,
         planned_xy=[route],
-        driven_model=driven_model if ado == "reactive" else None,
+        driven_model=driven_model if ado != "off" else None,
         title=f"{course.name}  {label}  K={cfg.mppi.samples}  {result.outcome}  {result.traversal_time:.1f} s",
         events=[(float(xy[-1, X]), float(xy[-1, Y]), result.outcome)],
     )
+    if seen is not None:
+        result.files["semantics"] = str(plot_run(
+            course, out / "semantics.png", driven_xy=xy, driven_model=driven_model, clusters=seen.clusters,
+            title=f"{course.name}  semantic map (clusters seen by the camera) and the model in control"))
     summary = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(result).items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return result
+
+
+def semantic_layers(terrain) -> dict[str, np.ndarray]:
+    """The map's semantic layers for the log (host copies): ``xi0..2`` and ``p0..p{K-1}``, NaN where
+    the semantic map has not seen the ground."""
+    xi = terrain.features.numpy()
+    known = np.isfinite(xi[0])
+    out = {f"xi{c}": xi[c] for c in range(xi.shape[0])}
+    for k, layer in enumerate(terrain.responsibilities.numpy()):
+        out[f"p{k}"] = np.where(known, layer, np.nan).astype(np.float32)
+    return out
+
+
+class SeenClusters:
+    """The most likely semantic cluster of every course cell the semantic map has seen (latest
+    view wins), for the run's ``semantics.png``."""
+
+    def __init__(self, course: Course):
+        self.course = course
+        self.clusters = np.full(course.labels.shape, -1, np.int64)
+
+    def add(self, terrain) -> None:
+        """Fold in the map's current semantic layers (host copies: call at the log rate)."""
+        known = np.isfinite(terrain.features.numpy()[0])
+        if not known.any():
+            return
+        best = np.argmax(terrain.responsibilities.numpy(), axis=0)
+        iy, ix = np.nonzero(known)
+        c = self.course
+        cx = np.rint((terrain.origin[0] + ix * terrain.resolution - c.origin[0]) / c.resolution).astype(np.int64)
+        cy = np.rint((terrain.origin[1] + iy * terrain.resolution - c.origin[1]) / c.resolution).astype(np.int64)
+        ny, nx = c.labels.shape
+        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        self.clusters[cy[inside], cx[inside]] = best[iy[inside], ix[inside]]
 
 
 def sim_config(cfg: Config, *, samples: int | None = None, seed: int | None = None, course: str | None = None,

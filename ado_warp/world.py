@@ -773,6 +773,22 @@ class World:
         depth, _ = self._cast()
         return depth.reshape(self._cam_shape).astype(np.float32)
 
+    def frame_points(self, depth: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """World-frame points [m] of a depth frame's valid pixels (row-major pixel order), shape (N, 3),
+        float32: what :meth:`depth_points` returns, for the ``depth`` and ``pose`` of :meth:`rgbd_frame`.
+
+        Raises:
+            ValueError: a depth image of another shape than this camera's.
+        """
+        depth = np.asarray(depth, np.float64)
+        if depth.shape != tuple(self._cam_shape):
+            raise ValueError(f"depth has shape {depth.shape}; this camera's frames are {tuple(self._cam_shape)}")
+        d = depth.reshape(-1)
+        ok = np.isfinite(d)
+        T = np.asarray(pose, np.float64)
+        pts_cam = self._rays_cam[ok] * d[ok, None]
+        return (pts_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
     def depth_points(self) -> np.ndarray:
         """World-frame points [m] of the valid depth pixels (row-major pixel order), shape (N, 3), float32.
 

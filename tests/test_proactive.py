@@ -1,0 +1,214 @@
+"""Proactive ADO: the terrain-context kernels against NumPy references and hand-computed cases, the
+per-cluster update and the Eq. 3 selection of ProactiveADO, the stack's colour-frame checks and the
+closed loop with ``--ado proactive``."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from ado_warp.config import MapConfig, VehicleConfig
+from ado_warp.context import TerrainContext
+from ado_warp.history import FLAG_NO_XI, History
+from ado_warp.state import NX, X, Y
+from ado_warp.terrain import TerrainMap
+
+K = 3
+
+
+def _map(device, n_clusters=K):
+    t = TerrainMap(MapConfig(), VehicleConfig(), centre=(0.0, 0.0), n_clusters=n_clusters, device=device)
+    return t
+
+
+def _set_semantics(t, cells, probs):
+    """Mark cells (iy, ix) known (xi = 0) with the given responsibilities (K,) each."""
+    xi = t.features.numpy().copy()
+    resp = t.responsibilities.numpy().copy()
+    for (iy, ix), p in zip(cells, probs):
+        xi[:, iy, ix] = 0.0
+        resp[:, iy, ix] = p
+    t.features.assign(xi)
+    t.responsibilities.assign(resp)
+
+
+def _cell_xy(t, iy, ix):
+    return t.origin[0] + ix * t.resolution, t.origin[1] + iy * t.resolution
+
+
+def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(device):
+    t = _map(device)
+    # the nominal's 4 steps: cells A (known, P = [1, 0, 0]), B (known, [0, 0.5, 0.5]), C (unknown), A
+    a, b, c = (100, 120), (100, 121), (100, 122)
+    _set_semantics(t, [a, b], [[1.0, 0.0, 0.0], [0.0, 0.5, 0.5]])
+    states = np.zeros((2, 4, NX), np.float32)
+    for j, cell in enumerate([a, b, c, a]):
+        states[0, j, X], states[0, j, Y] = _cell_xy(t, *cell)
+    states[1] = 99.0  # other samples are not read
+    ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5)
+
+    class P:
+        pass
+
+    planner = P()
+    planner.states = wp.array(states, dtype=wp.float32, device=device)
+    ctx.future(planner)
+    wp.synchronize_device(t.device)
+    # weights 1, 0.5, 0.25, 0.125 (sum 1.875): p0 = (1 + 0.125) / 1.875 = 0.6, p1 = p2 = 0.25 / 1.875,
+    # unknown = 0.25 / 1.875
+    want = np.array([1.125, 0.25, 0.25, 0.25]) / 1.875
+    np.testing.assert_allclose(ctx.p_future, want, rtol=1e-6)
+    assert ctx.p_future.sum() == pytest.approx(1.0, abs=1e-6)
+    # a nominal entirely off the map (or on unseen ground) is all unknown: the reactive score
+    states[0, :, X] = 1e4
+    planner.states.assign(states)
+    ctx.future(planner)
+    wp.synchronize_device(t.device)
+    np.testing.assert_allclose(ctx.p_future, [0.0, 0.0, 0.0, 1.0], atol=1e-7)
+
+
+def test_the_newest_record_gets_the_context_of_its_cell(device):
+    t = _map(device)
+    cell = (140, 90)
+    _set_semantics(t, [cell], [[0.2, 0.3, 0.5]])
+    h = History(8, xi_dim=K, device=device)
+    ctx = TerrainContext(t, h, lam=0.9)
+    s = np.zeros(NX)
+    s[X], s[Y] = _cell_xy(t, *cell)
+    h.append(0.0, s, [0.0, 0.0], 0, 1.0)
+    ctx.record()
+    s2 = s.copy()
+    s2[X] += 5.0 * t.resolution  # unseen ground
+    h.append(0.02, s2, [0.0, 0.0], 0, 1.0)
+    ctx.record()
+    wp.synchronize_device(t.device)
+    xi, flags = h.xi.numpy(), h.flag.numpy()
+    np.testing.assert_allclose(xi[0], [0.2, 0.3, 0.5], rtol=1e-6)
+    assert flags[0] & FLAG_NO_XI == 0  # the context is recorded
+    assert np.isnan(xi[1]).all() and flags[1] & FLAG_NO_XI  # no context: its windows update the reactive column only
+    h.append(0.04, s2, [0.0, 0.0], 0, 1.0)
+    w = h.windows(1, 0.02, 2)  # windows starting at the records of 0.00 and 0.02 s carry their context
+    assert w.has_xi.numpy().tolist() == [1, 0]
+
+
+def test_context_needs_the_history_of_the_maps_cluster_count(device):
+    with pytest.raises(ValueError, match="xi_dim = 1: the map has 3 cluster layers"):
+        TerrainContext(_map(device), History(8, xi_dim=1, device=device), lam=0.9)
+
+
+def test_proactive_window_weights_and_future_fallback():
+    """Windows with a context weigh their clusters by it and the all-terrain column by 1; windows
+    without one only the all-terrain column; a non-finite P(future) falls back to the reactive score."""
+    from ado_warp.ado import ProactiveADO
+
+    ado = ProactiveADO.__new__(ProactiveADO)  # the two helpers read only their arguments and the stack
+    xi = np.array([[0.1, 0.2, 0.7], [np.nan, np.nan, np.nan], [1.0, 0.0, 0.0]], np.float32)
+    w = ado._window_weights(xi, 2)  # the newest two windows
+    np.testing.assert_allclose(w, [[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0]])
+
+    class Ctx:
+        p_future = np.array([np.nan, 0.0, 0.0, 0.0], np.float32)
+
+    class Stack:
+        context = Ctx()
+
+    ado.stack = Stack()
+    np.testing.assert_array_equal(ado._p_future(), [0.0, 0.0, 0.0, 1.0])
+    Ctx.p_future = np.array([0.5, 0.25, 0.0, 0.25], np.float32)
+    np.testing.assert_array_equal(ado._p_future(), [0.5, 0.25, 0.0, 0.25])
+
+
+def test_proactive_selection_follows_the_terrain_ahead():
+    """Eq. 3 by hand with K = 2 terrain clusters and the all-terrain column (orin_nx C, gamma 0.01):
+    E (per model; clusters smooth, rough, all) m1 [0.05, 0.40, 0.20], m3 [0.04, 0.10, 0.08].
+    Smooth ahead (p = [1, 0, 0]): J1 = 0.05 + 0.027 = 0.077 < J3 = 0.04 + 0.174 = 0.214 -> m1.
+    Rough ahead (p = [0, 1, 0]): J1 = 0.40 + 0.027 = 0.427 > J3 = 0.10 + 0.174 = 0.274 -> m3.
+    Unknown ahead (p = [0, 0, 1]): J1 = 0.227 < J3 = 0.254 -> m1 (the reactive score)."""
+    from ado_warp.config import AdoConfig
+    from ado_warp.orchestrator import Orchestrator
+
+    o = Orchestrator(["m1", "m3"], AdoConfig(latency_profile="orin_nx", switch_margin=0.0, beta=0.0), clusters=3)
+    o.E[:] = [[0.05, 0.40, 0.20], [0.04, 0.10, 0.08]]
+    assert o.select([1.0, 0.0, 0.0])[0] == "m1"
+    assert o.select([0.0, 1.0, 0.0])[0] == "m3"
+    assert o.select([0.0, 0.0, 1.0])[0] == "m1"
+    np.testing.assert_allclose(o.scores([0.0, 1.0, 0.0]), [0.427, 0.274], rtol=1e-12)
+
+
+def test_stack_refuses_a_colour_frame_of_the_wrong_size_and_skips_non_finite_features(tmp_path):
+    from ado_warp.config import make_config
+    from ado_warp.models import M1
+    from ado_warp.semantics import NonFiniteFeatures, OpenCVEncoder, SemanticCalibration, SemanticMap
+    from ado_warp.stack import ControlStack, RGBFrame
+
+    cfg = make_config(mppi={"samples": 16})
+    rng = np.random.default_rng(0)
+    enc = OpenCVEncoder(patch=8)
+    cal = SemanticCalibration.fit(rng.normal(size=(200, enc.n_features)).astype(np.float32), enc, n_clusters=2)
+    smap = SemanticMap(cal, enc, device="cpu")
+    t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=2, device="cpu")
+    stack = ControlStack(cfg, [M1(cfg.vehicle, dt=cfg.mppi.dt)], t, route=np.array([(0.0, 0.0), (5.0, 0.0)]),
+                         known_heights=lambda x, y: np.zeros_like(x), semantics=smap)
+    img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    pose = np.eye(4)
+    with pytest.raises(ValueError, match=r"rgb.depth has shape \(10, 10\); the image is \(48, 64\)"):
+        stack.step(0.0, np.zeros(NX), rgb=RGBFrame(img, np.ones((10, 10)), pose, (50.0, 50.0, 32.0, 24.0)))
+    with pytest.raises(ValueError, match="image.dtype"):
+        stack.step(0.0, np.zeros(NX), rgb=RGBFrame(img.astype(np.float32), np.ones((48, 64)), pose, (50.0, 50.0, 32.0, 24.0)))
+
+    def bad(image):
+        raise NonFiniteFeatures("encoder gave 1 non-finite features")
+
+    enc.encode = bad
+    out = stack.step(0.0, np.zeros(NX), rgb=RGBFrame(img, np.ones((48, 64)), pose, (50.0, 50.0, 32.0, 24.0)))
+    assert np.isfinite(out.command).all() and stack.semantic_failures == 1 and stack.semantic_frames == 0
+
+
+def test_sim_proactive_logs_the_semantic_pipeline_and_reuses_its_competence(tmp_path):
+    from ado_warp.cli import main
+    from ado_warp.mcap_log import grids, images
+
+    out = tmp_path / "p"
+    rc = main(["sim", "--course", "transition", "--ado", "proactive", "--samples", "16", "--max-time", "2",
+               "--latency-profile", "orin_nx", "--no-progress", "--device", "cpu", "--out", str(out)])
+    assert rc in (0, 1)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["ado"] == "proactive" and s["semantic_frames"] > 0 and s["semantic_failures"] == 0
+    assert (out / "semantics.png").is_file() and (out / "competence.json").is_file()
+    frames = images(out / "run.mcap")
+    assert frames and frames[0][1].shape == (48, 64, 3) and frames[0][1].dtype == np.uint8
+    sem = grids(out / "run.mcap", "/map/semantics")
+    assert sem and {"xi0", "xi1", "xi2", "p0"} <= set(sem[-1][3])
+    comp = json.loads((out / "competence.json").read_text())
+    k = comp["clusters"]
+    assert k == 11  # the shipped calibration's 10 clusters and the all-terrain column
+    # the next run starts from it (Table III's prior knowledge); a reactive file does not fit
+    out2 = tmp_path / "p2"
+    assert main(["sim", "--course", "transition", "--ado", "proactive", "--samples", "16", "--max-time", "1",
+                 "--latency-profile", "orin_nx", "--no-progress", "--device", "cpu", "--competence",
+                 str(out / "competence.json"), "--out", str(out2)]) in (0, 1)
+    reactive = tmp_path / "r.json"
+    from ado_warp.config import AdoConfig
+    from ado_warp.orchestrator import Orchestrator
+
+    Orchestrator(["m1", "m2", "m3"], AdoConfig()).save(reactive)
+    assert main(["sim", "--course", "transition", "--ado", "proactive", "--samples", "16", "--max-time", "1",
+                 "--no-progress", "--device", "cpu", "--competence", str(reactive), "--out", str(tmp_path / "p3")]) == 2
+
+
+def test_cli_proactive_bad_inputs_exit_2(tmp_path, capsys):
+    from ado_warp.cli import main
+
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not an npz")
+    assert main(["sim", "--ado", "proactive", "--semantics", str(bad), "--no-progress", "--device", "cpu",
+                 "--max-time", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "bad.npz" in capsys.readouterr().err
+    assert main(["sim", "--semantics", str(bad), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "--semantics" in err and "needs --ado proactive" in err
+    assert main(["sim", "--ado", "proactive", "--semantics", str(tmp_path / "none.npz"), "--device", "cpu"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
