@@ -193,6 +193,8 @@ class AdoConfig:
     switch_margin: float = _f(0.1, 0.0, 10.0, "", "hysteresis: the active model stays while its J is within this "
                               "fraction of the minimum J (0 = always the argmin, as in the paper; 0.1 from the "
                               "sweep of four recorded drives and closed loops, README)")
+    context_radius: float = _f(0.25, 0.0, 5.0, "m", "proactive: a point's terrain context is the mean P(k|xi) of "
+                               "the seen map cells within this radius (an 8 px patch at 1-2 m covers 0.2-0.4 m)")
     initial_error: float = _f(0.0, 0.0, 1e6, "m+rad", "E of every model and cluster before any evidence")
     initial_variance: float = _f(0.0, 0.0, 1e6, "(m+rad)^2", "V of every model and cluster before any evidence")
 

@@ -36,12 +36,14 @@ class TerrainContext:
             K layers, its ``features`` the xi layers).
         history: the stack's :class:`~ado_warp.history.History` (``xi_dim`` = K).
         lam: the discount per model step (``ado.lam``) that weighs the nominal's steps.
+        radius: the neighbourhood of a point whose known cells give its context [m]
+            (``ado.context_radius``; rounded to whole cells).
 
     Raises:
         ValueError: the history's xi_dim is not the map's cluster count, or a device mismatch.
     """
 
-    def __init__(self, terrain, history, lam: float):
+    def __init__(self, terrain, history, lam: float, radius: float = 0.25):
         k = int(terrain.responsibilities.shape[0])
         if history.xi_dim != k:
             raise ValueError(f"history.xi_dim = {history.xi_dim}: the map has {k} cluster layers")
@@ -49,7 +51,9 @@ class TerrainContext:
             raise ValueError(f"history on {history.device}, map on {terrain.device}")
         self.terrain, self.history, self.clusters, self.lam = terrain, history, k, float(lam)
         self.device = terrain.device
+        self.radius_cells = int(round(float(radius) / terrain.resolution))
         self._p = wp.zeros(k + 1, dtype=wp.float32, device=self.device)
+        self._steps = None
         self._pinned = self.device.is_cuda
         if self._pinned:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
@@ -59,15 +63,19 @@ class TerrainContext:
         """Enqueue the context of the newest history record (capturable)."""
         t, h = self.terrain, self.history
         wp.launch(pk.record_context_kernel, dim=1,
-                  inputs=[t.meta, t.features, t.responsibilities, h._ring, h.state], outputs=[h.xi, h.flag],
-                  device=self.device)
+                  inputs=[self.radius_cells, t.meta, t.features, t.responsibilities, h._ring, h.state],
+                  outputs=[h.xi, h.flag], device=self.device)
 
     def future(self, planner) -> None:
         """Enqueue ``P(k | xi_future)`` along the planner's nominal trajectory (capturable)."""
         t = self.terrain
-        wp.launch(pk.future_clusters_kernel, dim=1,
-                  inputs=[self.lam, t.meta, t.features, t.responsibilities, planner.states], outputs=[self._p],
-                  device=self.device)
+        h = planner.states.shape[1]
+        if self._steps is None or self._steps.shape[0] != h:
+            self._steps = wp.zeros((h, self.clusters + 1), dtype=wp.float32, device=self.device)
+        wp.launch(pk.future_steps_kernel, dim=h,
+                  inputs=[self.radius_cells, t.meta, t.features, t.responsibilities, planner.states],
+                  outputs=[self._steps], device=self.device)
+        wp.launch(pk.future_clusters_kernel, dim=1, inputs=[self.lam, self._steps], outputs=[self._p], device=self.device)
         if self._pinned:
             wp.copy(self._p_h, self._p)
 

@@ -47,7 +47,7 @@ def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(
     for j, cell in enumerate([a, b, c, a]):
         states[0, j, X], states[0, j, Y] = _cell_xy(t, *cell)
     states[1] = 99.0  # other samples are not read
-    ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5)
+    ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)  # each step its own cell
 
     class P:
         pass
@@ -74,7 +74,7 @@ def test_the_newest_record_gets_the_context_of_its_cell(device):
     cell = (140, 90)
     _set_semantics(t, [cell], [[0.2, 0.3, 0.5]])
     h = History(8, xi_dim=K, device=device)
-    ctx = TerrainContext(t, h, lam=0.9)
+    ctx = TerrainContext(t, h, lam=0.9, radius=0.0)
     s = np.zeros(NX)
     s[X], s[Y] = _cell_xy(t, *cell)
     h.append(0.0, s, [0.0, 0.0], 0, 1.0)
@@ -91,6 +91,22 @@ def test_the_newest_record_gets_the_context_of_its_cell(device):
     h.append(0.04, s2, [0.0, 0.0], 0, 1.0)
     w = h.windows(1, 0.02, 2)  # windows starting at the records of 0.00 and 0.02 s carry their context
     assert w.has_xi.numpy().tolist() == [1, 0]
+
+
+def test_context_is_the_mean_over_the_seen_cells_within_the_radius(device):
+    t = _map(device)
+    centre = (128, 128)
+    # seen: the centre cell, one 2 cells away (inside r = 2 cells = 0.1 m), one 3 cells away (outside)
+    _set_semantics(t, [centre, (128, 130), (131, 128)], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    h = History(8, xi_dim=K, device=device)
+    ctx = TerrainContext(t, h, lam=0.9, radius=0.1)
+    assert ctx.radius_cells == 2
+    s = np.zeros(NX)
+    s[X], s[Y] = _cell_xy(t, *centre)
+    h.append(0.0, s, [0.0, 0.0], 0, 1.0)
+    ctx.record()
+    wp.synchronize_device(t.device)
+    np.testing.assert_allclose(h.xi.numpy()[0], [0.5, 0.5, 0.0], rtol=1e-6)  # (1, 0, 0) and (0, 1, 0) averaged
 
 
 def test_context_needs_the_history_of_the_maps_cluster_count(device):
