@@ -295,7 +295,30 @@ class Orchestrator:
             return [alpha * e + beta * v + gamma * c
                     for e, v, c in zip(self.E[:, 0].tolist(), self.V[:, 0].tolist(), self.C.tolist())]
         p = self._p(p_future)
-        return ((alpha * self.E + beta * self.V + gamma * self.C[:, None]) @ p).tolist()
+        E, V = self.cluster_competence()
+        return ((alpha * E + beta * V + gamma * self.C[:, None]) @ p).tolist()
+
+    def cluster_competence(self) -> tuple[np.ndarray, np.ndarray]:
+        """E and V per model and cluster as the score uses them, (M, K) each.
+
+        With ``ado.cluster_prior`` = n0 > 0 and more than one cluster, the last column is the
+        competence over all terrain, and each other cluster's E and V are shrunk towards it by
+        their evidence w (the summed responsibilities of their windows)::
+
+            E~_ik = (w_ik E_ik + n0 E_i,all) / (w_ik + n0)      (V alike)
+
+        A cluster never driven on scores as the reactive competence instead of its initial E (an
+        optimism that would send the robot onto new terrain with the cheapest model); with
+        evidence well above n0 it is its own EMA, as in the paper's Eq. 3.
+        """
+        n0 = self.cfg.cluster_prior
+        if n0 <= 0.0 or self.clusters == 1:
+            return self.E, self.V
+        w = self.evidence[:, :-1]
+        E, V = self.E.copy(), self.V.copy()
+        E[:, :-1] = (w * self.E[:, :-1] + n0 * self.E[:, -1:]) / (w + n0)
+        V[:, :-1] = (w * self.V[:, :-1] + n0 * self.V[:, -1:]) / (w + n0)
+        return E, V
 
     def begin_cycle(self) -> None:
         """Start a control cycle: the exclusions of the previous one are lifted."""

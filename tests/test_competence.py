@@ -192,7 +192,8 @@ def test_discounted_errors_rejects_bad_arrays(device):
 
 def _orch(m, k, eta=0.1, mean=None, var=None, weight=None, **ado):
     names = [f"m{i + 1}" for i in range(m)]
-    o = Orchestrator(names, dataclasses.replace(AdoConfig(), eta=eta, **ado), clusters=k)
+    # the Eq. 3 arithmetic as the paper writes it (no shrinkage of thin clusters towards the last column)
+    o = Orchestrator(names, dataclasses.replace(AdoConfig(), eta=eta, **{"cluster_prior": 0.0, **ado}), clusters=k)
     for attr, v in (("E", mean), ("V", var), ("evidence", weight)):
         if v is not None:
             getattr(o, attr)[:] = v

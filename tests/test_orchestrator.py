@@ -68,8 +68,8 @@ def test_non_finite_error_never_changes_e_or_v():
 
 
 def test_scores_hand_computed():
-    o = Orchestrator(LIB, cfg(alpha=1.0, beta=2.0, gamma=0.01, latency_profile="orin_nx", eta=1.0, initial_error=0.0),
-                     clusters=2)
+    o = Orchestrator(LIB, cfg(alpha=1.0, beta=2.0, gamma=0.01, latency_profile="orin_nx", eta=1.0, initial_error=0.0,
+                         cluster_prior=0.0), clusters=2)  # Eq. 3 as written
     # eta = 1 sets E = e and V = 0 in the clusters with weight 1
     o.update("m1", [0.4], weights=[[1.0, 0.0]])
     o.update("m1", [0.6], weights=[[0.0, 1.0]])

@@ -145,7 +145,8 @@ def test_proactive_selection_follows_the_terrain_ahead():
     from ado_warp.config import AdoConfig
     from ado_warp.orchestrator import Orchestrator
 
-    o = Orchestrator(["m1", "m3"], AdoConfig(latency_profile="orin_nx", switch_margin=0.0, beta=0.0), clusters=3)
+    o = Orchestrator(["m1", "m3"], AdoConfig(latency_profile="orin_nx", switch_margin=0.0, beta=0.0, cluster_prior=0.0),
+                     clusters=3)
     o.E[:] = [[0.05, 0.40, 0.20], [0.04, 0.10, 0.08]]
     assert o.select([1.0, 0.0, 0.0])[0] == "m1"
     assert o.select([0.0, 1.0, 0.0])[0] == "m3"
@@ -228,3 +229,21 @@ def test_cli_proactive_bad_inputs_exit_2(tmp_path, capsys):
     assert main(["sim", "--ado", "proactive", "--semantics", str(tmp_path / "none.npz"), "--device", "cpu"]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_unseen_clusters_score_as_the_all_terrain_competence():
+    """cluster_prior n0 = 20: cluster 0 with evidence 60 keeps 3/4 of its own E, cluster 1 with none
+    scores as the all-terrain column. E (m1) [0.1, 0.0, 0.3]: E~0 = (60 * 0.1 + 20 * 0.3) / 80 = 0.15,
+    E~1 = 0.3."""
+    from ado_warp.config import AdoConfig
+    from ado_warp.orchestrator import Orchestrator
+
+    o = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=20.0, beta=0.0, gamma=0.0), clusters=3)
+    o.E[:] = [[0.1, 0.0, 0.3]]
+    o.evidence[:] = [[60.0, 0.0, 60.0]]
+    E, _ = o.cluster_competence()
+    np.testing.assert_allclose(E, [[0.15, 0.3, 0.3]], rtol=1e-12)
+    np.testing.assert_allclose(o.scores([0.5, 0.5, 0.0]), [0.5 * 0.15 + 0.5 * 0.3], rtol=1e-12)
+    p = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=0.0, beta=0.0, gamma=0.0), clusters=3)
+    p.E[:] = o.E
+    np.testing.assert_allclose(p.scores([0.5, 0.5, 0.0]), [0.05], rtol=1e-12)  # the paper's form: E as learned
