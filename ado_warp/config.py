@@ -195,6 +195,8 @@ class AdoConfig:
                               "sweep of four recorded drives and closed loops, README)")
     context_radius: float = _f(0.25, 0.0, 5.0, "m", "proactive: a point's terrain context is the mean P(k|xi) of "
                                "the seen map cells within this radius (an 8 px patch at 1-2 m covers 0.2-0.4 m)")
+    future_discount: float = _f(0.9, 1e-3, 1.0, "", "proactive: weight lambda^j of the nominal's step j in "
+                                "P(k | xi_future) (0.9 = the discount of the replay error e; 1 = every step alike)")
     cluster_prior: float = _f(20.0, 0.0, 1e6, "windows", "proactive: a cluster's E and V are shrunk towards the "
                               "all-terrain competence with this many windows' weight (20 = 1 / eta, the EMA's "
                               "memory; 0 = the paper's Eq. 3 as written)")
