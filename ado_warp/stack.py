@@ -59,7 +59,7 @@ from ado_warp.config import Config
 from ado_warp.context import TerrainContext
 from ado_warp.history import History
 from ado_warp.kernels.mppi import NONFINITE_COST
-from ado_warp.planner import MPPIPlanner
+from ado_warp.planner import MPPIPlanner, check_state
 from ado_warp.semantics import NonFiniteFeatures, check_image
 
 _log = logging.getLogger(__name__)
@@ -272,7 +272,8 @@ class ControlStack:
         """Stage the last cycle's record; this cycle's planner graph appends it on the device."""
         if self._unlaunched:  # a cycle stopped before its planner ran: append its record first
             self.history.launch_append()
-            wp.synchronize_stream(wp.get_stream(self.history.device))
+            if self.history.device.is_cuda:  # a CPU launch has finished (and has no stream)
+                wp.synchronize_stream(wp.get_stream(self.history.device))
             self._unlaunched = False
         if self._pending is not None:
             p, self._pending = self._pending, None
@@ -326,7 +327,7 @@ class ControlStack:
                 library's first model);
                 whatever M1's cycle raised is raised too.
         """
-        state = np.asarray(state, dtype=np.float64)
+        state = check_state(state)  # before the map update: a non-finite pose must not reach recentre
         h0 = time.perf_counter()
         self._stage_pending()
         history_time = time.perf_counter() - h0
