@@ -15,8 +15,9 @@ injected (drawn uniformly, seeded), or a test passes a fixed ``schedule``:
 
 * ``nonfinite_state``: one state entry is NaN, +inf or -inf (the robot itself is unharmed);
 * ``absurd_state``: a position of 1e6 m, a speed of 1e3 m/s or an angle (rate) of 1e3 rad (/s);
-* ``map_hole``: a disc of 0.2-1.0 m radius near the robot becomes unknown
-  (:meth:`~ado_warp.terrain.TerrainMap.set_heights` with NaN there);
+* ``map_hole``: a disc of 0.2-1.0 m radius within 2 m ahead of the robot becomes unknown
+  (:meth:`~ado_warp.terrain.TerrainMap.set_heights` of the published heights with NaN there; the
+  other known cells keep their heights, their variance reset to one return's);
 * ``empty_map``: every cell becomes unknown;
 * ``dropped_frame``: the next depth frame due has no points (an empty array, or every return
   non-finite);
@@ -101,7 +102,8 @@ class SoakReport:
         planner_latency_ms: the same statistics of the planner's part (``StackOutput.latency``).
         memory: ``start`` and ``end`` readings and ``samples`` through the run, each
             ``{"cycle", "host_rss_mb", "device_pool_mb", "device_used_mb"}`` (device entries None on CPU);
-            ``host_peak_mb``: the peak resident set of the process.
+            ``host_peak_mb``: the peak resident set of the process; ``host_growth_after_warmup_mb``: the
+            end's resident set less the first sample's (after ``cycles / 20`` cycles of warm-up).
         episodes: episodes driven (restarts at the course start + 1).
         goals: episodes that reached the goal.
         frames: depth frames the stack integrated (a frame of a cycle that raised first is handed again).
@@ -189,7 +191,9 @@ class SoakReport:
             rows.append(("planner latency p50/p99/p99.9/max", f"{pl['p50']:.2f} / {pl['p99']:.2f} / {pl['p99.9']:.2f} / {pl['max']:.2f} ms"))
         s, e = self.memory.get("start", {}), self.memory.get("end", {})
         if s and e:
-            rows.append(("host RSS start / end", f"{mb(s['host_rss_mb'])} / {mb(e['host_rss_mb'])} (peak {mb(self.memory.get('host_peak_mb'))})"))
+            rows.append(("host RSS start / end", f"{mb(s['host_rss_mb'])} / {mb(e['host_rss_mb'])} (peak "
+                         f"{mb(self.memory.get('host_peak_mb'))}, {self.memory.get('host_growth_after_warmup_mb', 0):+.1f} MB "
+                         "after warm-up)"))
             if s.get("device_used_mb") is not None:
                 rows.append(("device pool start / end", f"{mb(s['device_pool_mb'])} / {mb(e['device_pool_mb'])}"))
                 rows.append(("device used start / end", f"{mb(s['device_used_mb'])} / {mb(e['device_used_mb'])}"))
@@ -385,7 +389,9 @@ def soak(
     max_cycles = int(round(cfg.sim.max_time / period))
     episode_start, off_course, trail = 0, 0, [robot.state[:2].copy()]
     drop_pending = None  # variant of a dropped frame waiting for the next frame due
-    latencies, planner_lat, samples_mem = [], [], []
+    # per-cycle latencies [ms] in arrays written through now, so that their pages count from the start
+    latencies, planner_lat = np.full(cycles, np.nan), np.full(cycles, np.nan)
+    samples_mem = []
     every = max(1, cycles // MEMORY_SAMPLES)
     t0 = time.perf_counter()
     bar = tqdm(total=cycles, desc=f"soak {model} K={cfg.mppi.samples}", unit="cycle", disable=not progress, dynamic_ncols=True)
@@ -471,8 +477,8 @@ def soak(
                                                        "message": f"command {cmd.tolist()} from state {state.tolist()}"})
             else:
                 command = cmd
-                latencies.append(wall * 1e3)
-                planner_lat.append(out.latency * 1e3)
+                latencies[c] = wall * 1e3
+                planner_lat[c] = out.latency * 1e3
             rep.fallbacks += bool(out.fallback)
         if c == 0:
             rep.memory["start"] = memory_reading(dev, c)
@@ -498,12 +504,14 @@ def soak(
             bar.set_postfix(failures=rep.failures, errors=sum(e["count"] for e in rep.errors.values()), refresh=False)
     bar.close()
     rep.wall_s = time.perf_counter() - t0
-    rep.frames = stack.frames
-    rep.latency_ms = _percentiles(latencies)
-    rep.planner_latency_ms = _percentiles(planner_lat)
     rep.memory["end"] = memory_reading(dev, cycles)
     rep.memory["samples"] = samples_mem
     rep.memory["host_peak_mb"] = _host_peak_mb()
+    warm = samples_mem[0] if samples_mem else rep.memory["start"]
+    rep.memory["host_growth_after_warmup_mb"] = rep.memory["end"]["host_rss_mb"] - warm["host_rss_mb"]
+    rep.frames = stack.frames
+    rep.latency_ms = _percentiles(latencies[np.isfinite(latencies)])
+    rep.planner_latency_ms = _percentiles(planner_lat[np.isfinite(planner_lat)])
     return rep
 
 
