@@ -22,7 +22,8 @@ injected (drawn uniformly, seeded), or a test passes a fixed ``schedule``:
 * ``dropped_frame``: the next depth frame due has no points (an empty array, or every return
   non-finite);
 * ``map_edge``: the robot is teleported to within 0.05-0.5 m of the map window's edge (it drives
-  on from there), so its path window and rollouts run off the map until a frame recentres it.
+  on from there), so its path window and rollouts run off the map until a frame recentres it (a
+  window that an absurd position moved far from the robot counts as centred on the robot).
 
 A cycle must give a finite command or raise an *expected* error: a :data:`EXPECTED_ERRORS` type
 whose message names the bad input (for a non-finite state the field, ``state.<name>``; otherwise
@@ -434,9 +435,15 @@ def soak(
             drop_pending = "empty" if rng.random() < 0.5 else "nonfinite"
         elif kind == "map_edge":
             a = rng.uniform(-math.pi, math.pi)
-            reach = (terrain.n - 1) / 2 * terrain.resolution - rng.uniform(0.05, 0.5)
-            robot.state[X] = terrain.centre[0] + reach * math.cos(a)
-            robot.state[Y] = terrain.centre[1] + reach * math.sin(a)
+            half = (terrain.n - 1) / 2 * terrain.resolution
+            reach = half - rng.uniform(0.05, 0.5)
+            # the edge of the window, or, where an absurd position moved the window away from the
+            # robot, of the window as it would be centred on the robot (never to the absurd place)
+            centre = terrain.centre
+            if np.max(np.abs(robot.state[:2] - centre)) > half:
+                centre = robot.state[:2].copy()
+            robot.state[X] = centre[0] + reach * math.cos(a)
+            robot.state[Y] = centre[1] + reach * math.sin(a)
             robot._ground()
             state = robot.state.copy()
             trail = [state[:2].copy()]

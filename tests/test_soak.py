@@ -50,6 +50,8 @@ def test_a_short_soak_with_every_fault_gives_finite_commands_or_named_errors(sch
     assert rep.commands + raised == SCHEDULE_CYCLES
     assert set(rep.errors) <= {t.__name__ for t in EXPECTED_ERRORS}
     assert rep.errors["ValueError"]["by_fault"] == {"nonfinite_state": 4}
+    # a clean cycle or a map fault never raised (the absurd states may: "no finite rollout")
+    assert all(set(e["by_fault"]) <= {"nonfinite_state", "absurd_state"} for e in rep.errors.values()), rep.errors
     assert re.fullmatch(rf"state\.({'|'.join(STATE_NAMES)}) = (nan|inf|-inf) is not finite", rep.errors["ValueError"]["example"])
     # 300 cycles at 50 Hz with frames at 10 Hz: 60 depth frames integrated, 4 of them dropped
     assert rep.frames == 60
@@ -59,6 +61,17 @@ def test_a_short_soak_with_every_fault_gives_finite_commands_or_named_errors(sch
         m = rep.memory[when]
         assert m["host_rss_mb"] > 0 and m["device_pool_mb"] is None and m["device_used_mb"] is None  # CPU: host only
     assert len(rep.memory["samples"]) == soak_mod.MEMORY_SAMPLES - 1  # cycles 15, 30, ..., 285
+
+
+@pytest.mark.parametrize("model", ["m2", "m3"])
+def test_the_learned_models_take_every_fault_too(model):
+    kinds = FAULT_KINDS * 2
+    schedule = {8 * (i + 1): k for i, k in enumerate(kinds)}  # cycles 8..96, each kind twice
+    rep = soak(model, 110, device="cpu", samples=K, seed=1, progress=False, schedule=schedule)
+    assert rep.faults == {k: 2 for k in FAULT_KINDS}
+    assert rep.ok, rep.unexpected
+    assert rep.errors["ValueError"]["by_fault"] == {"nonfinite_state": 2}
+    assert all(set(e["by_fault"]) <= {"nonfinite_state", "absurd_state"} for e in rep.errors.values()), rep.errors
 
 
 def test_random_faults_are_seeded_and_counted():
