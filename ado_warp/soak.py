@@ -62,7 +62,7 @@ FAULT_KINDS = ("nonfinite_state", "absurd_state", "map_hole", "empty_map", "drop
 """The faults a soak injects (module docstring)."""
 EXPECTED_ERRORS = (ValueError, FloatingPointError)
 """Exception types the stack's checks raise for an invalid input (anything else is a failure)."""
-INPUT_NAMES = ("state.", "terrain map", "depth_points", "points", "elapsed", "heights", "finite rollout")
+INPUT_NAMES = ("state.", "terrain map", "depth_points", "points", "elapsed", "heights", "from state x = ")
 """What an expected error's message must name (the bad input, or the planner's no-finite-rollout check)."""
 
 FRAME_POINTS = 64 * 48

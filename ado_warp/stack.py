@@ -302,8 +302,11 @@ class ControlStack:
         self._unlaunched = False
         stats = self.planner.weight_stats()
         if not stats["min_cost"] < NONFINITE_COST:
-            raise FloatingPointError(f"no sample of model {name} had a finite rollout (min cost {stats['min_cost']:.3g}): "
-                                     f"its command {res.command} would be meaningless")
+            path = self.planner._path[:, :2]
+            off = float(np.min(np.hypot(path[:, 0] - state[0], path[:, 1] - state[1])))
+            raise FloatingPointError(f"no sample of model {name} had a usable rollout (min cost {stats['min_cost']:.3g}) "
+                                     f"from state x = {state[0]:.6g} m, y = {state[1]:.6g} m ({off:.3g} m from the "
+                                     f"global path): its command {res.command} would be meaningless")
         return res, stats
 
     def step(self, t: float, state, depth_points=None, rgb=None) -> StackOutput:

@@ -50,7 +50,7 @@ def test_a_short_soak_with_every_fault_gives_finite_commands_or_named_errors(sch
     assert rep.commands + raised == SCHEDULE_CYCLES
     assert set(rep.errors) <= {t.__name__ for t in EXPECTED_ERRORS}
     assert rep.errors["ValueError"]["by_fault"] == {"nonfinite_state": 4}
-    # a clean cycle or a map fault never raised (the absurd states may: "no finite rollout")
+    # a clean cycle or a map fault never raised (the absurd states may: "no usable rollout from state x = ...")
     assert all(set(e["by_fault"]) <= {"nonfinite_state", "absurd_state"} for e in rep.errors.values()), rep.errors
     assert re.fullmatch(rf"state\.({'|'.join(STATE_NAMES)}) = (nan|inf|-inf) is not finite", rep.errors["ValueError"]["example"])
     # 300 cycles at 50 Hz with frames at 10 Hz: 60 depth frames integrated, 4 of them dropped
