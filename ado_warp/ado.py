@@ -3,10 +3,12 @@ driving through every model, competence learning and the per-cycle model choice.
 
 :class:`ReactiveADO` is a :class:`ado_warp.stack.ModelChooser` with two calls per control cycle:
 
-* :meth:`ReactiveADO.choose`, on the cycle's critical path (before the MPPI cycle): select
+* :meth:`ReactiveADO.choose`, on the cycle's critical path (before the MPPI cycle): picks up the
+  model selected at the end of the previous cycle's ``after_cycle``
   (:meth:`~ado_warp.orchestrator.Orchestrator.select`: J = alpha E + beta V + gamma C, argmin,
-  tie, hysteresis, overrun and exclusion rules). Host arithmetic only: no device work and no
-  synchronisation.
+  tie, hysteresis, overrun and exclusion rules, host arithmetic only); its inputs (competence,
+  latencies, exclusions from failed replays, the terrain ahead of the last nominal) do not
+  change between the two calls, so the choice is the same as if it were made here.
 * :meth:`ReactiveADO.after_cycle`, once the command is out (the stack calls it after the MPPI
   cycle and the history append): fold in the replay errors that have come back
   (:meth:`~ado_warp.orchestrator.Orchestrator.update`), then the **counterfactual replay** of
@@ -21,7 +23,7 @@ driving through every model, competence learning and the per-cycle model choice.
   first) update its competence; windows that do not fit or read a flagged record are NaN there
   (skipped and counted). A model whose replay raises, or returns non-finite states for a valid
   window, is logged and excluded at the next selection, and its errors are dropped: E and V stay
-  as they were.
+  as they were. Last, the next cycle's model is selected.
 
 **Where the replays run.** On CPU synchronously inside :meth:`~ReactiveADO.after_cycle`. On CUDA
 on a second Warp stream, as captured graphs (one that snapshots the map and gathers the windows,
@@ -39,9 +41,9 @@ after; on CPU its error reaches the selection of cycle c + 2 (40 ms later at 50 
 cycle c + 3 (the errors are read back in the next ``after_cycle``), against windows of 4.5 s.
 
 **Timings** (for the effective inference time, the paper's Table II): :attr:`ReactiveADO.own_time`
-is the critical-path orchestrator work of the cycle [s] (the selection), :attr:`ReactiveADO.launch_time`
-the host work after the command [s] (folding in the errors, due models, window bookkeeping,
-launches) and
+is the critical-path orchestrator work of the cycle [s] (picking up the selection),
+:attr:`ReactiveADO.launch_time` the host work after the command [s] (folding in the errors, due
+models, window bookkeeping, launches, the next selection) and
 :attr:`ReactiveADO.replay_time` the counterfactual compute [s] (CPU: the replays' wall time; CUDA:
 the GPU time of the last batch collected, from timing events).
 
@@ -177,7 +179,8 @@ class ReactiveADO:
         self._at_select = (self._no_scores, np.full((m, orchestrator.clusters), math.nan),
                            np.full((m, orchestrator.clusters), math.nan), self._no_scores, None)
         self._p_seen = None
-        self._selected = False
+        self._next: tuple | None = None  # the next cycle's (model, reason, what the selection saw)
+        self._current: str | None = None  # the model chosen for this cycle
         if self._async:
             self.stream = wp.Stream(dev)
             self._snapshot = _MapSnapshot(self.terrain)
@@ -332,31 +335,46 @@ class ReactiveADO:
         return out
 
     # ------------------------------------------------------------------------------------------
-    def choose(self, t: float, state) -> str:
-        """Choose the model of this cycle (the competence as of the last :meth:`after_cycle`)."""
-        t0 = time.perf_counter()
-        self.orch.begin_cycle()
+    def _select(self) -> tuple[str, str, tuple]:
+        """One selection: the exclusions from failed replays, J, the rules; with what it saw."""
+        o = self.orch
+        o.begin_cycle()
         for r in self._exclude_next:
-            self.orch.exclude(r.model, r.excluded)
+            o.exclude(r.model, r.excluded)
         self._exclude_next = []
         if self.fixed is not None:
-            name, self.reason = self.fixed, "fixed model"
-            self.orch.active = name
+            name, reason = self.fixed, "fixed model"
+            o.active = name
+            J = self._no_scores
         else:
-            name, self.reason = self.orch.select(self._p_future())
-        self._selected = True  # after_cycle keeps E, V, C as this selection saw them (for snapshot)
+            name, reason = o.select(self._p_future())
+            J = o.last_scores
+        return name, reason, (J, o.E.copy(), o.V.copy(), o.C.copy(), self._p_seen)
+
+    def choose(self, t: float, state) -> str:
+        """The model of this cycle: selected at the end of the last :meth:`after_cycle`, from the
+        competence, latencies and terrain ahead known then (nothing changes them between the two
+        calls), so the cycle's critical path only picks it up; the first cycle selects here."""
+        t0 = time.perf_counter()
+        if self._next is None:
+            self._next = self._select()
+        name, self.reason, self._at_select = self._next
+        self._next = None
+        self._current = name
         self.own_time = time.perf_counter() - t0
         return name
 
     def after_cycle(self, t: float) -> None:
-        """Fold in the replays that have come back, then replay the due models on the history
-        (call once the cycle's command is out; see the module docstring)."""
+        """Fold in the replays that have come back, replay the due models on the history, and
+        select the next cycle's model (call once the cycle's command is out; see the module docstring)."""
         t0 = time.perf_counter()
-        if self._selected:  # before anything is folded in: what the selection of this cycle saw
-            o = self.orch
-            J = self._no_scores if self.fixed is not None else o.last_scores
-            self._at_select = (J, o.E.copy(), o.V.copy(), o.C.copy(), self._p_seen)
-            self._selected = False
+        self._replays_after_cycle(t)
+        s0 = time.perf_counter()
+        self._next = self._select()
+        self.launch_time += time.perf_counter() - s0
+
+    def _replays_after_cycle(self, t: float) -> None:
+        t0 = time.perf_counter()
         self.results = self._collect() if self._async else []
         self._exclude_next.extend(r for r in self.results if r.excluded)
         self.launch_time = 0.0
@@ -444,7 +462,7 @@ class ReactiveADO:
             return x if math.isfinite(x) else None
 
         out = {
-            "active": self.orch.active,
+            "active": self._current,
             "reason": self.reason,
             "J": {n: f(J[i]) for i, n in enumerate(names)},
             "E": {n: f(E[i, -1]) for i, n in enumerate(names)},

@@ -26,9 +26,10 @@ applied over the cycle, the index of the model that ran and the planner latency 
 context). A cycle's record is appended during the next cycle (or by :meth:`ControlStack.flush`),
 because only then is the applied command known: a driver that applies the command late (compute
 latency) reports what the car got with :meth:`ControlStack.set_applied`; otherwise the returned
-command counts as applied from the cycle time on. The next cycle stages the record on the host
-(:meth:`ado_warp.history.History.stage`) and its planner graph appends it on the device
-(the history's append is the planner's ``pre_cycle`` work): no launch or copy of its own.
+command counts as applied from the cycle time on. The record is staged on the host
+(:meth:`ado_warp.history.History.stage`) by ``set_applied``, between cycles, or else at the next
+cycle's start, and the next planner graph appends it on the device (the history's append is the
+planner's ``pre_cycle`` work): no launch or copy of its own.
 
 **Critical path.** The command's latency is the record staging, the map update, the chooser's
 ``choose`` and the MPPI cycle (:attr:`StackOutput.latency` is the planner's part,
@@ -237,6 +238,8 @@ class ControlStack:
         self._next_frame = 0.0
         self._pending: dict | None = None
         self._unlaunched = False  # a staged record whose planner cycle has not run yet
+        self._steps = 0  # steps started
+        self._staged_step = 0  # the step count when the last record was staged
         p = self.planner
         # the warm start, noise counter and temperature a cycle starts from (restored for a rerun)
         self._saved = [(a, wp.empty_like(a)) for a in (p.nominal, p.seed, p.temperature)]
@@ -261,24 +264,29 @@ class ControlStack:
         if self._pending is None:
             raise RuntimeError("set_applied: no cycle has run since the last record")
         self._pending["command"] = np.asarray(command, dtype=np.float64).reshape(-1).copy()
+        self._stage_pending()  # the record is complete: staged now, between cycles
 
     def flush(self) -> None:
         """Append the last cycle's record to :attr:`history` now (done by the next :meth:`step`)."""
-        if self._pending is not None:
-            p, self._pending = self._pending, None
-            self.history.append(p["t"], p["state"], p["command"], p["model"], p["latency_ms"])
+        self._stage_pending()
+        self._launch_staged()
 
-    def _stage_pending(self) -> None:
-        """Stage the last cycle's record; this cycle's planner graph appends it on the device."""
-        if self._unlaunched:  # a cycle stopped before its planner ran: append its record first
+    def _launch_staged(self) -> None:
+        """Append a staged record on the device now (its planner cycle did not run)."""
+        if self._unlaunched:
             self.history.launch_append()
             if self.history.device.is_cuda:  # a CPU launch has finished (and has no stream)
                 wp.synchronize_stream(wp.get_stream(self.history.device))
             self._unlaunched = False
+
+    def _stage_pending(self) -> None:
+        """Stage the last cycle's record (the next planner graph appends it on the device)."""
+        if self._unlaunched and self._staged_step < self._steps - 1:
+            self._launch_staged()  # a cycle stopped before its planner ran: append its record first
         if self._pending is not None:
             p, self._pending = self._pending, None
             self.history.stage(p["t"], p["state"], p["command"], p["model"], p["latency_ms"])
-            self._unlaunched = True
+            self._unlaunched, self._staged_step = True, self._steps
 
     def _semantic_update(self, rgb: RGBFrame) -> None:
         if self.semantics is None:
@@ -331,8 +339,9 @@ class ControlStack:
                 whatever M1's cycle raised is raised too.
         """
         state = check_state(state)  # before the map update: a non-finite pose must not reach recentre
+        self._steps += 1
         h0 = time.perf_counter()
-        self._stage_pending()
+        self._stage_pending()  # nothing to do when the driver reported the applied command (set_applied)
         history_time = time.perf_counter() - h0
         frame = depth_points is not None
         if frame:

@@ -14,10 +14,12 @@ scene's fixed map (no depth frames), after a warm-up drive that fills the histor
 one counterfactual window. ``back-to-back`` runs the cycles one after the other (with ADO the
 replays overlap the next cycles on the GPU: the worst case); ``paced`` starts each cycle 20 ms of
 wall time after the previous one, as on the robot (the untimed wait is pytest-benchmark's setup),
-so the replays run in the gap. ``extra_info`` holds the medians of the stack's parts:
-``planner_ms`` (the MPPI cycle), ``history_ms`` (staging the last record; its device append runs
-in the planner's graph), ``choose_ms`` (the selection) and ``post_ms`` (after the command: folding
-in the returned errors and launching the replays).
+so the replays run in the gap. Each timed call is the cycle plus the driver's ``set_applied``
+(which stages the record between cycles). ``extra_info`` holds the medians of the stack's parts:
+``planner_ms`` (the MPPI cycle), ``history_ms`` (staging at the cycle's start: nothing left once
+``set_applied`` staged it; its device append runs in the planner's graph), ``choose_ms`` (picking
+up the selection) and ``post_ms`` (after the command: folding in the returned errors, launching
+the replays, selecting the next model).
 """
 
 import time
@@ -52,6 +54,7 @@ class _Drive:
 
     def __call__(self):
         out = self.stack.step(self.t, self.x)
+        self.stack.set_applied(out.command)  # as the simulator's driver: the record is staged between cycles
         self.t += self.dt
         self.x[X] += self.dt
         self.outputs.append(out)
