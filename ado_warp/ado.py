@@ -367,7 +367,6 @@ class ReactiveADO:
     def after_cycle(self, t: float) -> None:
         """Fold in the replays that have come back, replay the due models on the history, and
         select the next cycle's model (call once the cycle's command is out; see the module docstring)."""
-        t0 = time.perf_counter()
         self._replays_after_cycle(t)
         s0 = time.perf_counter()
         self._next = self._select()
