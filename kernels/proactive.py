@@ -34,21 +34,26 @@ FLAG_NO_XI = wp.constant(16)
 
 
 @wp.func
-def context_at(
+def context_into(
     meta: MapMeta,
     features: wp.array3d(dtype=wp.float32),
     responsibilities: wp.array3d(dtype=wp.float32),
     x: float,
     y: float,
     radius: int,
-    k: int,
-) -> wp.vec2:
-    """(sum of P(k | xi), known cells) over the cells within ``radius`` cells of world (x, y)."""
+    out: wp.array2d(dtype=wp.float32),
+    row: int,
+) -> float:
+    """out[row, k] = mean P(k | xi) over the known cells within ``radius`` cells of world (x, y),
+    k < K (the responsibilities' layer count), in one pass over the disc; returns the number of
+    known cells (0: unknown ground, out[row] untouched)."""
+    k_n = responsibilities.shape[0]
     c = cell_index(meta, x, y)
-    acc = float(0.0)
     n = float(0.0)
     if c[0] < 0:
-        return wp.vec2(0.0, 0.0)
+        return n
+    for k in range(k_n):
+        out[row, k] = 0.0
     r2 = radius * radius
     for dy in range(-radius, radius + 1):
         iy = c[1] + dy
@@ -59,9 +64,13 @@ def context_at(
             if ix < 0 or ix >= meta.nx or dx * dx + dy * dy > r2:
                 continue
             if wp.isfinite(features[0, iy, ix]):
-                acc += responsibilities[k, iy, ix]
                 n += 1.0
-    return wp.vec2(acc, n)
+                for k in range(k_n):
+                    out[row, k] = out[row, k] + responsibilities[k, iy, ix]
+    if n > 0.0:
+        for k in range(k_n):
+            out[row, k] = out[row, k] / n
+    return n
 
 
 @wp.kernel
@@ -84,16 +93,11 @@ def record_context_kernel(
         return
     cap = state.shape[0]
     slot = (ring[0] - 1 + cap) % cap
-    x = state[slot, X]
-    y = state[slot, Y]
-    k_n = xi_out.shape[1]
-    n = context_at(meta[0], features, responsibilities, x, y, radius, 0)[1]
+    n = context_into(meta[0], features, responsibilities, state[slot, X], state[slot, Y], radius, xi_out, slot)
     if n > 0.0:
-        for k in range(k_n):
-            xi_out[slot, k] = context_at(meta[0], features, responsibilities, x, y, radius, k)[0] / n
         flag_out[slot] = flag_out[slot] & ~FLAG_NO_XI
     else:
-        for k in range(k_n):
+        for k in range(xi_out.shape[1]):
             xi_out[slot, k] = wp.nan
         flag_out[slot] = flag_out[slot] | FLAG_NO_XI
 
@@ -114,18 +118,12 @@ def future_steps_kernel(
     ``radius`` cells of the step's position, step_out[j, K] = 1 if any cell there is known, else 0."""
     j = wp.tid()
     k_n = step_out.shape[1] - 1
-    x = states[0, j, X]
-    y = states[0, j, Y]
-    n = context_at(meta[0], features, responsibilities, x, y, radius, 0)[1]
-    for k in range(k_n):
-        v = float(0.0)
-        if n > 0.0:
-            v = context_at(meta[0], features, responsibilities, x, y, radius, k)[0] / n
-        step_out[j, k] = v
+    n = context_into(meta[0], features, responsibilities, states[0, j, X], states[0, j, Y], radius, step_out, j)
     if n > 0.0:
         step_out[j, k_n] = 1.0
     else:
-        step_out[j, k_n] = 0.0
+        for k in range(k_n + 1):
+            step_out[j, k] = 0.0
 
 
 @wp.kernel
