@@ -369,7 +369,7 @@ def run_sim(
                         layers = semantic_layers(terrain)
                         log.log_grid(t, layers, tuple(terrain.origin), terrain.resolution, topic="/map/semantics",
                                      fields=tuple(layers))
-                        seen.add(terrain)
+                        seen.add(terrain, layers)
                     next_map_log += MAP_LOG_PERIOD
                 if lat > 0.0:
                     world.step(held, lat)
@@ -488,12 +488,13 @@ class SeenClusters:
         self.course = course
         self.clusters = np.full(course.labels.shape, -1, np.int64)
 
-    def add(self, terrain) -> None:
-        """Fold in the map's current semantic layers (host copies: call at the log rate)."""
-        known = np.isfinite(terrain.features.numpy()[0])
+    def add(self, terrain, layers: dict[str, np.ndarray]) -> None:
+        """Fold in the map's current semantic layers (:func:`semantic_layers` of ``terrain``)."""
+        known = np.isfinite(layers["xi0"])
         if not known.any():
             return
-        best = np.argmax(terrain.responsibilities.numpy(), axis=0)
+        k = terrain.responsibilities.shape[0]
+        best = np.argmax(np.stack([np.where(known, layers[f"p{c}"], 0.0) for c in range(k)]), axis=0)
         iy, ix = np.nonzero(known)
         c = self.course
         cx = np.rint((terrain.origin[0] + ix * terrain.resolution - c.origin[0]) / c.resolution).astype(np.int64)
