@@ -367,24 +367,21 @@ class ReactiveADO:
     def after_cycle(self, t: float) -> None:
         """Fold in the replays that have come back, replay the due models on the history, and
         select the next cycle's model (call once the cycle's command is out; see the module docstring)."""
-        self._replays_after_cycle(t)
-        s0 = time.perf_counter()
-        self._next = self._select()
-        self.launch_time += time.perf_counter() - s0
-
-    def _replays_after_cycle(self, t: float) -> None:
         t0 = time.perf_counter()
+        sync = self._replays_after_cycle(t)
+        self._next = self._select()
+        self.launch_time = time.perf_counter() - t0 - sync
+
+    def _replays_after_cycle(self, t: float) -> float:
+        """Collect, then replay the due models; returns the wall time of replays run here (CPU) [s]."""
         self.results = self._collect() if self._async else []
         self._exclude_next.extend(r for r in self.results if r.excluded)
-        self.launch_time = 0.0
         h = self.stack.history
         if h.size < 2 or h.last_time - h.first_time < self.n_steps * self.dt - TIME_TOL:
-            self.launch_time = time.perf_counter() - t0
-            return  # no window fits the history yet: nothing to replay, and no model booked as evaluated
+            return 0.0  # no window fits the history yet: nothing to replay, and no model booked as evaluated
         if self._async and self._inflight:
             self.deferred += 1  # the last batch is still running: its models stay due
-            self.launch_time = time.perf_counter() - t0
-            return
+            return 0.0
         active = self.orch.active if self.fixed is None else self.fixed
         if self.fixed is not None:
             due = [self.fixed]
@@ -396,20 +393,19 @@ class ReactiveADO:
         starts = self._latest_starts()
         jobs = [(name, self._new_rows(name, starts)) for name in due]
         jobs = [(name, rows) for name, rows in jobs if rows > 0]
-        if jobs:
-            self.launches += 1
-            for name, _ in jobs:
-                self.replays[name] += 1
-            if self._async:
-                self._launch(jobs, active)
-            else:
-                r0 = time.perf_counter()
-                self.results = self._run_sync(jobs, active)
-                self._exclude_next.extend(r for r in self.results if r.excluded)
-                self.replay_time = time.perf_counter() - r0
-                self.launch_time = r0 - t0
-                return
-        self.launch_time = time.perf_counter() - t0
+        if not jobs:
+            return 0.0
+        self.launches += 1
+        for name, _ in jobs:
+            self.replays[name] += 1
+        if self._async:
+            self._launch(jobs, active)
+            return 0.0
+        r0 = time.perf_counter()
+        self.results = self._run_sync(jobs, active)
+        self._exclude_next.extend(r for r in self.results if r.excluded)
+        self.replay_time = time.perf_counter() - r0
+        return self.replay_time
 
     def _run_sync(self, jobs, active) -> list[ReplayResult]:
         self._gather()
