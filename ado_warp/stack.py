@@ -317,10 +317,14 @@ class ControlStack:
                                      f"global path): its command {res.command} would be meaningless")
         return res, stats
 
-    def step(self, t: float, state, depth_points=None, rgb=None) -> StackOutput:
+    def step(self, t: float, state, depth_points=None, rgb=None, on_command=None) -> StackOutput:
         """One cycle at time ``t`` [s] from ``state`` (NX,), with the depth frame's world points
         (N, 3) [m] when one is due (:meth:`camera_due`), else None; with a semantic map, ``rgb``
         is the same frame's :class:`RGBFrame` (or None).
+
+        ``on_command(command)`` (optional) is called with the (2,) command as soon as it is ready,
+        before the chooser's ``after_cycle`` (the orchestrator's replays): an onboard process
+        publishes there, so that the counterfactual work never delays the command.
 
         A colour frame the semantic pipeline cannot use (non-finite features) is logged and
         skipped (counted in :attr:`semantic_failures`): the cells it would have reached stay as
@@ -391,6 +395,8 @@ class ControlStack:
         q0 = time.perf_counter()  # the command is ready: what follows is off the critical path
         self._pending = {"t": float(t), "state": state.copy(), "command": res.command.copy(),
                          "model": self.model_index(self.planner.active), "latency_ms": res.latency * 1e3}
+        if on_command is not None:
+            on_command(res.command.copy())
         after = getattr(self.chooser, "after_cycle", None)
         if after is not None:
             after(float(t))

@@ -7,7 +7,11 @@ H = 30, M1 in control on a rough map:
 * ``stack``: the control stack with a fixed model (history append, model choice, the cycle);
 * ``ado``: the stack with reactive ADO choosing every cycle (history, the selection) and the
   counterfactual replays of M1, M2, M3 (M1 every cycle, the others at ``ado.inactive_rate_hz``;
-  on CUDA on a second stream, so the control cycle does not wait for them).
+  on CUDA on a second stream, so the control cycle does not wait for them);
+* ``proactive``: as ``ado`` with proactive ADO over the shipped calibration's K clusters, every map
+  cell seen (random responsibilities): each cycle adds the context of its record and the clusters
+  along the nominal (two kernels in the planner's graph) and Eq. 3 over K + 1 clusters. Its
+  ``planner_ms`` and ``choose_ms`` beside ``ado``'s are the per-cycle cost of the proactive score.
 
 Each timed call is one cycle 20 ms of robot time after the last, the car moving at 1 m/s over the
 scene's fixed map (no depth frames), after a warm-up drive that fills the history with more than
@@ -27,10 +31,12 @@ import time
 import numpy as np
 import pytest
 
-from ado_warp.ado import ReactiveADO
+from ado_warp.ado import ProactiveADO, ReactiveADO
 from ado_warp.config import replace_in
 from ado_warp.models import make_model
 from ado_warp.orchestrator import Orchestrator
+from ado_warp.semantics import SemanticCalibration, SemanticMap, encoder_for
+from ado_warp.sim import DEFAULT_SEMANTICS
 from ado_warp.stack import ControlStack
 from ado_warp.state import VX, X
 
@@ -69,20 +75,31 @@ class _Drive:
 
 
 @pytest.mark.parametrize("paced", [False, True], ids=["back-to-back", "paced"])
-@pytest.mark.parametrize("scenario", ["planner", "stack", "ado"])
+@pytest.mark.parametrize("scenario", ["planner", "stack", "ado", "proactive"])
 def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario, paced):
-    if device == "cpu" and (scenario == "ado" or paced):
+    ado = scenario in ("ado", "proactive")
+    if device == "cpu" and (ado or paced):
         pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
-    cfg, terrain, _, x0 = make_scene(device)
+    smap = None
+    if scenario == "proactive":
+        cal = SemanticCalibration.load(DEFAULT_SEMANTICS)
+        smap = SemanticMap(cal, encoder_for(cal), device=device)
+    k = smap.calibration.n_clusters if smap is not None else 1
+    cfg, terrain, _, x0 = make_scene(device, n_clusters=k)
+    if smap is not None:  # every cell seen, with random responsibilities: the kernels read them all
+        rng = np.random.default_rng(1)
+        terrain.features.assign(rng.normal(size=terrain.features.shape).astype(np.float32))
+        p = rng.dirichlet(np.ones(k), size=terrain.responsibilities.shape[1:]).transpose(2, 0, 1)
+        terrain.responsibilities.assign(np.ascontiguousarray(p, np.float32))
     cfg = replace_in(cfg, "ado", gamma=1e3)  # J is dominated by C: M1 stays in control
-    ado = scenario.startswith("ado")
     names = ["m1", "m2", "m3"] if ado else ["m1"]
     models = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names]
     # the scene's map stays put (no depth frames, no recentring): the timing is the cycle's alone
-    stack = ControlStack(cfg, models, terrain, route=np.array([[0.0, 0.0], [60.0, 0.0]]))
+    stack = ControlStack(cfg, models, terrain, route=np.array([[0.0, 0.0], [60.0, 0.0]]), semantics=smap)
     if ado:
-        orch = Orchestrator(names, replace_in(cfg, "ado", latency_profile="orin_nx").ado)
-        stack.chooser = ReactiveADO(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names])
+        orch = Orchestrator(names, replace_in(cfg, "ado", latency_profile="orin_nx").ado, clusters=k + 1 if smap else 1)
+        chooser = ProactiveADO if smap is not None else ReactiveADO
+        stack.chooser = chooser(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names])
     drive = _Drive(stack, x0, cfg.mppi.rate_hz)
     for _ in range(WARMUP_CYCLES if ado else 20):
         drive()

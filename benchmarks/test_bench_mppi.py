@@ -19,10 +19,10 @@ from .conftest import H_FULL, K_FULL, device_info
 
 
 
-def make_scene(device, K=K_FULL, H=H_FULL, seed=0):
+def make_scene(device, K=K_FULL, H=H_FULL, seed=0, n_clusters=1):
     """A rough random map (smooth bumps, 0.3 m relief) and random controls."""
     cfg = make_config(mppi={"samples": K, "horizon": H})
-    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=n_clusters, device=device)
     rng = np.random.default_rng(seed)
     f = rng.normal(size=(4, 2)) * 2.0
     terrain.fill_from(lambda X, Y: 0.15 * np.sin(f[0, 0] * X + f[0, 1] * Y) + 0.15 * np.cos(f[1, 0] * X - f[1, 1] * Y))

@@ -150,3 +150,23 @@ def test_stack_refuses_no_models_and_duplicate_names():
     m = M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu")
     with pytest.raises(ValueError, match=r"distinct.*\['m1', 'm1'\]"):
         ControlStack(cfg, [m, m], terrain, route=route)
+
+
+def test_the_command_is_published_before_the_choosers_after_cycle_work():
+    """on_command gets the cycle's command before after_cycle (the replays) runs: an onboard
+    process publishes it there, so the counterfactual work never delays the car."""
+    cfg = _cfg()
+    events = []
+
+    class Slow(FixedModel):
+        def after_cycle(self, t):
+            events.append(("after_cycle", t))
+
+    terrain = TerrainMap(cfg.map, cfg.vehicle, device="cpu")
+    stack = ControlStack(cfg, [M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu")], terrain,
+                         route=np.array([(0.0, 0.0), GOAL]), known_heights=_flat, chooser=Slow("m1"))
+    published = []
+    for c in range(2):
+        out = stack.step(0.15 * c, np.zeros(NX), on_command=lambda u: (published.append(u), events.append(("command", None))))
+        assert np.array_equal(published[-1], out.command)
+    assert events == [("command", None), ("after_cycle", 0.0), ("command", None), ("after_cycle", 0.15)]
