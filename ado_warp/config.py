@@ -200,6 +200,10 @@ class AdoConfig:
     cluster_prior: float = _f(20.0, 0.0, 1e6, "windows", "proactive: a cluster's E and V are shrunk towards the "
                               "all-terrain competence with this many windows' weight (20 = 1 / eta, the EMA's "
                               "memory; 0 = the paper's Eq. 3 as written)")
+    cluster_eta: float = _f(0.002, 0.0, 1.0, "", "proactive: learning rate of the terrain clusters' E and V "
+                            "(the competence map): their weighted running mean until 1 / cluster_eta windows' "
+                            "weight, then an EMA at this rate (0.002: the last ~10 s of a cluster's windows at "
+                            "50 Hz, against eta's 0.4 s); 0 = eta for every column, the paper's single rate")
     initial_error: float = _f(0.0, 0.0, 1e6, "m+rad", "E of every model and cluster before any evidence")
     initial_variance: float = _f(0.0, 0.0, 1e6, "(m+rad)^2", "V of every model and cluster before any evidence")
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -329,45 +330,68 @@ orchestrator has rough ground left to drive on once it has switched; the flat gr
 past the rough section again."""
 
 
-def transition_course(seed: int = 0, *, length: float = 20.0, width: float = 3.0, resolution: float = 0.05) -> Course:
+def transition_course(
+    seed: int = 0,
+    *,
+    length: float = 20.0,
+    width: float = 3.0,
+    resolution: float = 0.05,
+    sections: Sequence[tuple[float, float]] = (TRANSITION_SECTIONS,),
+    relief: float = 0.25,
+    max_slope_deg: float = 15.0,
+) -> Course:
     """Flat concrete, then a rough section (sand dunes strewn with rocks), then flat concrete again.
 
     The course for model switching (paper Sec. VI-C, Fig. 5): a strip along +x of ``length`` x
-    ``width`` m. For x < 4 m and x >= 10 m (:data:`TRANSITION_SECTIONS`) the ground is flat
-    concrete; in between it is sand on smooth relief of at most 0.25 m span and 15 deg slope, strewn
-    with small drivable rocks (:data:`ROCK_SMALL_HEIGHT`, no large ones; their cells are rock), so
-    the route along the centre line crosses slip, sinkage and bumps that a kinematic model cannot
-    predict. The relief fades in and out over 0.3 m at the boundaries so
-    the sections join without a step. Start at (0.5, width / 2) facing +x, goal at
-    (length - 0.5, width / 2); ``meta["route"]`` is the centre line and ``meta["sections"]`` the
-    boundaries.
+    ``width`` m. Outside the rough ``sections`` (default one, :data:`TRANSITION_SECTIONS`: x in
+    [4, 10) m) the ground is flat concrete; inside them it is sand on smooth relief of at most
+    ``relief`` m span and ``max_slope_deg`` slope, strewn with small drivable rocks
+    (:data:`ROCK_SMALL_HEIGHT`, no large ones; their cells are rock), so the route along the centre
+    line crosses slip, sinkage and bumps that a kinematic model cannot predict. The relief fades
+    in and out over 0.3 m at the boundaries so the sections join without a step. Start at (0.5,
+    width / 2) facing +x, goal at (length - 0.5, width / 2); ``meta["route"]`` is the centre line
+    and ``meta["sections"]`` the boundaries, in order (x0, x1 of each section).
 
     Args:
         seed: random seed of the relief and rocks.
-        length: course length along x [m], at least 12 (2 m of flat ground after the rough section).
+        length: course length along x [m]: at least 2 m past the last section.
         width: course width along y [m], at least 2.
         resolution: cell side [m].
+        sections: the rough sections' (start, end) x [m], in order, not overlapping, at least
+            1 m from the start.
+        relief: height span of the rough relief [m], in (0, 1].
+        max_slope_deg: steepest slope of the relief [deg], in (0, 30].
     """
-    if not (np.isfinite(length) and length >= 12.0) or not (np.isfinite(width) and width >= 2.0):
-        raise ValueError(f"length = {length!r}, width = {width!r}: need at least 12 m and 2 m")
+    bounds = [(float(a), float(b)) for a, b in sections]
+    last = max((b for _, b in bounds), default=0.0)
+    if not (np.isfinite(length) and length >= last + 2.0) or not (np.isfinite(width) and width >= 2.0):
+        raise ValueError(f"length = {length!r}, width = {width!r}: need at least {last + 2.0:g} m "
+                         f"(2 m past the last rough section) and 2 m")
+    if not bounds or any(not (1.0 <= a < b) for a, b in bounds) or any(b0 > a1 for (_, b0), (a1, _) in zip(bounds, bounds[1:])):
+        raise ValueError(f"sections = {bounds!r}: need one or more (start, end) in order, 1 m <= start < end, "
+                         f"not overlapping")
+    if not (np.isfinite(relief) and 0.0 < relief <= 1.0) or not (np.isfinite(max_slope_deg) and 0.0 < max_slope_deg <= 30.0):
+        raise ValueError(f"relief = {relief!r} m must lie in (0, 1] and max_slope_deg = {max_slope_deg!r} in (0, 30]")
     nx = int(round(length / resolution)) + 1
     ny = int(round(width / resolution)) + 1
     xs = np.arange(nx) * resolution
     ys = np.arange(ny) * resolution
     X, Y = np.meshgrid(xs, ys)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 7411]))
-    x0, x1 = TRANSITION_SECTIONS
-    fade = np.clip(np.minimum(X - x0, x1 - X) / 0.3, 0.0, 1.0)
+    fade = np.zeros_like(X)
+    rough = np.zeros(X.shape, bool)
+    for x0, x1 in bounds:
+        fade = np.maximum(fade, np.clip(np.minimum(X - x0, x1 - X) / 0.3, 0.0, 1.0))
+        rough |= (X >= x0) & (X < x1)
     n = max(nx, ny)
     noise = _smooth_noise(rng, n, rng.uniform(0.5, 0.8) / resolution)[:ny, :nx]
     noise = (noise - noise.min()) / max(float(np.ptp(noise)), 1e-9)
-    relief = 0.25 * noise
-    gy, gx = np.gradient(relief, resolution)
+    relief_h = relief * noise
+    gy, gx = np.gradient(relief_h, resolution)
     steepest = float(np.degrees(np.arctan(np.hypot(gx, gy).max())))
-    if steepest > 15.0:
-        relief *= math.tan(math.radians(15.0)) / math.tan(math.radians(steepest))
-    rough = (X >= x0) & (X < x1)
-    heights = relief * fade
+    if steepest > max_slope_deg:
+        relief_h *= math.tan(math.radians(max_slope_deg)) / math.tan(math.radians(steepest))
+    heights = relief_h * fade
     # small rocks only, with the rock-garden generator's heights and density
     small = np.zeros_like(X)
     cells = np.flatnonzero(rough)
@@ -382,8 +406,8 @@ def transition_course(seed: int = 0, *, length: float = 20.0, width: float = 3.0
     labels = np.where(rough, SAND, CONCRETE).astype(np.int32)
     labels[rough & (small > 0.01)] = ROCK
     start, goal = (0.5, (ny - 1) * resolution / 2, 0.0), ((nx - 1) * resolution - 0.5, (ny - 1) * resolution / 2)
-    meta = {"generator": "transition_course", "seed": int(seed), "sections": [x0, x1], "rocks": k,
-            "relief": float(np.ptp(relief)), "route": [list(start[:2]), list(goal)]}
+    meta = {"generator": "transition_course", "seed": int(seed), "sections": [v for ab in bounds for v in ab], "rocks": k,
+            "relief": float(np.ptp(relief_h)), "route": [list(start[:2]), list(goal)]}
     return Course("transition", heights.astype(np.float32), labels, resolution, (0.0, 0.0), start, goal, meta=meta)
 
 

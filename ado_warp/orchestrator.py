@@ -11,6 +11,16 @@ g = eta p_k (Eqs. 1-2 and their Sec. IV-B form)::
     E_{i,k} <- (1 - g) E_{i,k} + g e
     V_{i,k} <- (1 - g) V_{i,k} + g (e - E_{i,k})^2      # E_{i,k} already updated (Eqs. 1, 2 in order)
 
+For the terrain clusters of the proactive form (K > 1: every column but the last, which is the
+competence over all terrain) the rate is ``ado.cluster_eta`` = eta_map instead, with a warm-up:
+g = p_k max(eta_map, 1 / W_k), W_k the cluster's evidence including this window, i.e. the
+weighted running mean of its windows until W_k reaches 1 / eta_map, then an EMA. The all-terrain
+column tracks the recent windows (eta: about 20 windows, 0.4 s at the control rate), as the
+reactive score needs; a terrain cluster's entry is the map's knowledge of that terrain, which
+must outlast the last few windows that started on it (consecutive windows overlap in all but
+one cycle of their 4.5 s: an EMA at eta would hold the last 0.4 s of them, e.g. only the windows
+that left a rough patch onto flat ground). eta_map = 0 gives every column eta (the paper's form).
+
 Without responsibilities every cluster gets p_k = 1. A non-finite error (a model that diverged,
 an invalid window) or a window whose responsibilities are not finite changes nothing; it is
 counted in :attr:`Orchestrator.skipped`.
@@ -233,11 +243,15 @@ class Orchestrator:
             return 0
         # Eqs. 1-2 window by window in Python floats (a few windows of an M x K table: faster than
         # NumPy's per-call overhead); g = eta P(k | xi) clipped to [0, 1] keeps E a convex combination
-        eta = self.cfg.eta
+        eta, map_eta = self.cfg.eta, self.cfg.cluster_eta
         for c in range(k):
             mean, var, ev = float(self.E[i, c]), float(self.V[i, c]), float(self.evidence[i, c])
+            terrain = map_eta > 0.0 and c < k - 1  # a terrain cluster of the competence map (not all terrain)
             for ew, pw in zip(e_ok, p_ok):
-                g = min(eta * pw[c], 1.0)
+                if terrain:  # the weighted running mean until 1 / map_eta windows' weight, then an EMA
+                    g = min(pw[c] * max(map_eta, 1.0 / (ev + pw[c])), 1.0) if ev + pw[c] > 0.0 else 0.0
+                else:
+                    g = min(eta * pw[c], 1.0)
                 mean += g * (ew - mean)  # Eq. 1: (1 - g) E + g e
                 d = ew - mean
                 var = (1.0 - g) * var + g * d * d  # Eq. 2 with E after Eq. 1

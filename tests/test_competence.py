@@ -192,8 +192,10 @@ def test_discounted_errors_rejects_bad_arrays(device):
 
 def _orch(m, k, eta=0.1, mean=None, var=None, weight=None, **ado):
     names = [f"m{i + 1}" for i in range(m)]
-    # the Eq. 3 arithmetic as the paper writes it (no shrinkage of thin clusters towards the last column)
-    o = Orchestrator(names, dataclasses.replace(AdoConfig(), eta=eta, **{"cluster_prior": 0.0, **ado}), clusters=k)
+    # the arithmetic as the paper writes it: one rate eta for every column (cluster_eta = 0), no
+    # shrinkage of thin clusters towards the last column (cluster_prior = 0)
+    o = Orchestrator(names, dataclasses.replace(AdoConfig(), eta=eta, **{"cluster_prior": 0.0, "cluster_eta": 0.0, **ado}),
+                     clusters=k)
     for attr, v in (("E", mean), ("V", var), ("evidence", weight)):
         if v is not None:
             getattr(o, attr)[:] = v
@@ -250,6 +252,33 @@ def test_per_cluster_ema_by_hand():
     np.testing.assert_array_equal(var, [[1.640625, 2.25], [2.25, 2.25]])
     np.testing.assert_array_equal(weight, [[1.5, 0.5], [0.5, 0.5]])  # summed P of the accepted windows
     np.testing.assert_array_equal(skipped, [0, 1])
+
+
+def test_terrain_clusters_learn_at_the_map_rate_by_hand():
+    """K = 3 (two terrain clusters + all terrain), eta = 0.5, cluster_eta = 0.25: the terrain
+    columns take the weighted running mean until their evidence reaches 1 / 0.25 = 4, then an EMA
+    at 0.25; the all-terrain column an EMA at eta."""
+    o = _orch(1, 3, 0.5, cluster_eta=0.25)
+    # e = [2, 4, 6, 8, 10, 12], P = [1, 0] for every window (all terrain: p = 1)
+    # k0: g = max(0.25, 1/W): W = 1, 2, 3, 4 -> g = 1, 1/2, 1/3, 1/4 -> the running mean 2, 3, 4, 5
+    #     W = 5: g = 0.25 -> E = 0.75*5 + 0.25*10 = 6.25;  W = 6: E = 0.75*6.25 + 0.25*12 = 7.6875
+    # k1: P = 0 every window: untouched (E = 0, evidence 0)
+    # k2 (all terrain): g = 0.5: 1, 2.5, 4.25, 6.125, 8.0625, 10.03125
+    o.update("m1", [2.0, 4.0, 6.0, 8.0, 10.0, 12.0], weights=np.array([[1.0, 0.0, 1.0]] * 6))
+    np.testing.assert_allclose(o.E[0], [7.6875, 0.0, 10.03125], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(o.evidence[0], [6.0, 0.0, 6.0])
+    # V of k0 by hand: W=1: E=2, V = 0; W=2: E=3, V = 0.5*0 + 0.5*(4-3)^2 = 0.5;
+    # W=3: E=4, V = (2/3)*0.5 + (1/3)*(6-4)^2 = 1/3 + 4/3 = 5/3; W=4: E=5, V = 0.75*5/3 + 0.25*9 = 1.25 + 2.25 = 3.5
+    # W=5: E=6.25, V = 0.75*3.5 + 0.25*(10-6.25)^2 = 2.625 + 3.515625 = 6.140625
+    # W=6: E=7.6875, V = 0.75*6.140625 + 0.25*(12-7.6875)^2 = 4.60546875 + 4.6494140625 = 9.2548828125
+    assert abs(o.V[0, 0] - 9.2548828125) < 1e-12
+    # a half-weighted window on a fresh cluster: W = 0.5, g = 0.5 * max(0.25, 1/0.5) = 1 -> E = e
+    o.update("m1", [3.0], weights=np.array([[0.0, 0.5, 1.0]]))
+    assert o.E[0, 1] == 3.0 and o.evidence[0, 1] == 0.5
+    # the reactive form (K = 1) keeps eta whatever cluster_eta is: its only column is all terrain
+    r = _orch(1, 1, 0.5, cluster_eta=0.25)
+    r.update("m1", [2.0, 4.0])
+    assert r.E[0, 0] == 0.5 * (0.5 * 2.0) + 0.5 * 4.0
 
 
 def test_ema_matches_the_sequential_reference(rng):

@@ -662,3 +662,23 @@ def test_transition_course_is_flat_then_rough_then_flat():
     assert c.heights[:, rough].max() > 0.05 and c.heights.max() <= 0.25 + 0.06 + 1e-6  # relief + a small rock
     assert c.start[0] < x0 < x1 < c.goal[0] and c.meta["sections"] == [x0, x1]
     assert load_course("transition", seed=3).heights.tobytes() == c.heights.tobytes()  # by name, same seed
+
+
+def test_transition_course_with_several_rough_sections_and_its_relief():
+    from ado_warp.courses import transition_course
+
+    c = transition_course(seed=1, length=26.0, sections=((4.0, 8.0), (12.0, 18.0)), relief=0.1, max_slope_deg=10.0)
+    x = c.origin[0] + np.arange(c.heights.shape[1]) * c.resolution
+    inside = ((x >= 4.0) & (x < 8.0)) | ((x >= 12.0) & (x < 18.0))
+    assert np.all(c.heights[:, ~inside] == 0.0) and np.all(c.labels[:, ~inside] == 0)  # concrete between and after
+    for a, b in ((4.0, 8.0), (12.0, 18.0)):
+        part = c.labels[:, (x >= a) & (x < b)]
+        assert np.mean(part == 3) > 0.5  # sand in each section
+    # relief span 0.1 m (+ a small rock of at most 6 cm) and slopes of the relief at most 10 deg
+    assert c.meta["relief"] <= 0.1 + 1e-6 and c.heights.max() <= 0.1 + 0.06 + 1e-6
+    assert c.meta["sections"] == [4.0, 8.0, 12.0, 18.0] and c.goal[0] == pytest.approx(25.5)
+    for bad, match in (({"sections": ((4.0, 8.0), (7.0, 9.0))}, "not overlapping"), ({"sections": ()}, "one or more"),
+                       ({"sections": ((4.0, 30.0),)}, "2 m past the last"), ({"relief": 0.0}, r"relief = 0.0 m"),
+                       ({"max_slope_deg": 45.0}, r"max_slope_deg = 45.0")):
+        with pytest.raises(ValueError, match=match):
+            transition_course(**bad)

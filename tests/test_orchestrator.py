@@ -34,7 +34,7 @@ def test_ema_hand_computed():
 
 
 def test_ema_per_cluster_hand_computed():
-    o = Orchestrator(LIB, cfg(eta=0.5, initial_error=0.2), clusters=2)
+    o = Orchestrator(LIB, cfg(eta=0.5, initial_error=0.2, cluster_eta=0.0), clusters=2)  # the paper's single rate
     o.update("m2", [1.0, 0.0], weights=[[1.0, 0.0], [0.5, 0.5]])
     # cluster 0: w1 g = 0.5 * 1 = 0.5:  E = 0.5 * 0.2 + 0.5 * 1 = 0.6;   V = 0.5 * 0 + 0.5 * (1 - 0.6)^2 = 0.08
     #            w2 g = 0.5 * 0.5 = 0.25: E = 0.75 * 0.6 + 0.25 * 0 = 0.45; V = 0.75 * 0.08 + 0.25 * 0.45^2 = 0.06 + 0.050625 = 0.110625
@@ -53,7 +53,7 @@ def test_ema_per_cluster_hand_computed():
 
 
 def test_non_finite_error_never_changes_e_or_v():
-    o = Orchestrator(LIB, cfg(initial_error=0.3, initial_variance=0.01), clusters=2)
+    o = Orchestrator(LIB, cfg(initial_error=0.3, initial_variance=0.01, cluster_eta=0.0), clusters=2)
     before = o.competence()
     assert o.update("m3", [np.nan, np.inf, -np.inf]) == 0
     assert o.update("m3", [0.5], weights=[[np.nan, 1.0]]) == 0  # responsibilities not finite
