@@ -48,8 +48,8 @@ from ado_warp.terrain_classes import CLASSES, NUM_CLASSES
 if TYPE_CHECKING:
     from ado_warp.semantics import Encoder, SemanticCalibration
 
-# ado_warp.semantics (and with it Warp) is imported inside the functions that need it, so that the
-# command line can read this module's defaults without loading Warp
+# ado_warp.semantics and ado_warp.world (and with it Warp) are imported inside the functions that need
+# them, so that the command line can read this module's defaults without loading Warp
 
 __all__ = [
     "DEFAULT_COURSES",

@@ -44,7 +44,8 @@ from ado_warp.models import REGISTRY, make_model
 from ado_warp.orchestrator import LATENCY_PROFILES, MEASURED, Orchestrator
 from ado_warp.plot import plot_run
 from ado_warp.provenance import run_provenance
-from ado_warp.semantics import SemanticCalibration, SemanticMap, encoder_for
+from ado_warp.semantic_map import SemanticMap
+from ado_warp.semantics import SemanticCalibration, encoder_for
 from ado_warp.stack import ControlStack, RGBFrame
 from ado_warp.state import NU, PITCH, ROLL, X, Y
 from ado_warp.terrain import TerrainMap

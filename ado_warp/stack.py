@@ -176,7 +176,7 @@ class ControlStack:
         history_capacity: records of :attr:`history` (default: one counterfactual window
             ``ado.window_steps * mppi.dt``, one inactive-model period and :data:`HISTORY_MARGIN_S`
             at the control rate).
-        semantics: a :class:`ado_warp.semantics.SemanticMap` (proactive ADO): each RGB frame given
+        semantics: a :class:`ado_warp.semantic_map.SemanticMap` (proactive ADO): each RGB frame given
             to :meth:`step` is projected onto the map's semantic layers (``terrain`` must have its
             K cluster layers), every history record gets the context of its cell (``xi_dim`` = K)
             and :attr:`context` the clusters along each new nominal (:mod:`ado_warp.context`).

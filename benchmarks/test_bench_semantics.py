@@ -18,7 +18,8 @@ from ado_warp.config import AdoConfig, MapConfig, VehicleConfig
 from ado_warp.context import TerrainContext
 from ado_warp.history import History
 from ado_warp.orchestrator import Orchestrator
-from ado_warp.semantics import SemanticCalibration, SemanticMap, encoder_for
+from ado_warp.semantic_map import SemanticMap
+from ado_warp.semantics import SemanticCalibration, encoder_for
 from ado_warp.sim import DEFAULT_SEMANTICS
 from ado_warp.state import NX, X
 from ado_warp.terrain import TerrainMap

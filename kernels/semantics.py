@@ -1,7 +1,7 @@
 """Visual-semantic kernels (paper Sec. IV-B, V-A1): PCA of patch features, mixture responsibilities,
 projection of the patches onto the terrain map.
 
-Three stages, one launch each per camera frame (the host side is :class:`ado_warp.semantics.SemanticMap`):
+Three stages, one launch each per camera frame (the host side is :class:`ado_warp.semantic_map.SemanticMap`):
 
 * :func:`pca_transform_kernel`: encoder features f (N, F) of the N image patches to the compact
   visual context ``xi = (f - mean) @ components.T`` (N, 3), as scikit-learn's ``PCA.transform``

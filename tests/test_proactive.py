@@ -157,7 +157,8 @@ def test_proactive_selection_follows_the_terrain_ahead():
 def test_stack_refuses_a_colour_frame_of_the_wrong_size_and_skips_non_finite_features(tmp_path):
     from ado_warp.config import make_config
     from ado_warp.models import M1
-    from ado_warp.semantics import NonFiniteFeatures, OpenCVEncoder, SemanticCalibration, SemanticMap
+    from ado_warp.semantic_map import SemanticMap
+    from ado_warp.semantics import NonFiniteFeatures, OpenCVEncoder, SemanticCalibration
     from ado_warp.stack import ControlStack, RGBFrame
 
     cfg = make_config(mppi={"samples": 16})

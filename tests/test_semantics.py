@@ -14,13 +14,13 @@ from sklearn.mixture import GaussianMixture
 
 from ado_warp.config import MapConfig, SimConfig, VehicleConfig
 from ado_warp.kernels import semantics as sk
+from ado_warp.semantic_map import SemanticMap
 from ado_warp.semantics import (
     FORMAT,
     CalibrationError,
     Encoder,
     OpenCVEncoder,
     SemanticCalibration,
-    SemanticMap,
     TorchEncoder,
     bic_over_k,
     cluster_purity,
@@ -540,7 +540,7 @@ def test_torch_encoder_errors(tmp_path):
 
 
 def test_runtime_path_imports_neither_torch_nor_sklearn():
-    code = ("import sys, ado_warp.semantics, ado_warp.kernels.semantics\n"
+    code = ("import sys, ado_warp.semantics, ado_warp.semantic_map, ado_warp.kernels.semantics\n"
             "print(sorted(m for m in ('torch', 'sklearn') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert json.loads(out.stdout.strip().splitlines()[-1].replace("'", '"')) == []
