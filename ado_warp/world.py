@@ -13,11 +13,13 @@ from collections import deque
 import mujoco
 import numpy as np
 
+from ado_warp.camera import RGBDCamera, add_ray_mesh
+from ado_warp.camera import surface_normals as _surface_normals
 from ado_warp.config import SimConfig, VehicleConfig
 from ado_warp.course import Course
 from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, YAW, X, Y, Z
 from ado_warp.terrain_classes import CLASSES, TYRE_WIDTH, bekker_sinkage, slip_ratio
-from ado_warp.textures import Textures, load_textures, sample_texture, texture_folder
+from ado_warp.textures import Textures
 
 WHEELS = ("fl", "fr", "rl", "rr")
 """Wheel order of every per-wheel array: front-left, front-right, rear-left, rear-right."""
@@ -35,31 +37,12 @@ _STEER_ARMATURE = 2e-3  # kg m^2, servo gear train reflected to the steering axi
 _STEER_TORQUE = 1.5  # N m, servo stall torque (15 kg cm class)
 _CONTACT_SOLREF = (0.005, 1.0)  # s, damping ratio: stiff soft contact (time constant >= 2 timesteps)
 _TERRAIN_GROUP = 0  # geom group of the terrain heightfield (contacts)
-_RAY_GROUP = 3  # geom group of the terrain ray mesh (the only group rays see)
 _CONTACT_EVERY = 5  # physics steps between updates of wheel friction and rolling resistance
 _STUCK_SAMPLE = 0.1  # s, spacing of the position samples behind World.status() "stuck"
 _ESC_INTEGRAL_TIME = 0.25  # s, integral time of the ESC's speed loop (> the 0.12 s wheel-car lag)
 _SINK_RATE = 0.05  # m/s, largest rate of change of a wheel's sinkage (entering / leaving a rut)
 _SLIP_TIME = 0.1  # s, time constant of the slip and soil-load filters (the soil shears and
 # compacts over a few cm of travel; faster filters let sinkage, load and slip ring together)
-_RGB_STREAM = 0x5247  # mixed into sim.seed for the RGB noise generator (apart from the depth one)
-
-SUN_ELEVATION = 55.0
-"""deg, elevation of the sun over the horizon in the RGB camera's shading."""
-SUN_AZIMUTH = 135.0
-"""deg, azimuth of the sun, counter-clockwise from world +x (135: towards -x, +y)."""
-SUN_DIRECTION = np.array(
-    [
-        math.cos(math.radians(SUN_ELEVATION)) * math.cos(math.radians(SUN_AZIMUTH)),
-        math.cos(math.radians(SUN_ELEVATION)) * math.sin(math.radians(SUN_AZIMUTH)),
-        math.sin(math.radians(SUN_ELEVATION)),
-    ]
-)
-"""Unit vector from the ground towards the sun (world frame)."""
-AMBIENT = 0.35
-"""Ambient (sky) share of the light: shade = AMBIENT + (1 - AMBIENT) max(0, n . SUN_DIRECTION)."""
-SKY_RGB = (0.62, 0.74, 0.90)
-"""RGB in [0, 1] of pixels whose ray hits no terrain within ``camera_max_range``."""
 
 
 def _euler_zyx(R: np.ndarray) -> tuple[float, float, float]:
@@ -146,28 +129,13 @@ class World:
     * Physics: MuJoCo, ``sim.timestep``, implicit-fast integrator (motor and damper terms implicit),
       pyramidal friction cones, contact solref (5 ms, critical).
 
-    Sensors: ground-truth pose (:meth:`state`, like the paper's motion capture) and a depth camera
-    (:meth:`depth_image`, :meth:`depth_points`): a pinhole of ``camera_width`` x ``camera_height``
-    pixels and ``camera_fov`` horizontal field of view (square pixels), mounted ``camera_offset_x``
-    ahead of and ``camera_offset_z`` above the body origin, tilted ``camera_pitch`` down, ray-cast
-    against the terrain only (the car's own geoms are in other geom groups). Time-of-flight noise:
-    each valid depth d becomes d + sigma(d) N(0, 1) along its ray, sigma(d) = ``depth_noise_base``
-    + ``depth_noise_quadratic`` d^2 (the quadratic axial-noise form of Fankhauser et al. 2015,
-    "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling"; defaults 1 mm + 1 mm/m^2
-    d^2, 17 mm at the 4 m range limit, the Azure Kinect DK spec's random-error bound of 17 mm
-    std); drawn from a NumPy generator seeded with ``sim.seed`` and restarted by :meth:`reset`.
-
-    Colour (:meth:`rgbd_frame`, :meth:`rgb_image`): the same rays give each pixel the texture of
-    the terrain class at its (noise-free) hit point, the class of the nearest course cell as for
-    the wheels, looked up on that class's tile in world metres (:mod:`ado_warp.textures`:
-    procedural, seeded with ``sim.seed``, or the photos of a Verti-Bench folder ``sim.texture_root``),
-    times a Lambertian shade ``AMBIENT + (1 - AMBIENT) max(0, n . SUN_DIRECTION)`` with n the
-    normal of the hit mesh triangle and a fixed sun (elevation ``SUN_ELEVATION`` = 55 deg, azimuth
-    ``SUN_AZIMUTH`` = 135 deg from +x; flat ground gets 0.35 + 0.65 sin 55 deg = 0.882). Pixels
-    that hit nothing within ``camera_max_range`` show ``SKY_RGB``. Sensor noise: ``sim.rgb_noise``
-    x N(0, 1) added to every channel of every pixel (sky included) before rounding to 8 bits, from
-    a generator of its own (seeded with ``sim.seed`` and a fixed tag, restarted by :meth:`reset`),
-    so the depth noise stream is the same with or without colour frames.
+    Sensors: ground-truth pose (:meth:`state`, like the paper's motion capture) and an RGB-D
+    camera (:mod:`ado_warp.camera`, which documents its geometry, time-of-flight depth noise,
+    texture, shading and colour noise): depth (:meth:`depth_image`, :meth:`depth_points`), colour
+    (:meth:`rgb_image`) or both of the same rays (:meth:`rgbd_frame`), ray-cast against the terrain
+    only, mounted ``camera_offset_x`` ahead of and ``camera_offset_z`` above the body origin,
+    tilted ``camera_pitch`` down. Its depth and colour noise streams (seeded with ``sim.seed``)
+    restart with :meth:`reset`.
 
     Attributes:
         course: the course the world is built on.
@@ -194,7 +162,7 @@ class World:
             )
         self._xml = self._mjcf()
         spec = mujoco.MjSpec.from_string(self._xml)
-        self._add_ray_mesh(spec)
+        add_ray_mesh(spec, course)
         self.model = m = spec.compile()
         h = course.heights.astype(np.float64)
         hmin = float(h.min())
@@ -225,39 +193,15 @@ class World:
         self._duty = 0.0
         self._esc_integral = 0.0
         self._omega_target = 0.0
-        self._rng = np.random.default_rng(int(sim.seed))
-        self._rgb_rng = self._new_rgb_rng()
         self._wheel_load = np.zeros(4)
         self._wheel_labels = np.zeros(4, np.int64)
         self._substep = 0
-        self._ray_group = np.zeros(6, np.uint8)  # camera rays: the terrain mesh only
-        self._ray_group[_RAY_GROUP] = 1
         self._ground_group = np.zeros(6, np.uint8)  # ground_height: the heightfield the wheels touch
         self._ground_group[_TERRAIN_GROUP] = 1
         self._ray_geomid = np.zeros(1, np.int32)
         self._ground_top = float(course.heights.max()) + 1.0
 
-        # camera
-        w, h = int(sim.camera_width), int(sim.camera_height)
-        fx = 0.5 * w / math.tan(math.radians(sim.camera_fov) / 2)
-        self._intrinsics = (fx, fx, (w - 1) / 2.0, (h - 1) / 2.0)
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        rays_cam = np.stack([(u - self._intrinsics[2]) / fx, (v - self._intrinsics[3]) / fx, np.ones_like(u)], axis=-1)
-        self._rays_cam = rays_cam.reshape(-1, 3)  # z = 1: distance along the ray = depth along the axis
-        p = math.radians(sim.camera_pitch)
-        cp, sp = math.cos(p), math.sin(p)
-        # body-from-camera rotation, camera axes x right, y down, z forward (optical axis)
-        self._R_body_cam = np.array([[0.0, -sp, cp], [-1.0, 0.0, 0.0], [0.0, -cp, -sp]])
-        self._t_body_cam = np.array([sim.camera_offset_x, 0.0, sim.camera_offset_z])
-        self._ray_dist = np.zeros(w * h)
-        self._ray_ids = np.zeros(w * h, np.int32)
-        self._cam_shape = (h, w)
-        noise = float(sim.rgb_noise)
-        if not (math.isfinite(noise) and 0.0 <= noise <= 0.5):
-            raise ValueError(f"sim.rgb_noise = {sim.rgb_noise!r} must lie in [0, 0.5] (std in units of full scale)")
-        if sim.texture_root:
-            texture_folder(sim.texture_root)  # a bad folder fails here, the photos load with the first frame
-        self._textures: Textures | None = None
+        self._camera = RGBDCamera(course, sim, m, self.data, self._chassis)
 
         self.reset()
 
@@ -375,36 +319,6 @@ class World:
 </mujoco>
 """
 
-    def _add_ray_mesh(self, spec: mujoco.MjSpec) -> None:
-        """Add the terrain as a triangle mesh that only rays see (group ``_RAY_GROUP``, no contacts).
-
-        MuJoCo's ray test against a heightfield visits every cell in the ray's bounding box, about
-        100 ms per 64 x 48 depth image on an 8 m course with 0.7 m relief; against a mesh it walks
-        a bounding-volume hierarchy (about 3 ms). The mesh has a vertex at every cell centre and
-        splits each cell along the same diagonal as MuJoCo's heightfield, so rays see exactly the
-        surface the wheels touch.
-        """
-        c = self.course
-        ny, nx = c.heights.shape
-        xs = c.origin[0] + np.arange(nx) * c.resolution
-        ys = c.origin[1] + np.arange(ny) * c.resolution
-        X, Y = np.meshgrid(xs, ys)
-        verts = np.stack([X, Y, c.heights.astype(np.float64)], axis=-1).reshape(-1, 3)
-        idx = np.arange(ny * nx).reshape(ny, nx)
-        a, b, cc, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
-        faces = np.concatenate([np.stack([a, b, cc], -1).reshape(-1, 3), np.stack([a, cc, d], -1).reshape(-1, 3)])
-        mesh = spec.add_mesh()
-        mesh.name = "terrain_rays"
-        mesh.uservert = verts.ravel().tolist()
-        mesh.userface = faces.ravel().tolist()
-        mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-        geom = spec.worldbody.add_geom()
-        geom.name = "terrain_rays"
-        geom.type = mujoco.mjtGeom.mjGEOM_MESH
-        geom.meshname = "terrain_rays"
-        geom.contype = geom.conaffinity = 0
-        geom.group = _RAY_GROUP
-
     # ------------------------------------------------------------------------------------------
     # simulation
 
@@ -457,8 +371,7 @@ class World:
         d.qpos[self._free_qadr + 3 : self._free_qadr + 7] = _quat_zyx(roll_g, pitch_g, yaw)
         self._servo = 0.0
         self._command = (0.0, 0.0)
-        self._rng = np.random.default_rng(int(self.sim.seed))
-        self._rgb_rng = self._new_rgb_rng()
+        self._camera.reset()
         self._sink[:] = 0.0
         self._slip[:] = 0.0
         self._soil_load[:] = v.mass * 9.81 / 4
@@ -699,7 +612,7 @@ class World:
                 heightfield the wheels touch (the two are the same surface).
         """
         top = self._ground_top
-        group = self._ray_group if camera_mesh else self._ground_group
+        group = self._camera.ray_group if camera_mesh else self._ground_group
         dist = mujoco.mj_ray(
             self.model,
             self.data,
@@ -714,64 +627,17 @@ class World:
 
     def camera_intrinsics(self) -> tuple[float, float, float, float]:
         """Pinhole intrinsics (fx, fy, cx, cy) [px]; pixel (u, v) has its centre at (u, v)."""
-        return self._intrinsics
+        return self._camera.intrinsics
 
     def camera_pose(self) -> np.ndarray:
         """World-from-camera transform, shape (4, 4); camera axes x right, y down, z forward."""
-        d = self.data
-        R_wb = d.xmat[self._chassis].reshape(3, 3)
-        T = np.eye(4)
-        T[:3, :3] = R_wb @ self._R_body_cam
-        T[:3, 3] = d.xpos[self._chassis] + R_wb @ self._t_body_cam
-        return T
-
-    def _cast(self) -> tuple[np.ndarray, np.ndarray]:
-        """Depth per pixel (flat, inf where no hit, with noise) and the world-from-camera transform."""
-        exact, T = self._cast_exact()
-        return self._depth_noise(exact), T
-
-    def _cast_exact(self) -> tuple[np.ndarray, np.ndarray]:
-        """Noise-free depth per pixel (flat, inf where no hit) and the world-from-camera transform."""
-        T = self.camera_pose()
-        vec = self._rays_cam @ T[:3, :3].T
-        mujoco.mj_multiRay(
-            self.model,
-            self.data,
-            T[:3, 3].copy(),
-            vec.ravel(),
-            self._ray_group,
-            1,
-            -1,
-            self._ray_ids,
-            self._ray_dist,
-            None,
-            len(self._ray_dist),
-            self.sim.camera_max_range,
-        )
-        # distances are in units of the (unnormalised) ray vectors, whose camera z is 1: depth
-        depth = self._ray_dist.copy()
-        depth[(self._ray_ids < 0) | (depth > self.sim.camera_max_range) | (depth < 0)] = np.inf
-        return depth, T
-
-    def _depth_noise(self, exact: np.ndarray) -> np.ndarray:
-        """``exact`` depths (flat) with the time-of-flight noise of the class docstring (a new array)."""
-        depth = exact.copy()
-        s0, s2 = self.sim.depth_noise_base, self.sim.depth_noise_quadratic
-        if s0 > 0.0 or s2 > 0.0:
-            # time-of-flight noise along the ray: depth d -> d + sigma(d) N(0, 1), one draw per
-            # pixel and frame (drawn for every pixel, so the stream does not depend on the scene)
-            noise = self._rng.standard_normal(depth.shape)
-            ok = np.isfinite(depth)
-            d = depth[ok]
-            depth[ok] = np.maximum(d + (s0 + s2 * d * d) * noise[ok], 1e-3)
-        return depth
+        return self._camera.pose()
 
     def depth_image(self) -> np.ndarray:
         """Depth along the optical axis [m], inf where nothing is hit within range, shape (h, w), float32.
 
-        Each call is a new frame with new noise (see the class docstring)."""
-        depth, _ = self._cast()
-        return depth.reshape(self._cam_shape).astype(np.float32)
+        Each call is a new frame with new noise (see :mod:`ado_warp.camera`)."""
+        return self._camera.depth_image()
 
     def frame_points(self, depth: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """World-frame points [m] of a depth frame's valid pixels (row-major pixel order), shape (N, 3),
@@ -780,34 +646,18 @@ class World:
         Raises:
             ValueError: a depth image of another shape than this camera's.
         """
-        depth = np.asarray(depth, np.float64)
-        if depth.shape != tuple(self._cam_shape):
-            raise ValueError(f"depth has shape {depth.shape}; this camera's frames are {tuple(self._cam_shape)}")
-        d = depth.reshape(-1)
-        ok = np.isfinite(d)
-        T = np.asarray(pose, np.float64)
-        pts_cam = self._rays_cam[ok] * d[ok, None]
-        return (pts_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        return self._camera.frame_points(depth, pose)
 
     def depth_points(self) -> np.ndarray:
         """World-frame points [m] of the valid depth pixels (row-major pixel order), shape (N, 3), float32.
 
         Each call is a new frame; the noise moves each point along its pixel's ray."""
-        depth, T = self._cast()
-        ok = np.isfinite(depth)
-        pts_cam = self._rays_cam[ok] * depth[ok, None]
-        return (pts_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-
-    def _new_rgb_rng(self) -> np.random.Generator:
-        """The RGB noise generator at the start of its stream (separate from the depth noise)."""
-        return np.random.default_rng(np.random.SeedSequence([int(self.sim.seed), _RGB_STREAM]))
+        return self._camera.depth_points()
 
     @property
     def textures(self) -> Textures:
         """The ground textures of the colour camera (loaded with the first colour frame)."""
-        if self._textures is None:
-            self._textures = load_textures(self.sim.texture_root, int(self.sim.seed))
-        return self._textures
+        return self._camera.textures
 
     def surface_normals(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Upward unit normal of the terrain triangle over each world point, shape (N, 3), float64.
@@ -819,63 +669,25 @@ class World:
         Args:
             x, y: world coordinates [m], shape (N,).
         """
-        c = self.course
-        ny, nx = c.heights.shape
-        h = c.heights
-        fx = (np.asarray(x, dtype=np.float64) - c.origin[0]) / c.resolution
-        fy = (np.asarray(y, dtype=np.float64) - c.origin[1]) / c.resolution
-        ix = np.clip(np.floor(fx).astype(np.int64), 0, nx - 2)
-        iy = np.clip(np.floor(fy).astype(np.int64), 0, ny - 2)
-        h00 = h[iy, ix].astype(np.float64)
-        h10 = h[iy, ix + 1].astype(np.float64)  # one cell along +x
-        h11 = h[iy + 1, ix + 1].astype(np.float64)
-        h01 = h[iy + 1, ix].astype(np.float64)  # one cell along +y
-        lower = (fx - ix) >= (fy - iy)  # triangle (00, 10, 11); else (00, 11, 01)
-        gx = np.where(lower, h10 - h00, h11 - h01) / c.resolution  # dz/dx of the triangle's plane
-        gy = np.where(lower, h11 - h10, h01 - h00) / c.resolution  # dz/dy
-        n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
-        return n / np.linalg.norm(n, axis=-1, keepdims=True)
-
-    def _colour(self, exact: np.ndarray, T: np.ndarray) -> np.ndarray:
-        """RGB image (h, w, 3) uint8 of the noise-free flat depths ``exact`` of the camera at pose ``T``."""
-        c = self.course
-        ny, nx = c.heights.shape
-        ok = np.isfinite(exact)
-        rgb = np.empty((exact.size, 3))
-        rgb[:] = SKY_RGB
-        pts = (self._rays_cam[ok] * exact[ok, None]) @ T[:3, :3].T + T[:3, 3]
-        px, py = pts[:, 0], pts[:, 1]
-        # class of the nearest course cell, as under a wheel (_update_terrain_contact)
-        ix = np.clip(np.rint((px - c.origin[0]) / c.resolution).astype(np.int64), 0, nx - 1)
-        iy = np.clip(np.rint((py - c.origin[1]) / c.resolution).astype(np.int64), 0, ny - 1)
-        albedo = sample_texture(self.textures, c.labels[iy, ix], px, py)
-        shade = AMBIENT + (1.0 - AMBIENT) * np.maximum(self.surface_normals(px, py) @ SUN_DIRECTION, 0.0)
-        rgb[ok] = albedo * shade[:, None]
-        if self.sim.rgb_noise > 0.0:
-            # one draw per channel and pixel, sky included, so the stream does not depend on the scene
-            rgb += self.sim.rgb_noise * self._rgb_rng.standard_normal(rgb.shape)
-        return np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8).reshape(*self._cam_shape, 3)
+        return _surface_normals(self.course, x, y)
 
     def rgbd_frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One RGB-D frame: colour and depth of the same rays, and the camera pose.
 
         Returns:
-            rgb: colour, shape (h, w, 3), uint8 (see the class docstring).
+            rgb: colour, shape (h, w, 3), uint8 (see :mod:`ado_warp.camera`).
             depth: depth along the optical axis [m] as :meth:`depth_image` (with its noise, the
                 same draw as a depth_image call in its place), inf where nothing is hit, shape
                 (h, w), float32.
             pose: world-from-camera transform, shape (4, 4) (as :meth:`camera_pose`).
         """
-        exact, T = self._cast_exact()
-        depth = self._depth_noise(exact)
-        return self._colour(exact, T), depth.reshape(self._cam_shape).astype(np.float32), T
+        return self._camera.rgbd_frame()
 
     def rgb_image(self) -> np.ndarray:
         """Colour image, shape (h, w, 3), uint8: the ``rgb`` of :meth:`rgbd_frame` (a new frame).
 
         Draws no depth noise: the depth noise stream is the same with or without colour frames."""
-        exact, T = self._cast_exact()
-        return self._colour(exact, T)
+        return self._camera.rgb_image()
 
     def status(self) -> str | None:
         """ "rollover", "off_map", "goal", "stuck", or None while the run goes on (checked in that order).

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from ado_warp.camera import AMBIENT, SKY_RGB, SUN_DIRECTION
 from ado_warp.config import ConfigError, SimConfig, VehicleConfig, make_section
 from ado_warp.course import Course
 from ado_warp.courses import flat_course
@@ -20,7 +21,7 @@ from ado_warp.textures import (
     procedural_textures,
     sample_texture,
 )
-from ado_warp.world import AMBIENT, SKY_RGB, SUN_DIRECTION, World
+from ado_warp.world import World
 
 VERTI_BENCH = Path(__file__).resolve().parents[2] / "shared" / "data" / "verti_bench"
 VEH = VehicleConfig()
