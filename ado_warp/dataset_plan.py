@@ -1,7 +1,7 @@
 """The plan of a dynamics data set: its courses, their train / val / test split, and its runs.
 
 Courses (:func:`data_courses`): single-class courses of every terrain class at several reliefs
-(:func:`ado_warp.courses.make_terrain_course`), procedural mixed courses
+(:func:`ado_warp.terrain_courses.make_terrain_course`), procedural mixed courses
 (:func:`ado_warp.courses.make_mixed_course`, seeds >= 1: seed 0 is the default evaluation course)
 and scaled Verti-Bench worlds (:func:`ado_warp.courses.load_verti_bench`) when their folder is
 given. Courses are split into train / val / test by course (:func:`assign_splits`), never by
@@ -74,9 +74,10 @@ class CourseSpec:
         pairs with a drivable route (:func:`find_route` on the full-resolution grid), stored in
         ``meta["route"]``; pair 0 and route None if none has one (``meta["pair"]``)."""
         from ado_warp import courses as cs
+        from ado_warp.terrain_courses import make_terrain_course
 
         if self.kind == "terrain":
-            c = cs.make_terrain_course(**self.params)
+            c = make_terrain_course(**self.params)
         elif self.kind == "mixed":
             c = cs.make_mixed_course(**self.params)
         elif self.kind == "verti_bench":

@@ -17,7 +17,7 @@ Groups of windows (``WindowSet.groups``):
 * ``class``: terrain class under the body at the window start (the paper's per-class competence
   is updated with the context at the window start, Sec. IV-B);
 * ``relief``: the relief of the window's course from the course meta of its episode record
-  (``relief`` of :func:`~ado_warp.courses.make_terrain_course` and mixed courses,
+  (``relief`` of :func:`~ado_warp.terrain_courses.make_terrain_course` and mixed courses,
   ``source_relief * scale_z`` of Verti-Bench worlds, else the grid's height span), binned by
   :data:`RELIEF_BINS`;
 * ``kind``: course kind (single-class terrain, mixed, Verti-Bench);

@@ -12,9 +12,6 @@ import yaml
 from ado_warp.course import Course
 from ado_warp.courses import (
     KNOWN_COURSES,
-    ROCK_LARGE_HEIGHT,
-    ROCK_SMALL_HEIGHT,
-    TERRAIN_MAX_SLOPE_DEG,
     default_course,
     drivable_mask,
     find_route,
@@ -22,13 +19,13 @@ from ado_warp.courses import (
     load_course,
     load_verti_bench,
     make_mixed_course,
-    make_terrain_course,
     ramp_course,
     save_course,
     verti_bench_pair_count,
 )
 from ado_warp.routes import CAR_HALF_DIAGONAL, NO_ROUTE_CODES, ROUTE_BORDER, no_route_reason
 from ado_warp.terrain_classes import CLASSES, CONCRETE, GRASS, NUM_CLASSES, ROCK, SAND, STONE_DUST
+from ado_warp.terrain_courses import ROCK_LARGE_HEIGHT, ROCK_SMALL_HEIGHT, TERRAIN_MAX_SLOPE_DEG, make_terrain_course
 from ado_warp.verti_bench import VERTI_BENCH_LABELS, VERTI_BENCH_TO_CLASS
 
 VERTI_BENCH = Path(__file__).resolve().parents[2] / "shared" / "data" / "verti_bench"

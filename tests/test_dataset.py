@@ -12,7 +12,7 @@ import pytest
 import warp as wp
 
 from ado_warp.config import Config
-from ado_warp.courses import drivable_mask, make_terrain_course
+from ado_warp.courses import drivable_mask
 from ado_warp.data_io import SPLITS, bilinear_heights, class_counts, load_split, windows
 from ado_warp.dataset import (
     EDGE_MARGIN,
@@ -28,6 +28,7 @@ from ado_warp.dataset import (
 from ado_warp.kernels import terrain as tk
 from ado_warp.state import NU, NX, X, Y
 from ado_warp.terrain_classes import CLASSES, NUM_CLASSES
+from ado_warp.terrain_courses import make_terrain_course
 from ado_warp.world import World
 
 REPO = Path(__file__).resolve().parents[1]
