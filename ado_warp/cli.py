@@ -1,5 +1,5 @@
-"""Command line: ``ado-warp sim`` (the main job), ``ado-warp models``, ``ado-warp eval-models`` and
-``ado-warp calibrate-semantics``."""
+"""Command line: ``ado-warp sim`` (the main job), ``ado-warp models``, ``ado-warp eval-models``,
+``ado-warp calibrate-semantics`` and ``ado-warp build-kernels``."""
 
 from __future__ import annotations
 
@@ -37,6 +37,12 @@ def _sim(args) -> int:
             raise ConfigError(f"{opt} {val}: needs --ado proactive")
         if val is not None and not Path(val).is_file():
             raise ConfigError(f"{opt} {val}: no such file")
+    from ado_warp.aot import ENV_VAR, kernels_dir_from_env
+
+    kernels = args.kernels if args.kernels is not None else kernels_dir_from_env()
+    if kernels is not None and not Path(kernels).is_dir():
+        raise ConfigError(f"{'--kernels' if args.kernels is not None else ENV_VAR} {kernels}: no such folder "
+                          "(make one with ado-warp build-kernels)")
     vb = {k: v for k, v in (("size", args.vb_size), ("max_relief", args.vb_relief)) if v is not None}
     spec, every = cfg.sim.course, args.pair == "all"
     if every:
@@ -59,7 +65,8 @@ def _sim(args) -> int:
         try:
             out = base / f"pair-{pair}" if every else base
             result = run_sim(cfg, course=course, model=args.model, device=args.device, out_dir=out, progress=not args.no_progress,
-                             ado=args.ado, competence=args.competence, semantics=args.semantics, encoder=args.encoder)
+                             ado=args.ado, competence=args.competence, semantics=args.semantics, encoder=args.encoder,
+                             kernels=kernels)
         except ValueError as e:
             if not every:
                 raise
@@ -185,6 +192,39 @@ def _eval_models(args) -> int:
         print(f"recorded: {record_library(report, target, command=cmd)}")
         for c in write_model_cards(target, [m for m in models if m != "m1"]):
             print(f"card: {c}")
+    return 0
+
+
+def _build_kernels(args) -> int:
+    import warp as wp
+
+    from ado_warp.aot import build, parse_arch
+    from ado_warp.models import REGISTRY
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_INFO if args.verbose else wp.LOG_WARNING
+    archs = [parse_arch(a) for a in args.arch]  # ValueError naming the value: exit 2
+    models = [m.strip().lower() for m in args.models.split(",") if m.strip()]
+    unknown = [m for m in models if m not in REGISTRY]
+    if unknown or not models:
+        raise ConfigError(f"--models {args.models!r}: known models are {sorted(REGISTRY)}")
+    out = Path(args.out)
+    print(f"compiling the planner's Warp modules for {', '.join(f'sm_{a}' for a in sorted(set(archs)))} into {out} "
+          f"(K = {load_config(args.config).mppi.samples}, models {','.join(models)})")
+
+    def progress(e):
+        print(f"  {e['name']:<52} block {e['block_dim']:>3}  {e['compile_s']:6.2f} s  {e['bytes'] / 1024:7.1f} KiB  "
+              f"({', '.join(e['models'])})", flush=True)
+
+    try:
+        m = build(archs, out, load_config(args.config), models, progress=progress)
+    except RuntimeError as e:  # a module that does not compile (or no NVRTC): not bad input
+        print(f"ado-warp: build-kernels failed: {e}", file=sys.stderr)
+        return 1
+    size = sum(e["bytes"] for e in m["modules"])
+    print(f"{len(m['modules'])} modules, {size / 2**20:.2f} MiB, {m['total_s']:.1f} s (Warp {m['warp']}); "
+          f"manifest: {out / 'manifest.json'}")
+    print(f"use: ado-warp sim --kernels {out}   (or ADO_WARP_KERNELS={out})")
     return 0
 
 
@@ -314,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output folder (default: a new runs/sim-<time> folder)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--verbose", action="store_true", help="show Warp's module compile messages")
+    s.add_argument("--kernels", default=None, metavar="DIR",
+                   help="load the prebuilt CUDA kernels of ado-warp build-kernels from DIR before the first launch "
+                        "(default: $ADO_WARP_KERNELS; CUDA only, ignored on the CPU)")
     s.add_argument("--pair", type=_pair_arg, default=None, metavar="N|all",
                    help="Verti-Bench start/goal pair (default 0), or all: each in turn into OUT/pair-N")
     s.add_argument("--vb-size", type=float, default=None, metavar="M", help="Verti-Bench world scaled to M x M m (default 8)")
@@ -381,6 +424,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default=None, help="output folder (default: a new runs/calibrate-<time> folder)")
     c.add_argument("--no-progress", action="store_true", help="no progress bars")
     c.set_defaults(func=_calibrate_semantics)
+
+    k = sub.add_parser(
+        "build-kernels", epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="compile the planner's Warp modules ahead of time for CUDA architectures (no GPU needed)",
+        description="Compile every Warp module the CUDA planner launches (M1, M2, M3 with the shipped weights, "
+                    "the MPPI cycle, the terrain map, the history and competence kernels) for each --arch with "
+                    "NVRTC, into a folder laid out like Warp's kernel cache, plus manifest.json. Use it with "
+                    "ado-warp sim --kernels DIR (or ADO_WARP_KERNELS=DIR) so the robot starts without JIT compiles.",
+    )  # fmt: skip
+    k.add_argument("--arch", action="append", required=True, metavar="sm_NN",
+                   help="CUDA architecture, sm_87 (Jetson Orin) or 87, sm_90 (H100), ...; repeat for several")
+    k.add_argument("--out", default="kernels-aot", metavar="DIR", help="output folder (default kernels-aot)")
+    k.add_argument("--models", default="m1,m2,m3", help="comma-separated models (default m1,m2,m3)")
+    k.add_argument("--config", default=None, metavar="FILE.toml", help="settings file (mppi.samples, horizon)")
+    k.add_argument("--verbose", action="store_true", help="show Warp's module compile messages")
+    k.set_defaults(func=_build_kernels)
     return p
 
 

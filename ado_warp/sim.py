@@ -201,6 +201,7 @@ def run_sim(
     competence: str | Path | None = None,
     semantics: str | Path | None = None,
     encoder: str | Path | None = None,
+    kernels: str | Path | None = None,
 ) -> SimResult:
     """Drive the course closed-loop with MPPI and one model or the reactive orchestrator; write
     log, plot and summary (and ``competence.json`` with ``ado = "reactive"``).
@@ -221,6 +222,8 @@ def run_sim(
         semantics: the semantic calibration file of ``ado = "proactive"`` (default
             :data:`DEFAULT_SEMANTICS`, the shipped OpenCV-encoder calibration).
         encoder: the torch module file of a calibration made with a torch encoder.
+        kernels: a folder of prebuilt CUDA kernels (``ado-warp build-kernels``) loaded before the
+            first launch (:func:`ado_warp.aot.use_prebuilt`); on the CPU only a note is printed.
 
     A KeyboardInterrupt (Ctrl-C) during the drive ends it with outcome "interrupted"; the log,
     plot and summary of what was driven are still written.
@@ -243,6 +246,13 @@ def run_sim(
     world = World(course, cfg.vehicle, cfg.sim)
     world.reset()
     state = world.state()
+    if kernels is not None:
+        from ado_warp.aot import use_prebuilt
+
+        if wp.get_device(device).is_cuda:
+            print(use_prebuilt(kernels, device, cfg, [model] if ado == "off" else list(REGISTRY)).summary())
+        else:
+            print(f"note: prebuilt CUDA kernels {kernels} are not used on {device} (JIT-compiled CPU kernels)")
     smap = None
     if ado == "proactive":
         cal = SemanticCalibration.load(semantics if semantics is not None else DEFAULT_SEMANTICS)
