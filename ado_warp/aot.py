@@ -33,9 +33,10 @@ Design (from Warp 1.19's ``Module.load`` / ``compile_aot_module`` / ``load_aot_m
   ``wp.load_aot_module`` for each module of the manifest (at its block size, for the device's
   arch) before the first launch; Warp keeps the loaded executable per (device, block size) and a
   later launch whose module hash still matches uses it without compiling. A module whose hash has
-  changed (source edited, other weights shape or options), a Warp version other than the one
-  that built the folder, or a device arch that was not built gives a warning naming the module
-  (or the reason) and is left to Warp's JIT: never an error.
+  changed (source edited, other weights shape or options), a Warp version or CUDA toolkit other
+  than the one that built the folder (a Warp wheel built for CUDA 12, as a Jetson's driver needs,
+  is another build: build the kernels with that wheel), or a device arch that was not built gives
+  a warning naming the module (or the reason) and is left to Warp's JIT: never an error.
 """
 
 from __future__ import annotations
@@ -229,7 +230,7 @@ def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict 
         progress: ``progress(entry)`` called after each module with its manifest entry (or None).
 
     Returns:
-        The manifest: ``{"manifest_version", "warp", "archs", "provenance", "config": {samples,
+        The manifest: ``{"manifest_version", "warp", "cuda_toolkit", "archs", "provenance", "config": {samples,
         horizon}, "total_s", "modules": [{name, block_dim, hash, identifier, models, kernels,
         artifacts: {arch: [file names]}, bytes, compile_s}]}``; compile_s [s], bytes: every file of the
         module's folder (binaries, meta, the generated CUDA source).
@@ -276,6 +277,7 @@ def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict 
     manifest = {
         "manifest_version": MANIFEST_VERSION,
         "warp": wp.__version__,
+        "cuda_toolkit": _toolkit(),
         "archs": archs,
         "config": {"samples": cfg.mppi.samples, "horizon": cfg.mppi.horizon, "models": list(models), "stack": stack},
         "provenance": run_provenance(),
@@ -284,6 +286,12 @@ def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict 
     }
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest
+
+
+def _toolkit() -> str:
+    """The CUDA toolkit (NVRTC) of this Warp build, "13.4"; its cubins need a driver of that major."""
+    v = wp.get_cuda_toolkit_version()
+    return ".".join(map(str, v)) if v else "none"
 
 
 @dataclass
@@ -308,6 +316,55 @@ class PrebuiltReport:
         return s
 
 
+def match_manifest(out_dir, mods: list[PlannerModule], arch: int) -> tuple[list[tuple[PlannerModule, Path]], PrebuiltReport]:
+    """Which of ``mods`` the folder ``out_dir`` holds for ``arch`` (host only: reads the manifest).
+
+    Args:
+        out_dir: a folder written by :func:`build`.
+        mods: the live planner modules (:func:`planner_modules`).
+        arch: the device's CUDA architecture (e.g. 87).
+
+    Returns:
+        ``([(module, its folder)], report)``: the modules to load, and a :class:`PrebuiltReport`
+        whose ``missing`` and ``warnings`` name every module left to JIT and why (no manifest, a
+        Warp version or arch not built, a module hash not built); nothing is logged or raised.
+    """
+    rep = PrebuiltReport()
+    out = Path(out_dir)
+    path = out / MANIFEST
+
+    def none(reason):
+        rep.warnings.append(f"prebuilt kernels {out}: {reason}; every module is JIT-compiled")
+        rep.missing.extend((pm.name, reason) for pm in mods)
+        return [], rep
+
+    try:
+        manifest = json.loads(path.read_text())
+        built = {(m["identifier"], int(m["block_dim"])): m for m in manifest["modules"]}
+        archs = [int(a) for a in manifest["archs"]]
+        version = manifest["warp"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return none(f"no readable manifest {path} ({type(e).__name__}: {e})")
+    if version != wp.__version__:
+        return none(f"built with Warp {version}, running Warp {wp.__version__}")
+    if manifest.get("cuda_toolkit", _toolkit()) != _toolkit():
+        return none(f"built with CUDA toolkit {manifest['cuda_toolkit']}, this Warp build has {_toolkit()}")
+    if int(arch) not in archs:
+        return none(f"built for {', '.join(f'sm_{a}' for a in archs)}, the device is sm_{arch}")
+    todo = []
+    for pm in mods:
+        ident = pm.identifier()
+        if (ident, pm.block_dim) in built:
+            todo.append((pm, out / ident))
+            continue
+        names = [m["identifier"] for m in manifest["modules"] if m["name"] == pm.name]
+        reason = (f"module hash changed (built {', '.join(names)}, now {ident})" if names
+                  else "not in the manifest (other models or configuration at build time)")
+        rep.warnings.append(f"prebuilt kernels: module {pm.name} (block_dim {pm.block_dim}): {reason}; JIT-compiled")
+        rep.missing.append((pm.name, reason))
+    return todo, rep
+
+
 def use_prebuilt(out_dir, device=None, cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None = None,
                  stack: bool = True) -> PrebuiltReport:
     """Load the prebuilt modules of ``out_dir`` (:func:`build`) for a CUDA device; never raises on a mismatch.
@@ -315,8 +372,9 @@ def use_prebuilt(out_dir, device=None, cfg=None, models=("m1", "m2", "m3"), *, w
     Call before the planner (or anything else) first launches on ``device``. Every planner module
     of ``cfg`` and ``models`` (:func:`planner_modules`) whose current hash and block size are in
     the manifest and whose binary for the device's arch exists is loaded with
-    ``wp.load_aot_module``; the others are reported missing (with a warning naming each) and are
-    JIT-compiled by Warp on first launch, as without prebuilt kernels.
+    ``wp.load_aot_module``; the others are reported missing (with a logged warning naming each,
+    :func:`match_manifest`) and are JIT-compiled by Warp on first launch, as without prebuilt
+    kernels.
 
     Args:
         out_dir: a folder written by :func:`build`.
@@ -332,49 +390,19 @@ def use_prebuilt(out_dir, device=None, cfg=None, models=("m1", "m2", "m3"), *, w
     dev = wp.get_device(device)
     if not dev.is_cuda:
         raise ValueError(f"device = {dev}: prebuilt kernels are CUDA binaries; use a CUDA device or JIT on the CPU")
-    rep = PrebuiltReport()
-    mods = planner_modules(cfg, models, weights=weights, stack=stack)
-
-    def warn(msg):
-        log.warning(msg)
-        rep.warnings.append(msg)
-
-    def all_missing(reason):
-        warn(f"prebuilt kernels {out_dir}: {reason}; every module is JIT-compiled")
-        rep.missing.extend((pm.name, reason) for pm in mods)
-        return rep
-
-    path = Path(out_dir) / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-        built = {(m["identifier"], int(m["block_dim"])): m for m in manifest["modules"]}
-        archs = [int(a) for a in manifest["archs"]]
-        version = manifest["warp"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        return all_missing(f"no readable manifest {path} ({type(e).__name__}: {e})")
-    if version != wp.__version__:
-        return all_missing(f"built with Warp {version}, running Warp {wp.__version__}")
-    if dev.arch not in archs:
-        return all_missing(f"built for {', '.join(f'sm_{a}' for a in archs)}, device {dev} is sm_{dev.arch}")
-    for pm in mods:
-        ident = pm.identifier()
-        entry = built.get((ident, pm.block_dim))
-        if entry is None:
-            names = [m["identifier"] for m in manifest["modules"] if m["name"] == pm.name]
-            reason = (f"module hash changed (built {', '.join(names)}, now {ident})" if names
-                      else "not in the manifest (other models or configuration at build time)")
-            warn(f"prebuilt kernels: module {pm.name} (block_dim {pm.block_dim}): {reason}; JIT-compiled")
-            rep.missing.append((pm.name, reason))
-            continue
+    todo, rep = match_manifest(out_dir, planner_modules(cfg, models, weights=weights, stack=stack), dev.arch)
+    for pm, folder in todo:
         try:
             with pm._with_block():
-                wp.load_aot_module(pm.module, device=dev, arch=dev.arch, module_dir=Path(out_dir) / ident)
+                wp.load_aot_module(pm.module, device=dev, arch=dev.arch, module_dir=folder)
         except Exception as e:  # a missing or unloadable binary: JIT instead
             reason = f"load failed ({type(e).__name__}: {e})"
-            warn(f"prebuilt kernels: module {pm.name} (block_dim {pm.block_dim}): {reason}; JIT-compiled")
+            rep.warnings.append(f"prebuilt kernels: module {pm.name} (block_dim {pm.block_dim}): {reason}; JIT-compiled")
             rep.missing.append((pm.name, reason))
             continue
-        rep.loaded.append(ident)
+        rep.loaded.append(pm.identifier())
+    for w in rep.warnings:
+        log.warning(w)
     log.info(rep.summary())
     return rep
 
