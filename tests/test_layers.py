@@ -57,8 +57,8 @@ def test_the_log_reader_and_the_schemas_sit_below_the_writer():
     assert "ado_warp.kernels.mppi" not in _loaded("ado_warp.mcap_log")
 
 
-SIMULATED_WORLD = {"ado_warp.world", "ado_warp.sim", "ado_warp.courses", "ado_warp.routes", "ado_warp.verti_bench",
-                   "ado_warp.dataset", "ado_warp.dataset_plan"}
+SIMULATED_WORLD = {"ado_warp.world", "ado_warp.camera", "ado_warp.sim", "ado_warp.courses", "ado_warp.terrain_courses",
+                   "ado_warp.relief", "ado_warp.routes", "ado_warp.verti_bench", "ado_warp.dataset", "ado_warp.dataset_plan"}
 
 
 def test_the_stack_never_imports_the_world():
