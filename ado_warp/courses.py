@@ -23,6 +23,7 @@ re-exported (``__all__``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Sequence
@@ -41,6 +42,8 @@ __all__ = [
     "KNOWN_COURSES",
     "COURSE_FILE_VERSION",
     "TRANSITION_SECTIONS",
+    "TRANSITION2_SECTIONS",
+    "TRANSITION2_LENGTH",
     "make_mixed_course",
     "default_course",
     "transition_course",
@@ -56,7 +59,7 @@ __all__ = [
     "verti_bench_pair_count",
 ]
 
-KNOWN_COURSES = ("default", "mixed", "flat", "ramp", "transition")
+KNOWN_COURSES = ("default", "mixed", "flat", "ramp", "transition", "transition2")
 """Course names :func:`load_course` accepts besides paths."""
 
 COURSE_FILE_VERSION = 1
@@ -293,6 +296,16 @@ than a reactive switch takes to build up (its windows reach 4.5 s back), so the 
 orchestrator has rough ground left to drive on once it has switched; the flat ground after it
 (10 m on the default length) outlasts the 4.5 s until every window of the orchestrator starts
 past the rough section again."""
+
+
+TRANSITION2_SECTIONS = ((4.0, 10.0), (14.0, 20.0))
+"""The two rough sections of the course ``transition2`` (:func:`load_course`): the transition
+course with a second rough section of the same kind after 4 m of flat ground, so that what the
+orchestrator learned on the first can be used before the second (proactive ADO without prior
+knowledge can only anticipate terrain it has driven on: a window's error is known 4.5 s after
+the window's start)."""
+TRANSITION2_LENGTH = 30.0
+"""Length of ``transition2`` [m]: 10 m of flat ground after the second section."""
 
 
 def transition_course(
@@ -538,9 +551,10 @@ def load_course(
     """Resolve a course name or path.
 
     Args:
-        spec: "default", "mixed" (``make_mixed_course(seed)``), "transition" (``transition_course(seed)``), "flat" (concrete), "ramp"
+        spec: "default", "mixed" (``make_mixed_course(seed)``), "transition" (``transition_course(seed)``), "transition2" (the
+            same with two rough sections, :data:`TRANSITION2_SECTIONS`), "flat" (concrete), "ramp"
             (10 deg), a saved course ``.npz`` or a Verti-Bench world folder.
-        seed: seed for "mixed".
+        seed: seed for "mixed", "transition" and "transition2".
         pair, size, max_relief: :func:`load_verti_bench` settings (None: its defaults); only for
             a Verti-Bench world folder.
 
@@ -562,6 +576,9 @@ def load_course(
         return flat_course()
     if s == "transition":
         return transition_course(seed)
+    if s == "transition2":
+        c = transition_course(seed, length=TRANSITION2_LENGTH, sections=TRANSITION2_SECTIONS)
+        return dataclasses.replace(c, name="transition2")
     if s == "ramp":
         return ramp_course(10.0)
     path = Path(s)

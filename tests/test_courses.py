@@ -674,6 +674,12 @@ def test_transition_course_with_several_rough_sections_and_its_relief():
     # relief span 0.1 m (+ a small rock of at most 6 cm) and slopes of the relief at most 10 deg
     assert c.meta["relief"] <= 0.1 + 1e-6 and c.heights.max() <= 0.1 + 0.06 + 1e-6
     assert c.meta["sections"] == [4.0, 8.0, 12.0, 18.0] and c.goal[0] == pytest.approx(25.5)
+    from ado_warp.courses import TRANSITION2_SECTIONS, load_course
+
+    two = load_course("transition2", seed=2)  # by name: two rough sections of the same kind, 30 m
+    assert two.name == "transition2" and two.meta["sections"] == [4.0, 10.0, 14.0, 20.0] == [v for ab in TRANSITION2_SECTIONS for v in ab]
+    assert two.goal[0] == pytest.approx(29.5)
+    assert np.array_equal(two.heights, transition_course(2, length=30.0, sections=TRANSITION2_SECTIONS).heights)
     for bad, match in (({"sections": ((4.0, 8.0), (7.0, 9.0))}, "not overlapping"), ({"sections": ()}, "one or more"),
                        ({"sections": ((4.0, 30.0),)}, "2 m past the last"), ({"relief": 0.0}, r"relief = 0.0 m"),
                        ({"max_slope_deg": 45.0}, r"max_slope_deg = 45.0")):
