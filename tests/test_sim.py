@@ -171,3 +171,27 @@ def test_failed_start_leaves_no_output_folder(tmp_path, capsys):
     rc = main(["sim", "--course", str(path), "--samples", "16", "--out", str(out), "--no-progress", "--device", "cpu"])
     assert rc == 2 and "no drivable route" in capsys.readouterr().err
     assert not out.exists()
+
+
+# the fields of summary.json that are measured times of this machine (or derived from them)
+_TIMED = {"latency", "latency_median_ms", "latency_p99_ms", "wall_time", "orchestrator_ms", "counterfactual_ms",
+          "effective_inference_ms", "out_dir", "files", "provenance"}
+
+
+def test_closed_loop_runs_with_one_seed_are_identical(device, tmp_path):
+    """Two closed-loop runs with the same seed give the same drive, on CPU and on CUDA (the map's
+    fixed-point fusion, the planner's reductions and reactive ADO's replays included): every
+    logged state and command, and every summary field that is not a wall-clock time. The
+    latency in the loop is the Orin profile's (a measured latency would differ run to run)."""
+    cfg = make_config(mppi={"samples": 128}, sim={"max_time": 4.0}, ado={"latency_profile": "orin_nx"})
+    course = flat_course(size=4.0)
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        run_sim(cfg, course=course, device=device, out_dir=out, progress=False, ado="reactive")
+        summary = {key: v for key, v in json.loads((out / "summary.json").read_text()).items() if key not in _TIMED}
+        runs.append((states(out / "run.mcap"), summary))
+    (t0, s0), a = runs[0]
+    (t1, s1), b = runs[1]
+    assert np.array_equal(t0, t1) and np.array_equal(s0, s1)
+    assert a == b
