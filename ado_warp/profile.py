@@ -1,0 +1,485 @@
+"""Where a planning cycle's time goes: per-kernel, host-side and whole-cycle times of an MPPIPlanner.
+
+:func:`profile_cycle` runs ``repeats`` rounds of a planner's cycle from one state and returns a
+:class:`CycleProfile`. Each round runs the cycle several ways:
+
+1. ``planner.step(state)`` itself: its ``latency`` is the whole cycle as the planner runs it (the
+   captured graph on CUDA, the direct launches where the planner has no graph).
+2. The same steps as :meth:`ado_warp.planner.MPPIPlanner.step`, with a host timer between them:
+   state check and copy in, path window and copy in, the launch (``wp.capture_launch`` of the
+   graph, or the cycle's launches without one), and waiting for and reading back the command.
+3. CUDA with a graph only: the graph cycle again under Warp's CUDA activity timing
+   (``wp.timing_begin``), for the graph's time on the device. Warp records no kernel *inside* a
+   captured graph (its timing ranges skip capturing streams and a graph launch is one "graph"
+   record), so the kernels are timed from an uncaptured cycle:
+4. The cycle's launches run directly (uncaptured, ``planner._launch_cycle``) with ``wp.launch`` and
+   ``wp.launch_tiled`` wrapped by a recorder that notes each launch's kernel, launch dimensions,
+   stage (pre-cycle hooks, sampling, rollout, critics, weights, update, post-cycle hooks) and the
+   host wall time of the launch call. On the CPU a Warp launch runs the kernel before it returns,
+   so **CPU kernel times are host wall times of each launch** (kernel plus launch overhead); on
+   CUDA this time is only the enqueue cost.
+5. CUDA only: the uncaptured cycle again under Warp's CUDA activity timing; each kernel record is
+   matched, in launch order, to the recorded launch, which gives each kernel's device time, and
+   the copies (memcpy HtoD of the state and path, DtoH of the read-out) and memsets come with
+   their device times too.
+
+Times are grouped per cycle: a kernel launched n times per cycle (e.g. once per horizon step) is
+one row with ``calls = n`` and the sum of its n times per cycle; means and medians are over the
+repeats [us].
+
+The planner's own state (warm start, noise counter, temperature, buffers, read-outs, path index) is
+saved before and restored after, so the planner's next ``step`` gives what it would have given
+without the profiling. Work of the pre- and post-cycle hooks on other objects (e.g. the control
+stack's history append) is not undone: profile a planner without hooks, or accept that they ran
+``(4 or 6) x (repeats + warmup)`` more times.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import warp as wp
+
+from ado_warp.kernels import mppi as mk
+from ado_warp.planner import check_state
+
+PLANNER_STAGES = {
+    mk.advance_seed_kernel.key: "sampling",
+    mk.sample_controls_kernel.key: "sampling",
+    mk.critics_kernel.key: "critics",
+    mk.softmax_weights_kernel.key: "weights",
+    mk.update_nominal_kernel.key: "update",
+}
+"""Stage of each of the planner's own kernels (the model's kernels are "rollout", the hooks'
+"pre_cycle" / "post_cycle")."""
+
+STAGE_ORDER = ("pre_cycle", "sampling", "rollout", "critics", "weights", "update", "post_cycle", "cycle")
+
+HOST_PARTS = ("state check + copy in", "path window + copy in", "launch", "wait + read back command")
+"""The host-side parts of :meth:`ado_warp.planner.MPPIPlanner.step`, in order."""
+
+_PLANNER_ARRAYS = ("x0", "nominal", "controls", "states", "cost", "critic", "weights", "_readout", "temperature", "seed",
+                   "path", "path_length")  # fmt: skip
+
+
+@dataclass
+class Timing:
+    """Mean and median of a time per cycle over the repeats [us]."""
+
+    mean_us: float
+    median_us: float
+
+    @classmethod
+    def of(cls, seconds) -> Timing:
+        """From per-repeat times [s]."""
+        us = [float(s) * 1e6 for s in seconds]
+        return cls(statistics.fmean(us), statistics.median(us))
+
+
+@dataclass
+class KernelTime:
+    """One kernel of the cycle (or, in ``CycleProfile.transfers``, one kind of copy / memset).
+
+    Attributes:
+        name: the kernel's Warp key (factory kernels: ``factory.inner``; a ``#2`` suffix tells a
+            second kernel of the same key apart, e.g. a dense layer of other sizes), or Warp's
+            activity name for a transfer ("memcpy HtoD", ...).
+        stage: "pre_cycle", "sampling", "rollout", "critics", "weights", "update", "post_cycle",
+            or "transfer".
+        dim: launch dimensions (of every call, or "varies").
+        calls: launches per cycle.
+        time: per cycle, all its calls together [us]: the device time on CUDA, the host wall time
+            of the launches on the CPU.
+        launch_host: per cycle, host wall time of the launch calls [us] (on CUDA the enqueue cost;
+            on the CPU equal to ``time``); None for transfers.
+    """
+
+    name: str
+    stage: str
+    dim: str
+    calls: float
+    time: Timing
+    launch_host: Timing | None = None
+
+
+@dataclass
+class CycleProfile:
+    """Where one planner cycle's time goes (see the module docstring for how each time is taken).
+
+    Attributes:
+        model: the planner's active model; ``impl`` its implementation ("kernel" for M1).
+        device: Warp device ("cpu", "cuda:0") and ``device_name`` its name.
+        samples: K; ``horizon``: H; ``repeats``: rounds timed; ``graph``: whether the planner runs a
+            captured CUDA graph; ``timing``: "cuda-activity" (kernel times on the device) or
+            "host" (kernel times are host wall times of each launch); ``warp``: Warp's version.
+        kernels: per kernel, in launch order of first appearance.
+        transfers: CUDA only: copies and memsets of the uncaptured cycle, with device times.
+        host: the parts of ``step`` (:data:`HOST_PARTS`) and their "total" [us].
+        cycle: whole-cycle times: "step latency" (``MPPIPlanner.step``, graph where it has one),
+            "graph on device" (CUDA graph only), "uncaptured wall" (copies in, the launches run
+            directly with each timed, read back), "kernels sum" (sum of ``kernels`` times).
+    """
+
+    model: str
+    impl: str
+    device: str
+    device_name: str
+    samples: int
+    horizon: int
+    repeats: int
+    graph: bool
+    timing: str
+    warp: str
+    kernels: list[KernelTime] = field(default_factory=list)
+    transfers: list[KernelTime] = field(default_factory=list)
+    host: dict[str, Timing] = field(default_factory=dict)
+    cycle: dict[str, Timing] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Plain-data form (times in us)."""
+        return asdict(self)
+
+    def to_json(self, indent: int = 1) -> str:
+        """JSON text of :meth:`to_dict`."""
+        return json.dumps(self.to_dict(), indent=indent)
+
+    def table(self) -> str:
+        """Markdown: the kernels, the host side of ``step`` and the whole cycle [us]."""
+        cuda = self.timing == "cuda-activity"
+        what = "device time (Warp CUDA activity timing)" if cuda else "host wall time of each launch (CPU)"
+        lines = [
+            f"### {self.model} ({self.impl}) on {self.device} ({self.device_name}), K = {self.samples}, "
+            f"H = {self.horizon}, {self.repeats} repeats, graph: {'yes' if self.graph else 'no'}",
+            "",
+            f"Kernels of one uncaptured cycle; time per cycle = {what}, all calls together.",
+            "",
+        ]
+        head = "| stage | kernel | dim | calls | mean us | median us | % of kernels |"
+        if cuda:
+            head += " launch (host) mean us |"
+        lines += [head, "|" + "---|" * (head.count("|") - 1)]
+        total = sum(k.time.mean_us for k in self.kernels) or 1.0
+        for k in self.kernels:
+            row = (f"| {k.stage} | {k.name} | {k.dim} | {_num(k.calls)} | {k.time.mean_us:.1f} | {k.time.median_us:.1f} | "
+                   f"{100.0 * k.time.mean_us / total:.1f} |")  # fmt: skip
+            if cuda:
+                row += f" {k.launch_host.mean_us:.1f} |"
+            lines.append(row)
+        s = self.cycle["kernels sum"]
+        row = f"| | **kernels, sum** | | {_num(sum(k.calls for k in self.kernels))} | {s.mean_us:.1f} | {s.median_us:.1f} | 100.0 |"
+        if cuda:
+            row += f" {sum(k.launch_host.mean_us for k in self.kernels):.1f} |"
+        lines.append(row)
+        if self.transfers:
+            lines += ["", "Copies and memsets of the uncaptured cycle (device time per cycle).", "",
+                      "| transfer | calls | mean us | median us |", "|---|---|---|---|"]  # fmt: skip
+            lines += [f"| {t.name} | {_num(t.calls)} | {t.time.mean_us:.1f} | {t.time.median_us:.1f} |" for t in self.transfers]
+        launch = "graph launch call" if self.graph else "cycle launches (uncaptured)"
+        lines += ["", "Host side of `MPPIPlanner.step` (host wall time per cycle).", "",
+                  "| part | mean us | median us |", "|---|---|---|"]  # fmt: skip
+        for name, t in self.host.items():
+            label = launch if name == "launch" else name
+            lines.append(f"| {label} | {t.mean_us:.1f} | {t.median_us:.1f} |")
+        lines += ["", "Whole cycle.", "", "| cycle | mean us | median us |", "|---|---|---|"]
+        labels = {
+            "step latency": "`MPPIPlanner.step` latency" + (" (graph)" if self.graph else " (no graph)"),
+            "graph on device": "captured graph on the device",
+            "uncaptured wall": "uncaptured cycle, host wall (launches timed one by one)",
+            "kernels sum": "kernels, sum" + (" (device)" if cuda else " (host)"),
+        }
+        for name, t in self.cycle.items():
+            lines.append(f"| {labels.get(name, name)} | {t.mean_us:.1f} | {t.median_us:.1f} |")
+        return "\n".join(lines) + "\n"
+
+
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:.2f}"
+
+
+def _dim(dim) -> str:
+    if isinstance(dim, int):
+        return str(dim)
+    return "(" + ", ".join(str(int(d)) for d in dim) + ")"
+
+
+@dataclass
+class _Launch:
+    kernel: object
+    stage: str
+    dim: str
+    host_s: float
+
+
+class _Recorder:
+    """Replaces ``wp.launch`` / ``wp.launch_tiled`` while active; notes every launch."""
+
+    def __init__(self):
+        self.stage = "cycle"
+        self.launches: list[_Launch] = []
+        self._depth = 0
+
+    def _wrap(self, real):
+        def launch(kernel, *args, **kw):  # arguments passed on as given (launch_tiled wants dim= by keyword)
+            if self._depth:  # a launch from inside a launch: count the outer one only
+                return real(kernel, *args, **kw)
+            stage = self.stage if self.stage != "cycle" else PLANNER_STAGES.get(kernel.key, "cycle")
+            dim = kw["dim"] if "dim" in kw else args[0]
+            self._depth += 1
+            try:
+                t = time.perf_counter()
+                out = real(kernel, *args, **kw)
+                dt = time.perf_counter() - t
+            finally:
+                self._depth -= 1
+            self.launches.append(_Launch(kernel, stage, _dim(dim), dt))
+            return out
+
+        return launch
+
+    @contextlib.contextmanager
+    def active(self):
+        real = wp.launch, wp.launch_tiled
+        wp.launch, wp.launch_tiled = self._wrap(real[0]), self._wrap(real[1])
+        try:
+            yield self
+        finally:
+            wp.launch, wp.launch_tiled = real
+
+    @contextlib.contextmanager
+    def staged(self, stage: str):
+        old, self.stage = self.stage, stage
+        try:
+            yield
+        finally:
+            self.stage = old
+
+
+class _StagedModel:
+    """The model, with its rollout's launches labelled "rollout"."""
+
+    def __init__(self, model, rec: _Recorder):
+        self._model, self._rec = model, rec
+
+    def rollout(self, *args, **kw):
+        with self._rec.staged("rollout"):
+            return self._model.rollout(*args, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._model, name)
+
+
+def _staged_hook(hook, rec: _Recorder, stage: str):
+    def run(*args):
+        with rec.staged(stage):
+            return hook(*args)
+
+    return run
+
+
+def _save(planner) -> dict:
+    wp.synchronize_device(planner.device)
+    saved = {n: getattr(planner, n).numpy().copy() for n in _PLANNER_ARRAYS}
+    if planner._pinned:
+        saved["_readout_h"] = planner._readout_h.numpy().copy()
+    saved["_path_index"] = planner._path_index
+    return saved
+
+
+def _restore(planner, saved: dict) -> None:
+    for n in _PLANNER_ARRAYS:
+        getattr(planner, n).assign(saved[n])
+    if planner._pinned:
+        wp.synchronize_device(planner.device)
+        planner._readout_h.numpy()[...] = saved["_readout_h"]  # host memory: write in place (views stay valid)
+    planner._path_index = saved["_path_index"]
+    wp.synchronize_device(planner.device)
+
+
+def _timed_cycle(planner, x: np.ndarray, *, graph: bool, rec: _Recorder | None = None) -> tuple[list[float], np.ndarray]:
+    """The steps of ``MPPIPlanner.step`` with a host timer between them; (part times [s], command)."""
+    t0 = time.perf_counter()
+    xs = check_state(x)
+    planner.x0.assign(xs.astype(np.float32))
+    t1 = time.perf_counter()
+    planner.path.assign(planner._path_window(xs[:2]).astype(np.float32))
+    t2 = time.perf_counter()
+    model = planner.models[planner.active]
+    if graph:
+        wp.capture_launch(planner.graphs[planner.active])
+    elif rec is None:
+        planner._launch_cycle(model)
+    else:
+        hooks = planner.pre_cycle, planner.post_cycle
+        planner.pre_cycle = tuple(_staged_hook(h, rec, "pre_cycle") for h in hooks[0])
+        planner.post_cycle = tuple(_staged_hook(h, rec, "post_cycle") for h in hooks[1])
+        try:
+            planner._launch_cycle(_StagedModel(model, rec))
+        finally:
+            planner.pre_cycle, planner.post_cycle = hooks
+    t3 = time.perf_counter()
+    cmd = planner._read("command").astype(np.float64)
+    t4 = time.perf_counter()
+    return [t1 - t0, t2 - t1, t3 - t2, t4 - t3], cmd
+
+
+def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | None) -> list[KernelTime]:
+    """Group each repeat's launches by (stage, kernel); sums per cycle."""
+    groups: dict[tuple, dict] = {}
+    for r, launches in enumerate(per_repeat):
+        for i, ln in enumerate(launches):
+            g = groups.setdefault((ln.stage, id(ln.kernel)), {"kernel": ln.kernel, "stage": ln.stage, "dims": [],
+                                                             "calls": [0] * len(per_repeat),
+                                                             "host": [0.0] * len(per_repeat),
+                                                             "dev": [0.0] * len(per_repeat)})  # fmt: skip
+            g["dims"].append(ln.dim)
+            g["calls"][r] += 1
+            g["host"][r] += ln.host_s
+            if device_s is not None:
+                g["dev"][r] += device_s[r][i]
+    rows, seen = [], {}
+    for g in groups.values():
+        key = g["kernel"].key.replace("__locals__", ".")
+        n = seen[key] = seen.get(key, 0) + 1
+        dims = set(g["dims"])
+        host = Timing.of(g["host"])
+        rows.append(KernelTime(
+            name=key if n == 1 else f"{key}#{n}",
+            stage=g["stage"],
+            dim=g["dims"][0] if len(dims) == 1 else "varies",
+            calls=statistics.fmean(g["calls"]),
+            time=Timing.of(g["dev"]) if device_s is not None else host,
+            launch_host=host,
+        ))  # fmt: skip
+    order = {s: i for i, s in enumerate(STAGE_ORDER)}
+    rows.sort(key=lambda k: order.get(k.stage, len(order)))  # stable: launch order within a stage
+    return rows
+
+
+def _match_device_times(launches: list[_Launch], results) -> tuple[list[float], list]:
+    """Device time [s] of each launch (0 where Warp recorded none, e.g. an empty launch), and the
+    other records (copies, memsets, builtin kernels)."""
+    kernel_recs = [r for r in results if r.filter == wp.TIMING_KERNEL]
+    others = [r for r in results if r.filter not in (wp.TIMING_KERNEL, wp.TIMING_GRAPH)]
+    times, j = [], 0
+    for ln in launches:
+        if j < len(kernel_recs) and kernel_recs[j].name.startswith("forward kernel " + ln.kernel.key):
+            times.append(kernel_recs[j].elapsed * 1e-3)  # ms -> s
+            j += 1
+        else:
+            times.append(0.0)
+    if j != len(kernel_recs):
+        extra = [r.name for r in kernel_recs[j:]]
+        raise RuntimeError(f"CUDA activity timing recorded kernels that no wp.launch of the cycle accounts for: {extra[:5]}")
+    return times, others
+
+
+def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> CycleProfile:
+    """Profile ``planner``'s cycle from ``state`` (see the module docstring).
+
+    Args:
+        planner: an :class:`ado_warp.planner.MPPIPlanner` with a path set (``set_path``); its
+            active model is profiled.
+        state: the state (NX,) every cycle starts from.
+        repeats: rounds timed (>= 1); each runs 3 (CPU, or CUDA without a graph: 3) or 5 (CUDA
+            graph) cycles.
+        warmup: untimed rounds first (>= 0; loads modules on first use).
+
+    Returns:
+        The :class:`CycleProfile`; the planner's state is as it was before the call.
+
+    Raises:
+        ValueError: ``repeats`` < 1, ``warmup`` < 0, or a bad ``state`` (naming the field).
+        RuntimeError: no path set.
+    """
+    if int(repeats) != repeats or repeats < 1:
+        raise ValueError(f"repeats = {repeats}: need an integer >= 1")
+    if int(warmup) != warmup or warmup < 0:
+        raise ValueError(f"warmup = {warmup}: need an integer >= 0")
+    x = check_state(state)
+    if planner._path is None:
+        raise RuntimeError("no global path: call planner.set_path first")
+    cuda = planner.device.is_cuda
+    graph = planner.use_graph
+    saved = _save(planner)
+    step_s, parts_s, graph_dev_s, wall_s = [], [], [], []
+    host_launches, dev_launches, dev_times, others = [], [], [], []
+    try:
+        for r in range(warmup + int(repeats)):
+            timed = r >= warmup
+            lat = planner.step(x).latency  # 1. the cycle as the planner runs it
+            parts, _ = _timed_cycle(planner, x, graph=graph)  # 2. its host-side parts
+            if graph:  # 3. the graph on the device
+                wp.timing_begin(cuda_filter=wp.TIMING_GRAPH)
+                _timed_cycle(planner, x, graph=True)
+                res = wp.timing_end()
+                g = sum(t.elapsed for t in res if t.filter == wp.TIMING_GRAPH) * 1e-3
+            rec = _Recorder()  # 4. uncaptured, every launch host-timed
+            with rec.active():
+                p4, _ = _timed_cycle(planner, x, graph=False, rec=rec)
+            if cuda:  # 5. uncaptured, device times
+                rec5 = _Recorder()
+                wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+                with rec5.active():
+                    _timed_cycle(planner, x, graph=False, rec=rec5)
+                res = wp.timing_end()
+                t5, o5 = _match_device_times(rec5.launches, res)
+            if not timed:
+                continue
+            step_s.append(lat)
+            parts_s.append(parts)
+            wall_s.append(sum(p4))
+            host_launches.append(rec.launches)
+            if graph:
+                graph_dev_s.append(g)
+            if cuda:
+                dev_launches.append(rec5.launches)
+                dev_times.append(t5)
+                others.append(o5)
+    finally:
+        _restore(planner, saved)
+
+    if cuda:
+        rows = _kernel_rows(dev_launches, dev_times)
+        host_rows = {(k.stage, k.name): k.launch_host for k in _kernel_rows(host_launches, None)}
+        for k in rows:  # enqueue times from the run without CUDA timing
+            k.launch_host = host_rows.get((k.stage, k.name), k.launch_host)
+    else:
+        rows = _kernel_rows(host_launches, None)
+    transfers = []
+    if cuda:
+        names = list(dict.fromkeys(o.name for rep in others for o in rep))
+        for name in names:
+            per = [[o.elapsed * 1e-3 for o in rep if o.name == name] for rep in others]
+            transfers.append(KernelTime(name=name, stage="transfer", dim="", calls=statistics.fmean(len(p) for p in per),
+                                        time=Timing.of(sum(p) for p in per)))  # fmt: skip
+    host = {name: Timing.of(p[i] for p in parts_s) for i, name in enumerate(HOST_PARTS)}
+    host["total"] = Timing.of(sum(p) for p in parts_s)
+    cycle = {"step latency": Timing.of(step_s)}
+    if graph:
+        cycle["graph on device"] = Timing.of(graph_dev_s)
+    cycle["uncaptured wall"] = Timing.of(wall_s)
+    sums = [sum(t) for t in dev_times] if cuda else [sum(ln.host_s for ln in rep) for rep in host_launches]
+    cycle["kernels sum"] = Timing.of(sums)
+    model = planner.models[planner.active]
+    d = planner.device
+    return CycleProfile(
+        model=planner.active,
+        impl=getattr(model, "impl", "kernel"),
+        device=str(d),
+        device_name=d.name,
+        samples=planner.K,
+        horizon=planner.H,
+        repeats=int(repeats),
+        graph=graph,
+        timing="cuda-activity" if cuda else "host",
+        warp=wp.config.version,
+        kernels=rows,
+        transfers=transfers,
+        host=host,
+        cycle=cycle,
+    )
