@@ -1,0 +1,108 @@
+"""Where each model's planning cycle spends its time (thin CLI over :func:`ado_warp.profile.profile_cycle`).
+
+Example (from the repository root)::
+
+    python scripts/profile_cycle.py --model all --device cuda:0 --out runs/profile
+    python scripts/profile_cycle.py --model m1 --device cpu --samples 64 --horizon 10 --repeats 5 --out runs/profile-cpu
+
+The scene is the MPPI cycle benchmark's (``benchmarks/test_bench_mppi.py``: a rough random map of
+smooth bumps, 0.3 m relief, seed 0; the path (0, 0) -> (6, 0.5) m; the robot at rest at the origin).
+Writes ``<out>/<model>/breakdown.md`` (the table) and ``<out>/<model>/breakdown.json`` (the
+:class:`ado_warp.profile.CycleProfile`) for each model and prints the tables. On CUDA the kernel
+times are device times (Warp's CUDA activity timing of an uncaptured cycle); on the CPU they are
+host wall times of each launch. Exit codes: 0 done, 2 bad input (option or device).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+MODELS = ("m1", "m2", "m3")
+
+
+def make_scene(device, samples: int, horizon: int, seed: int = 0):
+    """(cfg, terrain, x0): the MPPI cycle benchmark's scene (its ``make_scene``) at K, H."""
+    import numpy as np
+
+    from ado_warp.config import make_config
+    from ado_warp.state import NX, Z
+    from ado_warp.terrain import TerrainMap
+
+    cfg = make_config(mppi={"samples": samples, "horizon": horizon})
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=1, device=device)
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(4, 2)) * 2.0
+    terrain.fill_from(lambda X, Y: 0.15 * np.sin(f[0, 0] * X + f[0, 1] * Y) + 0.15 * np.cos(f[1, 0] * X - f[1, 1] * Y))
+    x0 = np.zeros(NX, np.float32)
+    x0[Z] = cfg.vehicle.ride_height
+    return cfg, terrain, x0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="all", help="m1, m2, m3, a comma-separated list, or all (default all)")
+    p.add_argument("--samples", type=int, default=2000, help="K, MPPI samples (default 2000)")
+    p.add_argument("--horizon", type=int, default=30, help="H, steps per rollout (default 30)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+    p.add_argument("--repeats", type=int, default=20, help="timed rounds per model (default 20)")
+    p.add_argument("--out", default="runs/profile", help="output folder (default runs/profile)")
+    args = p.parse_args(argv)
+    names = MODELS if args.model == "all" else tuple(m.strip() for m in args.model.split(",") if m.strip())
+    bad = [m for m in names if m not in MODELS]
+    if not names or bad:
+        p.error(f"--model {args.model!r}: expected m1, m2, m3, a comma-separated list of them, or all")
+    if args.samples < 2:
+        p.error(f"--samples {args.samples}: expected at least 2 (the nominal and a stop)")
+    if args.horizon < 1:
+        p.error(f"--horizon {args.horizon}: expected at least 1")
+    if args.repeats < 1:
+        p.error(f"--repeats {args.repeats}: expected at least 1")
+
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    from ado_warp.models import make_model
+    from ado_warp.planner import MPPIPlanner
+    from ado_warp.profile import profile_cycle
+
+    try:
+        device = str(wp.get_device(args.device))
+    except (RuntimeError, ValueError) as e:
+        print(f"profile_cycle.py: --device {args.device!r}: {e}", file=sys.stderr)
+        return 2
+    try:
+        cfg, terrain, x0 = make_scene(device, args.samples, args.horizon)
+    except ValueError as e:  # a size the config's checks refuse
+        print(f"profile_cycle.py: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    for i, name in enumerate(names, 1):
+        print(f"[{i}/{len(names)}] {name}: building the planner (K = {args.samples}, H = {args.horizon}, {device})",
+              file=sys.stderr, flush=True)  # fmt: skip
+        t = time.perf_counter()
+        try:
+            model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device)
+            planner = MPPIPlanner(cfg, model, terrain)
+        except ValueError as e:  # e.g. a horizon beyond the map's reach
+            print(f"profile_cycle.py: {name}: {e}", file=sys.stderr)
+            return 2
+        planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+        planner.step(x0)  # loads every module
+        print(f"[{i}/{len(names)}] {name}: ready in {time.perf_counter() - t:.1f} s; profiling {args.repeats} repeats",
+              file=sys.stderr, flush=True)  # fmt: skip
+        prof = profile_cycle(planner, x0, repeats=args.repeats)
+        d = out / name
+        d.mkdir(parents=True, exist_ok=True)
+        table = prof.table()
+        (d / "breakdown.md").write_text(table)
+        (d / "breakdown.json").write_text(prof.to_json() + "\n")
+        print(table, flush=True)
+        print(f"[{i}/{len(names)}] {name}: wrote {d / 'breakdown.md'} and {d / 'breakdown.json'}", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
