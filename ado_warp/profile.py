@@ -362,10 +362,16 @@ def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | 
 
 def _match_device_times(launches: list[_Launch], results) -> tuple[list[float], list]:
     """Device time [s] of each launch (0 where Warp recorded none, e.g. an empty launch), and the
-    other records (copies, memsets, builtin kernels)."""
+    other records (copies, memsets, builtin kernels).
+
+    Warp names a kernel record "forward kernel <key>_<hash>" (or "unknown_kernel" for a function it
+    did not register); with one record per launch they are matched by position, else by key.
+    """
     kernel_recs = [r for r in results if r.filter == wp.TIMING_KERNEL]
     others = [r for r in results if r.filter not in (wp.TIMING_KERNEL, wp.TIMING_GRAPH)]
-    times, j = [], 0
+    if len(kernel_recs) == len(launches):  # one record per launch, in launch order (one stream)
+        return [r.elapsed * 1e-3 for r in kernel_recs], others  # ms -> s
+    times, j = [], 0  # else by name: a launch Warp skipped (empty grid) has no record
     for ln in launches:
         if j < len(kernel_recs) and kernel_recs[j].name.startswith("forward kernel " + ln.kernel.key):
             times.append(kernel_recs[j].elapsed * 1e-3)  # ms -> s

@@ -189,6 +189,14 @@ def test_cuda_records_are_matched_to_launches_in_order():
     assert [(r.name, r.stage, r.calls) for r in rows] == [("dense_kernel.dense", "rollout", 2), ("critics_kernel", "critics", 1)]
     assert rows[0].time.mean_us == pytest.approx(30.0)  # 10 + 20 us per cycle
     assert rows[0].launch_host.mean_us == pytest.approx(2.0)
+    # a launch Warp recorded nothing for (empty grid) gets 0; the others keep their records
+    skipped = [_Launch(crit, "critics", "0", 1e-6), *launches]
+    times, _ = _match_device_times(skipped, recs)
+    assert times == pytest.approx([0.0, 10e-6, 20e-6, 30e-6])
+    # one record per launch: matched by position, whatever Warp named them
+    unnamed = [_Rec("unknown_kernel", wp.TIMING_KERNEL, 0.5 * (i + 1)) for i in range(3)]
+    times, others = _match_device_times(launches, unnamed)
+    assert times == pytest.approx([0.5e-3, 1.0e-3, 1.5e-3]) and others == []
     with pytest.raises(RuntimeError, match="no wp.launch"):
         _match_device_times(launches[:1], recs)
 
