@@ -31,7 +31,7 @@ The planner's own state (warm start, noise counter, temperature, buffers, read-o
 saved before and restored after, so the planner's next ``step`` gives what it would have given
 without the profiling. Work of the pre- and post-cycle hooks on other objects (e.g. the control
 stack's history append) is not undone: profile a planner without hooks, or accept that they ran
-``(4 or 6) x (repeats + warmup)`` more times.
+3 to 5 times per round (``repeats + warmup`` rounds) more.
 """
 
 from __future__ import annotations
@@ -391,8 +391,8 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
         planner: an :class:`ado_warp.planner.MPPIPlanner` with a path set (``set_path``); its
             active model is profiled.
         state: the state (NX,) every cycle starts from.
-        repeats: rounds timed (>= 1); each runs 3 (CPU, or CUDA without a graph: 3) or 5 (CUDA
-            graph) cycles.
+        repeats: rounds timed (>= 1); each runs 3 cycles on the CPU, 4 on CUDA without a graph,
+            5 with one.
         warmup: untimed rounds first (>= 0; loads modules on first use).
 
     Returns:

@@ -91,7 +91,7 @@ def main(argv=None) -> int:
             return 2
         planner.set_path([[0.0, 0.0], [6.0, 0.5]])
         planner.step(x0)  # loads every module
-        print(f"[{i}/{len(names)}] {name}: ready in {time.perf_counter() - t:.1f} s; profiling {args.repeats} repeats",
+        print(f"[{i}/{len(names)}] {name}: ready in {time.perf_counter() - t:.2f} s; profiling {args.repeats} repeats",
               file=sys.stderr, flush=True)  # fmt: skip
         prof = profile_cycle(planner, x0, repeats=args.repeats)
         d = out / name
