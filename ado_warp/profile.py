@@ -489,3 +489,31 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
         host=host,
         cycle=cycle,
     )
+
+
+def rough_scene(device, samples: int, horizon: int, seed: int = 0, n_clusters: int = 1):
+    """The scene of the cycle benchmarks and of this profiler: a rough random map (smooth bumps,
+    0.3 m relief) around the origin and the car at rest on it.
+
+    Args:
+        device: Warp device.
+        samples, horizon: K and H of the config.
+        seed: seed of the relief.
+        n_clusters: terrain clusters of the map's semantic layers (proactive ADO).
+
+    Returns:
+        (cfg, terrain, x0, rng): the config, the :class:`~ado_warp.terrain.TerrainMap`, the state
+        (NX,) float32, and the generator after drawing the relief (for what a caller draws next).
+    """
+    from ado_warp.config import make_config
+    from ado_warp.state import NX, Z
+    from ado_warp.terrain import TerrainMap
+
+    cfg = make_config(mppi={"samples": samples, "horizon": horizon})
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=n_clusters, device=device)
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(4, 2)) * 2.0
+    terrain.fill_from(lambda X, Y: 0.15 * np.sin(f[0, 0] * X + f[0, 1] * Y) + 0.15 * np.cos(f[1, 0] * X - f[1, 1] * Y))
+    x0 = np.zeros(NX, np.float32)
+    x0[Z] = cfg.vehicle.ride_height
+    return cfg, terrain, x0, rng

@@ -9,26 +9,18 @@ import time
 import numpy as np
 import pytest
 
-from ado_warp.config import make_config
 from ado_warp.models import make_model
 from ado_warp.planner import MPPIPlanner
-from ado_warp.state import NX, Z
-from ado_warp.terrain import TerrainMap
+from ado_warp.profile import rough_scene
 
 from .conftest import H_FULL, K_FULL, device_info
 
 
 
 def make_scene(device, K=K_FULL, H=H_FULL, seed=0, n_clusters=1):
-    """A rough random map (smooth bumps, 0.3 m relief) and random controls."""
-    cfg = make_config(mppi={"samples": K, "horizon": H})
-    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=n_clusters, device=device)
-    rng = np.random.default_rng(seed)
-    f = rng.normal(size=(4, 2)) * 2.0
-    terrain.fill_from(lambda X, Y: 0.15 * np.sin(f[0, 0] * X + f[0, 1] * Y) + 0.15 * np.cos(f[1, 0] * X - f[1, 1] * Y))
+    """A rough random map (smooth bumps, 0.3 m relief: :func:`ado_warp.profile.rough_scene`) and random controls."""
+    cfg, terrain, x0, rng = rough_scene(device, K, H, seed, n_clusters)
     controls = np.stack([rng.uniform(-0.5, 2.0, (K, H)), rng.uniform(-0.5, 0.5, (K, H))], -1).astype(np.float32)
-    x0 = np.zeros(NX, np.float32)
-    x0[Z] = cfg.vehicle.ride_height
     return cfg, terrain, controls, x0
 
 

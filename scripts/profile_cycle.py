@@ -23,24 +23,6 @@ from pathlib import Path
 MODELS = ("m1", "m2", "m3")
 
 
-def make_scene(device, samples: int, horizon: int, seed: int = 0):
-    """(cfg, terrain, x0): the MPPI cycle benchmark's scene (its ``make_scene``) at K, H."""
-    import numpy as np
-
-    from ado_warp.config import make_config
-    from ado_warp.state import NX, Z
-    from ado_warp.terrain import TerrainMap
-
-    cfg = make_config(mppi={"samples": samples, "horizon": horizon})
-    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=1, device=device)
-    rng = np.random.default_rng(seed)
-    f = rng.normal(size=(4, 2)) * 2.0
-    terrain.fill_from(lambda X, Y: 0.15 * np.sin(f[0, 0] * X + f[0, 1] * Y) + 0.15 * np.cos(f[1, 0] * X - f[1, 1] * Y))
-    x0 = np.zeros(NX, np.float32)
-    x0[Z] = cfg.vehicle.ride_height
-    return cfg, terrain, x0
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", default="all", help="m1, m2, m3, a comma-separated list, or all (default all)")
@@ -66,7 +48,7 @@ def main(argv=None) -> int:
     wp.config.log_level = wp.LOG_WARNING
     from ado_warp.models import make_model
     from ado_warp.planner import MPPIPlanner
-    from ado_warp.profile import profile_cycle
+    from ado_warp.profile import profile_cycle, rough_scene
 
     try:
         device = str(wp.get_device(args.device))
@@ -74,7 +56,7 @@ def main(argv=None) -> int:
         print(f"profile_cycle.py: --device {args.device!r}: {e}", file=sys.stderr)
         return 2
     try:
-        cfg, terrain, x0 = make_scene(device, args.samples, args.horizon)
+        cfg, terrain, x0, _ = rough_scene(device, args.samples, args.horizon)
     except ValueError as e:  # a size the config's checks refuse
         print(f"profile_cycle.py: {e}", file=sys.stderr)
         return 2
