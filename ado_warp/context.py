@@ -38,12 +38,21 @@ class TerrainContext:
         lam: the discount per model step (``ado.lam``) that weighs the nominal's steps.
         radius: the neighbourhood of a point whose known cells give its context [m]
             (``ado.context_radius``; rounded to whole cells).
+        reference: a dynamics model that rolls out the planner's nominal controls for the clusters
+            ahead (:meth:`future`); the control stack gives its library's first model (M1, the
+            cheapest). None reads the active model's rollout of sample 0 instead.
+
+    Why a reference model: the nominal controls are shared by every model, their predicted paths
+    are not. Read along the active model's rollout, the terrain ahead changes with the choice it
+    informs: near a boundary M3 and M1 place the same plan on different cells, so each can make
+    the other look better, and the choice flips from cycle to cycle (seen in closed loop). One
+    model's projection of the plan makes P(k | xi_future) a function of the plan and the map only.
 
     Raises:
         ValueError: the history's xi_dim is not the map's cluster count, or a device mismatch.
     """
 
-    def __init__(self, terrain, history, lam: float, radius: float = 0.25):
+    def __init__(self, terrain, history, lam: float, radius: float = 0.25, reference=None):
         k = int(terrain.responsibilities.shape[0])
         if history.xi_dim != k:
             raise ValueError(f"history.xi_dim = {history.xi_dim}: the map has {k} cluster layers")
@@ -54,6 +63,8 @@ class TerrainContext:
         self.radius_cells = int(round(float(radius) / terrain.resolution))
         self._p = wp.zeros(k + 1, dtype=wp.float32, device=self.device)
         self._steps = None
+        self.reference = reference
+        self._ref = None  # (nominal view, states) of the reference rollout, made at the first future()
         self._pinned = self.device.is_cuda
         if self._pinned:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
@@ -69,11 +80,19 @@ class TerrainContext:
     def future(self, planner) -> None:
         """Enqueue ``P(k | xi_future)`` along the planner's nominal trajectory (capturable)."""
         t = self.terrain
-        h = planner.states.shape[1]
+        states = planner.states
+        if self.reference is not None:  # the new nominal (after the update) through the reference model
+            nominal = planner.nominal
+            if self._ref is None or self._ref[0].shape[1] != nominal.shape[0]:
+                view = nominal.reshape((1, nominal.shape[0], nominal.shape[1]))
+                self._ref = (view, wp.zeros((1, nominal.shape[0], states.shape[2]), dtype=wp.float32, device=self.device))
+            self.reference.rollout(planner.x0, self._ref[0], t, self._ref[1])
+            states = self._ref[1]
+        h = states.shape[1]
         if self._steps is None or self._steps.shape[0] != h:
             self._steps = wp.zeros((h, self.clusters + 1), dtype=wp.float32, device=self.device)
         wp.launch(pk.future_steps_kernel, dim=h,
-                  inputs=[self.radius_cells, t.meta, t.features, t.responsibilities, planner.states],
+                  inputs=[self.radius_cells, t.meta, t.features, t.responsibilities, states],
                   outputs=[self._steps], device=self.device)
         wp.launch(pk.future_clusters_kernel, dim=1, inputs=[self.lam, self._steps], outputs=[self._p], device=self.device)
         if self._pinned:

@@ -221,7 +221,8 @@ class ControlStack:
         pre, post = [self.history.launch_append], []
         self.context = None
         if semantics is not None:
-            self.context = TerrainContext(terrain, self.history, cfg.ado.future_discount, cfg.ado.context_radius)
+            self.context = TerrainContext(terrain, self.history, cfg.ado.future_discount, cfg.ado.context_radius,
+                                          reference=models[0])
             pre.append(self.context.record)
             post.append(self.context.future)
         self.semantic_frames = 0

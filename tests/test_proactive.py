@@ -69,6 +69,41 @@ def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(
     np.testing.assert_allclose(ctx.p_future, [0.0, 0.0, 0.0, 1.0], atol=1e-7)
 
 
+def test_the_clusters_ahead_are_read_along_the_reference_models_rollout_of_the_nominal(device):
+    """With a reference model the clusters ahead come from its rollout of the planner's nominal
+    controls from x0, not from the active model's sample 0: whatever the active model's
+    rollout says, P(k | xi_future) is that of the reference path. Reference path by hand: a
+    dynamics that puts step j at the cell (100, 120 + j)."""
+    t = _map(device)
+    _set_semantics(t, [(100, 120), (100, 121), (100, 122)], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+    class Along:  # a stand-in dynamics model: step j at cell (100, 120 + j) for any controls
+        def rollout(self, x0, controls, terrain, out):
+            assert tuple(controls.shape) == (1, 3, 2) and tuple(out.shape) == (1, 3, NX)
+            s = np.zeros((1, 3, NX), np.float32)
+            for j in range(3):
+                s[0, j, X], s[0, j, Y] = _cell_xy(t, 100, 120 + j)
+            out.assign(s)
+
+    class P:
+        pass
+
+    planner = P()
+    planner.x0 = wp.zeros(NX, dtype=wp.float32, device=device)
+    planner.nominal = wp.zeros((3, 2), dtype=wp.float32, device=device)
+    active = np.zeros((4, 3, NX), np.float32)
+    active[0, :, X], active[0, :, Y] = _cell_xy(t, 100, 120)  # the active model: all three steps on cell A
+    planner.states = wp.array(active, dtype=wp.float32, device=device)
+    ref = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0, reference=Along())
+    own = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)
+    ref.future(planner)
+    own.future(planner)
+    wp.synchronize_device(t.device)
+    # reference: cells A, B, C with weights 1, 0.5, 0.25 (sum 1.75); active: A three times
+    np.testing.assert_allclose(ref.p_future, [1.0 / 1.75, 0.5 / 1.75, 0.25 / 1.75, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(own.p_future, [1.0, 0.0, 0.0, 0.0], atol=1e-7)
+
+
 def test_the_newest_record_gets_the_context_of_its_cell(device):
     t = _map(device)
     cell = (140, 90)
