@@ -491,7 +491,7 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
     )
 
 
-def rough_scene(device, samples: int, horizon: int, seed: int = 0, n_clusters: int = 1):
+def rough_scene(device, samples: int, horizon: int, seed: int = 0, n_clusters: int = 1, map_size: float | None = None):
     """The scene of the cycle benchmarks and of this profiler: a rough random map (smooth bumps,
     0.3 m relief) around the origin and the car at rest on it.
 
@@ -500,6 +500,8 @@ def rough_scene(device, samples: int, horizon: int, seed: int = 0, n_clusters: i
         samples, horizon: K and H of the config.
         seed: seed of the relief.
         n_clusters: terrain clusters of the map's semantic layers (proactive ADO).
+        map_size: ``map.size`` [m] (None: the default); a long horizon needs a larger map to cover
+            the rollouts' reach (:func:`ado_warp.config.check_map_reach`).
 
     Returns:
         (cfg, terrain, x0, rng): the config, the :class:`~ado_warp.terrain.TerrainMap`, the state
@@ -509,7 +511,7 @@ def rough_scene(device, samples: int, horizon: int, seed: int = 0, n_clusters: i
     from ado_warp.state import NX, Z
     from ado_warp.terrain import TerrainMap
 
-    cfg = make_config(mppi={"samples": samples, "horizon": horizon})
+    cfg = make_config(mppi={"samples": samples, "horizon": horizon}, **({} if map_size is None else {"map": {"size": map_size}}))
     terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=n_clusters, device=device)
     rng = np.random.default_rng(seed)
     f = rng.normal(size=(4, 2)) * 2.0
