@@ -185,7 +185,7 @@ def measure(models: Sequence[str] = MODELS, ks: Sequence[int] = K_GRID, hs: Sequ
     """
     import warp as wp
 
-    from ado_warp.config import MapConfig
+    from ado_warp.config import ConfigError, MapConfig, make_config
     from ado_warp.models import make_model
     from ado_warp.planner import MPPIPlanner
     from ado_warp.profile import rough_scene
@@ -195,6 +195,15 @@ def measure(models: Sequence[str] = MODELS, ks: Sequence[int] = K_GRID, hs: Sequ
     if isinstance(warmup, bool) or int(warmup) != warmup or warmup < 0:
         raise ValueError(f"warmup = {warmup!r}: need an integer >= 0")
     points = grid(models, ks, hs, k_fixed=k_fixed, h_fixed=h_fixed, mppi_generic=mppi_generic)
+    for _, k, h, _ in points:  # every point's config first, so a refused one stops the run before any timing
+        try:
+            size = map_size_for(h)
+        except ConfigError as e:
+            raise ConfigError(f"point K = {k}, H = {h}: {e}") from None
+        try:
+            make_config(mppi={"samples": k, "horizon": h}, map={"size": size})
+        except ConfigError as e:
+            raise ConfigError(f"point K = {k}, H = {h} (map.size = {size:g} m to cover the rollouts' reach): {e}") from None
     device = str(wp.get_device(device))
     rows = []
     for i, (name, k, h, sweeps) in enumerate(points, 1):
