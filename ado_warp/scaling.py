@@ -277,8 +277,12 @@ def table(rows: Sequence[Point], meta: dict | None = None) -> str:
     lines = ["## MPPI cycle latency against K and H", ""]
     if meta:
         lines += [f"Device: {meta.get('device', '?')} ({meta.get('device_name', '?')}), Warp {meta.get('warp', '?')}.", ""]
-    if rows:
-        lines += [f"{rows[0].repeats} timed cycles per point after {rows[0].warmup} warm-up cycles, from one state.", ""]
+    runs = {(r.repeats, r.warmup) for r in rows}
+    if len(runs) == 1:
+        (n, w), = runs
+        lines += [f"{n} timed cycles per point after {w} warm-up cycles, from one state.", ""]
+    elif runs:
+        lines += ["Timed and warm-up cycles differ between points (`repeats`, `warmup` in the JSON); from one state.", ""]
     lines += [
         "Latency: `MPPIPlanner.step` wall time (state and path copy-in, the cycle, one captured CUDA graph where "
         "graph = yes, and the command read-back). Build: `make_model` + `MPPIPlanner` (graph capture on CUDA); "
