@@ -39,7 +39,8 @@ critics (:func:`ado_warp.kernels.mppi.critics_kernel`) per step and sample:
 What pytorch_mppi does differently by design (its own algorithm, not a cost term): i.i.d. Gaussian
 noise (the Warp sampler smooths it AR(1) and keeps the nominal as sample 0; pytorch_mppi's
 ``sample_null_action`` gives the stop sample), a fixed temperature lambda (Warp adapts it to an
-effective-sample-size band, up to 24 bisection passes over K) and its perturbation cost
+effective-sample-size band, up to 24 bisection passes over K; the peer's lambda is
+``mppi.temperature``, the Warp cycle's starting value) and its perturbation cost
 lambda u^T Sigma^-1 eps. No CUDA graph and no ``torch.compile`` (both optional for a user; eager
 is what the library runs by default).
 """
@@ -364,7 +365,7 @@ def test_critics_match_warp():
     assert 0 < np.count_nonzero(crit[:, mk.C_CRASH]) < k
     assert 0 < np.count_nonzero(crit[:, mk.C_UNKNOWN]) < k
     assert np.all(crit[:, mk.C_PATH] > 0) and np.all(crit[:, mk.C_CONTROL] > 0)
-    # float32 sums of the same terms in another order: relative 1e-5 of costs up to ~1e5
+    # float32 sums of the same terms in another order: observed <= 3e-7 relative, costs up to 3e5
     np.testing.assert_allclose(total, want, rtol=1e-5, atol=1e-3)
 
 
