@@ -57,6 +57,7 @@ stack's planner comes in through the stack object).
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import time
@@ -95,6 +96,11 @@ class ReplayResult:
     errors: np.ndarray
     active: bool
     excluded: str = ""
+
+
+def _time_key(t: float) -> int:
+    """A record time [s] as a dictionary key (whole microseconds: cycle times are 20 ms apart)."""
+    return int(round(float(t) * 1e6))
 
 
 class _MapSnapshot:
@@ -167,13 +173,19 @@ class ReactiveADO:
         self.results: list[ReplayResult] = []
         self.reason = ""
         self.active_errors: list[float] = []
+        self.ahead: list[tuple[float, str, float]] = []  # (window start [s], model, e): see _score
+        # the model that ran each recent cycle, by cycle time (the history's record times): a
+        # window is credited to the model that was in control at its start (ahead_errors)
+        self._ran: dict[int, str] = {}
+        self._ran_order: collections.deque = collections.deque()
+        self._ran_keep = h.capacity
         self.replay_failures = 0
         self.launches = 0
         self.deferred = 0
         self.replays = {name: 0 for name in names}
         self._exclude_next: list[ReplayResult] = []
         self._async = dev.is_cuda
-        self._inflight: list[tuple[str, int, bool, str]] = []
+        self._inflight: list[tuple[str, int, bool, str, np.ndarray]] = []
         m = len(names)
         self._no_scores = np.full(m, math.nan)
         self._at_select = (self._no_scores, np.full((m, orchestrator.clusters), math.nan),
@@ -299,8 +311,9 @@ class ReactiveADO:
         return None
 
     def _score(self, name: str, rows: int, e_h: np.ndarray, valid_h: np.ndarray, active: bool,
-               xi_h: np.ndarray | None = None) -> ReplayResult:
-        """Check a replay's errors (the newest ``rows`` windows) and fold them into the competence.
+               xi_h: np.ndarray | None = None, starts: np.ndarray | None = None) -> ReplayResult:
+        """Check a replay's errors (the newest ``rows`` windows, starting at the last ``rows`` of
+        ``starts``) and fold them into the competence.
 
         A valid window with a non-finite error means the model returned non-finite states: the
         result names why and nothing is folded in (the model is excluded at the next selection)."""
@@ -313,7 +326,19 @@ class ReactiveADO:
         self.orch.update(name, e_h, weights=None if xi_h is None else self._window_weights(xi_h, rows))
         if active:
             self.active_errors.extend(float(x) for x in e_h if math.isfinite(x))
+        if starts is not None:
+            for x, t0 in zip(e_h[::-1], starts[::-1][:rows]):  # newest first: the two align at the end
+                if math.isfinite(x) and self._ran.get(_time_key(t0)) == name:
+                    self.ahead.append((float(t0), name, float(x)))
         return ReplayResult(name, e_h, active)
+
+    def _note_ran(self, t: float) -> None:
+        """Book the model that ran the cycle at ``t`` (the fallback's M1 when the chosen one failed)."""
+        key = _time_key(t)
+        self._ran[key] = self.stack.planner.active
+        self._ran_order.append(key)
+        while len(self._ran_order) > self._ran_keep:
+            self._ran.pop(self._ran_order.popleft(), None)
 
     def _failed(self, name: str, errors: np.ndarray, active: bool, why: str) -> ReplayResult:
         self.replay_failures += 1
@@ -325,11 +350,11 @@ class ReactiveADO:
         if not self._inflight or not self._done.is_complete:
             return []
         out = []
-        for name, rows, active, error in self._inflight:
+        for name, rows, active, error, starts in self._inflight:
             if error:
                 out.append(self._failed(name, np.full(rows, math.nan), active, error))
             else:
-                out.append(self._score(name, rows, self._e_np[name], self._valid_np, active, self._xi_np))
+                out.append(self._score(name, rows, self._e_np[name], self._valid_np, active, self._xi_np, starts))
         self.replay_time = wp.get_event_elapsed_time(self._start, self._done, synchronize=False) * 1e-3
         self._inflight = []
         return out
@@ -368,6 +393,7 @@ class ReactiveADO:
         """Fold in the replays that have come back, replay the due models on the history, and
         select the next cycle's model (call once the cycle's command is out; see the module docstring)."""
         t0 = time.perf_counter()
+        self._note_ran(t)
         sync = self._replays_after_cycle(t)
         self._next = self._select()
         self.launch_time = time.perf_counter() - t0 - sync
@@ -399,15 +425,15 @@ class ReactiveADO:
         for name, _ in jobs:
             self.replays[name] += 1
         if self._async:
-            self._launch(jobs, active)
+            self._launch(jobs, active, starts)
             return 0.0
         r0 = time.perf_counter()
-        self.results = self._run_sync(jobs, active)
+        self.results = self._run_sync(jobs, active, starts)
         self._exclude_next.extend(r for r in self.results if r.excluded)
         self.replay_time = time.perf_counter() - r0
         return self.replay_time
 
-    def _run_sync(self, jobs, active) -> list[ReplayResult]:
+    def _run_sync(self, jobs, active, starts) -> list[ReplayResult]:
         self._gather()
         valid_h, xi_h = self._windows.valid.numpy(), self._windows.xi.numpy()
         out = []
@@ -419,10 +445,10 @@ class ReactiveADO:
                 out.append(self._failed(name, np.full(rows, math.nan), name == active,
                                         f"replay raised {type(ex).__name__}: {ex}"))
                 continue
-            out.append(self._score(name, rows, e_h, valid_h, name == active, xi_h))
+            out.append(self._score(name, rows, e_h, valid_h, name == active, xi_h, starts))
         return out
 
-    def _launch(self, jobs, active) -> None:
+    def _launch(self, jobs, active, starts) -> None:
         """Launch the gather graph and the due models' replay graphs on the second stream (CUDA)."""
         main = wp.get_stream(self.device)
         self.stream.wait_stream(main)  # this cycle's history append and map update
@@ -441,7 +467,7 @@ class ReactiveADO:
                         wp.copy(self._e_h[name], e)
             except Exception as ex:
                 error = f"replay raised {type(ex).__name__}: {ex}"
-            self._inflight.append((name, rows, name == active, error))
+            self._inflight.append((name, rows, name == active, error, starts))
         self.stream.record_event(self._done)
 
     def snapshot(self) -> dict:

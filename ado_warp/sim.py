@@ -99,6 +99,11 @@ class SimResult:
             control, over the counterfactual windows replayed through it while in control (NaN
             when none).
         windows_active: windows behind ``mean_e``.
+        mean_e_ahead, windows_ahead: the same over the windows that START while the model is in
+            control (replayed through it), and their count: how well the model chosen predicted
+            what the car then did (``mean_e`` credits the model in control at a window's end with
+            the 4.5 s before, which favours a choice that follows the error over one that
+            anticipates it).
         effective_inference_ms: the paper's Table II effective inference time, averaged per cycle:
             the active model's latency (measured or profile) plus the orchestrator's own time plus
             the counterfactual replays [ms].
@@ -138,6 +143,8 @@ class SimResult:
     mean_e: float = math.nan
     var_e: float = math.nan
     windows_active: int = 0
+    mean_e_ahead: float = math.nan
+    windows_ahead: int = 0
     effective_inference_ms: float = math.nan
     orchestrator_ms: float = math.nan
     counterfactual_ms: float = math.nan
@@ -174,6 +181,7 @@ class SimResult:
             ("cycles per model", ", ".join(f"{k} {v}" for k, v in self.cycles_per_model.items())),
             ("model switches", str(self.switches)),
             ("mean e / var e (in control)", f"{self.mean_e:.4f} m+rad / {self.var_e:.3g} ({self.windows_active} windows)"),
+            ("mean e (windows started in control)", f"{self.mean_e_ahead:.4f} m+rad ({self.windows_ahead} windows)"),
             ("effective inference time", f"{self.effective_inference_ms:.2f} ms (orchestrator {self.orchestrator_ms:.2f}, "
                                          f"counterfactual {self.counterfactual_ms:.2f})"),
             ("device", self.device),
@@ -418,6 +426,7 @@ def run_sim(
         band = (cfg.mppi.ess_min * cfg.mppi.samples, cfg.mppi.ess_max * cfg.mppi.samples)
         stack.flush()
         e_act = np.asarray(chooser.active_errors, dtype=np.float64)
+        e_ahead = np.asarray([e for _, _, e in chooser.ahead], dtype=np.float64)
         n_eff = min(len(effective), len(latencies))
 
         def mean_ms(v):
@@ -451,6 +460,8 @@ def run_sim(
             mean_e=float(e_act.mean()) if len(e_act) else math.nan,
             var_e=float(e_act.var()) if len(e_act) else math.nan,
             windows_active=int(len(e_act)),
+            mean_e_ahead=float(e_ahead.mean()) if len(e_ahead) else math.nan,
+            windows_ahead=int(len(e_ahead)),
             effective_inference_ms=mean_ms(effective),
             orchestrator_ms=mean_ms(own),
             counterfactual_ms=mean_ms(counter),

@@ -252,3 +252,49 @@ def test_calibrate_times_every_model_and_leaves_the_run_as_without_it():
     # warm start, noise counter and temperature restored: the first cycle commands what M1 alone does
     np.testing.assert_allclose(stack.step(0.0, np.zeros(NX)).command, ref.step(0.0, np.zeros(NX)).command, atol=1e-7)
     assert orch.latency_counts[orch.index(stack.planner.active)] == 2  # observed while active
+
+
+class _Shifted:
+    """M1 under another name whose predicted positions are all 3 m further along x: its
+    discounted error (a weighted mean over the steps) is 3 m give or take M1's own (< 0.5 m here:
+    the driven motion below has no motor lag)."""
+
+    def __init__(self, name, vehicle, dt):
+        self._m = M1(vehicle, dt=dt)
+        self.name, self.dt, self.sequential = name, self._m.dt, self._m.sequential
+
+    def rollout(self, x0, controls, terrain, out):
+        self._m.rollout(x0, controls, terrain, out)
+        s = out.numpy()
+        s[..., X] += 3.0
+        out.assign(s)
+
+
+def test_windows_are_credited_to_the_model_in_control_at_their_start():
+    """The summary's e "ahead" credits each replayed window to the model that ran the cycle at the
+    window's start: m1 runs until t = 1.0 s, then b; windows that started under m1 but were
+    replayed after the switch still count for m1 (replayed through m1, then inactive), those
+    started under b for b, and none for a model not in control at its start."""
+    cfg = make_config(mppi={"samples": 32, "rate_hz": 10.0}, ado={"window_steps": 3, "inactive_rate_hz": 10.0})
+    v, dt = cfg.vehicle, cfg.mppi.dt
+    stack = _stack(cfg, [M1(v, dt=dt), _Shifted("b", v, dt)])
+    switch = 1.0
+
+    class Scheduled(ReactiveADO):
+        def _select(self):
+            t = self.stack.cycles * 0.1  # the next cycle's time (cycles at 0, 0.1, ...)
+            name = "m1" if t < switch - 1e-9 else "b"
+            return name, "schedule", self._at_select
+
+    ado = Scheduled(Orchestrator(["m1", "b"], cfg.ado), stack, [M1(v, dt=dt), _Shifted("b", v, dt)])
+    stack.chooser = ado
+    outs, _ = _drive(stack, 25, 0.1)
+    assert [o.model for o in outs] == ["m1"] * 10 + ["b"] * 15
+    starts = {round(t0, 6) for t0, _, _ in ado.ahead}
+    assert ado.ahead and len(starts) == len(ado.ahead)  # each window once, for one model
+    for t0, name, e in ado.ahead:
+        assert name == ("m1" if t0 < switch - 1e-9 else "b"), (t0, name)
+        assert (e > 2.0) if name == "b" else (e < 1.0), (t0, name, e)  # the 3 m offset at every step, or none
+    late = [t0 for t0, name, _ in ado.ahead if name == "m1" and t0 > 0.5]
+    assert late  # m1's windows started before the switch and scored after it still count for m1
+    assert {name for _, name, _ in ado.ahead} == {"m1", "b"}
