@@ -175,7 +175,7 @@ class ReactiveADO:
         self.active_errors: list[float] = []
         self.ahead: list[tuple[float, str, float]] = []  # (window start [s], model, e): see _score
         # the model that ran each recent cycle, by cycle time (the history's record times): a
-        # window is credited to the model that was in control at its start (ahead_errors)
+        # window is credited to the model that was in control at its start (self.ahead)
         self._ran: dict[int, str] = {}
         self._ran_order: collections.deque = collections.deque()
         self._ran_keep = h.capacity
