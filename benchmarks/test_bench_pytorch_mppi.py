@@ -70,7 +70,7 @@ from ado_warp.models.m3 import m3_arch  # noqa: E402
 from ado_warp.models.train import nets  # noqa: E402
 from ado_warp.models.weights import load_weights  # noqa: E402
 
-from .torch_peers import bilinear, m1_rollout  # noqa: E402
+from .torch_peers import m1_rollout, plane_pose  # noqa: E402
 
 PEER = "pytorch_mppi"
 PEER_VERSION = importlib.metadata.version("pytorch-mppi")
@@ -107,17 +107,7 @@ def m1_step(state: torch.Tensor, control: torch.Tensor, heights: torch.Tensor, o
     c, s = torch.cos(ym), torch.sin(ym)
     x = state[:, X] + (c * vx - s * vy) * dt
     y = state[:, Y] + (s * vx + c * vy) * dt
-    cy, sy = torch.cos(yaw), torch.sin(yaw)
-    hl, hw = 0.5 * veh.wheelbase, 0.5 * veh.track
-    fl = bilinear(heights, origin, res, x + cy * hl - sy * hw, y + sy * hl + cy * hw)
-    fr = bilinear(heights, origin, res, x + cy * hl + sy * hw, y + sy * hl - cy * hw)
-    rl = bilinear(heights, origin, res, x - cy * hl - sy * hw, y - sy * hl + cy * hw)
-    rr = bilinear(heights, origin, res, x - cy * hl + sy * hw, y - sy * hl - cy * hw)
-    a = (fl + fr - rl - rr) / (2 * veh.wheelbase)
-    b = (fl - fr + rl - rr) / (2 * veh.track)
-    pitch = -torch.atan(a)
-    roll = torch.atan(b * torch.cos(pitch))
-    z = 0.25 * (fl + fr + rl + rr) + veh.ride_height * torch.sqrt(1 + a * a + b * b)
+    z, roll, pitch = plane_pose(heights, origin, res, veh, x, y, yaw)
     return torch.stack([x, y, z, roll, pitch, yaw, vx, vy, wz], dim=-1)
 
 

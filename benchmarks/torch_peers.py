@@ -38,6 +38,13 @@ def m1_rollout(x0: torch.Tensor, controls: torch.Tensor, heights: torch.Tensor, 
     c, s = torch.cos(ym), torch.sin(ym)
     x = x0[0] + torch.cumsum((c * vx - s * vy) * dt, dim=1)
     y = x0[1] + torch.cumsum((s * vx + c * vy) * dt, dim=1)
+    z, roll, pitch = plane_pose(heights, origin, res, veh, x, y, yaw)
+    return torch.stack([x, y, z, roll, pitch, yaw, vx, vy, wz], dim=-1)
+
+
+def plane_pose(heights, origin, res, veh, x, y, yaw):
+    """M1's terrain pose at planar poses (x, y, yaw) (any shape): the plane through the heights at
+    the four wheel contacts gives (z, roll, pitch)."""
     cy, sy = torch.cos(yaw), torch.sin(yaw)
     hl, hw = 0.5 * veh.wheelbase, 0.5 * veh.track
     fl = bilinear(heights, origin, res, x + cy * hl - sy * hw, y + sy * hl + cy * hw)
@@ -49,7 +56,7 @@ def m1_rollout(x0: torch.Tensor, controls: torch.Tensor, heights: torch.Tensor, 
     pitch = -torch.atan(a)
     roll = torch.atan(b * torch.cos(pitch))
     z = 0.25 * (fl + fr + rl + rr) + veh.ride_height * torch.sqrt(1 + a * a + b * b)
-    return torch.stack([x, y, z, roll, pitch, yaw, vx, vy, wz], dim=-1)
+    return z, roll, pitch
 
 
 def timed_call(fn, device: str, *, graph: bool):
