@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-MODELS = ("m1", "m2", "m3")
+from ado_warp.script_args import at_least, model_list, warp_device
 
 
 def main(argv=None) -> int:
@@ -32,16 +32,10 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=20, help="timed rounds per model (default 20)")
     p.add_argument("--out", default="runs/profile", help="output folder (default runs/profile)")
     args = p.parse_args(argv)
-    names = MODELS if args.model == "all" else tuple(m.strip() for m in args.model.split(",") if m.strip())
-    bad = [m for m in names if m not in MODELS]
-    if not names or bad:
-        p.error(f"--model {args.model!r}: expected m1, m2, m3, a comma-separated list of them, or all")
-    if args.samples < 2:
-        p.error(f"--samples {args.samples}: expected at least 2 (the nominal and a stop)")
-    if args.horizon < 1:
-        p.error(f"--horizon {args.horizon}: expected at least 1")
-    if args.repeats < 1:
-        p.error(f"--repeats {args.repeats}: expected at least 1")
+    names = model_list(p, "--model", args.model)
+    at_least(p, "--samples", args.samples, 2, "the nominal and a stop")
+    at_least(p, "--horizon", args.horizon, 1)
+    at_least(p, "--repeats", args.repeats, 1)
 
     import warp as wp
 
@@ -50,10 +44,8 @@ def main(argv=None) -> int:
     from ado_warp.planner import MPPIPlanner
     from ado_warp.profile import profile_cycle, rough_scene
 
-    try:
-        device = str(wp.get_device(args.device))
-    except (RuntimeError, ValueError) as e:
-        print(f"profile_cycle.py: --device {args.device!r}: {e}", file=sys.stderr)
+    device = warp_device("profile_cycle.py", args.device)
+    if device is None:
         return 2
     try:
         cfg, terrain, x0, _ = rough_scene(device, args.samples, args.horizon)

@@ -22,7 +22,7 @@ import argparse
 import sys
 from pathlib import Path
 
-MODELS = ("m1", "m2", "m3")
+from ado_warp.script_args import at_least, model_list, warp_device
 K_GRID = "250,500,1000,2000,4000,8000,16000"
 H_GRID = "10,20,30,50,100"
 
@@ -52,30 +52,21 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=3, help="untimed cycles per point first (default 3)")
     p.add_argument("--out", default="runs/scaling", help="output folder (default runs/scaling)")
     args = p.parse_args(argv)
-    names = MODELS if args.models == "all" else tuple(m.strip() for m in args.models.split(",") if m.strip())
-    bad = [m for m in names if m not in MODELS]
-    if not names or bad:
-        p.error(f"--models {args.models!r}: expected m1, m2, m3, a comma-separated list of them, or all")
+    names = model_list(p, "--models", args.models)
     ks = _int_list(p, "--k", args.k, 2)
     hs = _int_list(p, "--h", args.h, 1)
-    if args.k_fixed < 2:
-        p.error(f"--k-fixed {args.k_fixed}: expected at least 2 (the nominal and a stop)")
-    if args.h_fixed < 1:
-        p.error(f"--h-fixed {args.h_fixed}: expected at least 1")
-    if args.repeats < 1:
-        p.error(f"--repeats {args.repeats}: expected at least 1")
-    if args.warmup < 0:
-        p.error(f"--warmup {args.warmup}: expected at least 0")
+    at_least(p, "--k-fixed", args.k_fixed, 2, "the nominal and a stop")
+    at_least(p, "--h-fixed", args.h_fixed, 1)
+    at_least(p, "--repeats", args.repeats, 1)
+    at_least(p, "--warmup", args.warmup, 0)
 
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
     from ado_warp import scaling
 
-    try:
-        device = str(wp.get_device(args.device))
-    except (RuntimeError, ValueError) as e:
-        print(f"scaling.py: --device {args.device!r}: {e}", file=sys.stderr)
+    device = warp_device("scaling.py", args.device)
+    if device is None:
         return 2
     points = scaling.grid(names, ks, hs, k_fixed=args.k_fixed, h_fixed=args.h_fixed, mppi_generic=not args.no_mppi_generic)
     print(f"scaling.py: {len(points)} points on {device}, {args.repeats} timed cycles each", file=sys.stderr, flush=True)

@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-MODELS = ("m1", "m2", "m3")
+from ado_warp.script_args import at_least, model_list, warp_device
 
 
 def main(argv=None) -> int:
@@ -30,25 +30,17 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/soak", help="output folder (default runs/soak)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
-    names = MODELS if args.model == "all" else tuple(m.strip() for m in args.model.split(",") if m.strip())
-    bad = [m for m in names if m not in MODELS]
-    if not names or bad:
-        p.error(f"--model {args.model!r}: expected m1, m2, m3, a comma-separated list of them, or all")
-    if args.cycles < 1:
-        p.error(f"--cycles {args.cycles}: expected at least 1")
-    if args.samples is not None and args.samples < 2:
-        p.error(f"--samples {args.samples}: expected at least 2")
+    names = model_list(p, "--model", args.model)
+    at_least(p, "--cycles", args.cycles, 1)
+    if args.samples is not None:
+        at_least(p, "--samples", args.samples, 2)
     if not 0.0 <= args.fault_rate <= 1.0:
         p.error(f"--fault-rate {args.fault_rate}: expected a probability in [0, 1]")
 
-    import warp as wp
-
     from ado_warp.soak import soak
 
-    try:
-        device = str(wp.get_device(args.device))
-    except (RuntimeError, ValueError) as e:
-        print(f"soak.py: --device {args.device!r}: {e}", file=sys.stderr)
+    device = warp_device("soak.py", args.device)
+    if device is None:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
