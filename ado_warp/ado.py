@@ -57,7 +57,6 @@ stack's planner comes in through the stack object).
 
 from __future__ import annotations
 
-import collections
 import logging
 import math
 import time
@@ -96,11 +95,6 @@ class ReplayResult:
     errors: np.ndarray
     active: bool
     excluded: str = ""
-
-
-def _time_key(t: float) -> int:
-    """A record time [s] as a dictionary key (whole microseconds: cycle times are 20 ms apart)."""
-    return int(round(float(t) * 1e6))
 
 
 class _MapSnapshot:
@@ -174,18 +168,13 @@ class ReactiveADO:
         self.reason = ""
         self.active_errors: list[float] = []
         self.ahead: list[tuple[float, str, float]] = []  # (window start [s], model, e): see _score
-        # the model that ran each recent cycle, by cycle time (the history's record times): a
-        # window is credited to the model that was in control at its start (self.ahead)
-        self._ran: dict[int, str] = {}
-        self._ran_order: collections.deque = collections.deque()
-        self._ran_keep = h.capacity
         self.replay_failures = 0
         self.launches = 0
         self.deferred = 0
         self.replays = {name: 0 for name in names}
         self._exclude_next: list[ReplayResult] = []
         self._async = dev.is_cuda
-        self._inflight: list[tuple[str, int, bool, str, np.ndarray]] = []
+        self._inflight: list[tuple[str, int, bool, str, tuple]] = []
         m = len(names)
         self._no_scores = np.full(m, math.nan)
         self._at_select = (self._no_scores, np.full((m, orchestrator.clusters), math.nan),
@@ -295,12 +284,15 @@ class ReactiveADO:
             self._last_t0[name] = float(t0[-1])
         return new
 
-    def _latest_starts(self) -> np.ndarray:
-        """Start times [s] of the windows the next gather returns (host mirror of the history), oldest first."""
-        times = self.stack.history.times()
+    def _latest_starts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Start times [s] of the windows the next gather returns and the index of the model that
+        ran each start's cycle (host mirror of the history), oldest first."""
+        h = self.stack.history
+        times = h.times()
         last = int(np.searchsorted(times, times[-1] - self.n_steps * self.dt + TIME_TOL, side="right")) - 1
         idx = last - np.arange(self.max_windows)[::-1]
-        return times[idx[idx >= 0]]
+        idx = idx[idx >= 0]
+        return times[idx], h.models()[idx]
 
     def _window_weights(self, xi_h: np.ndarray, rows: int):
         """Responsibilities of the newest ``rows`` windows for :meth:`Orchestrator.update` (None: reactive)."""
@@ -311,9 +303,11 @@ class ReactiveADO:
         return None
 
     def _score(self, name: str, rows: int, e_h: np.ndarray, valid_h: np.ndarray, active: bool,
-               xi_h: np.ndarray | None = None, starts: np.ndarray | None = None) -> ReplayResult:
-        """Check a replay's errors (the newest ``rows`` windows, starting at the last ``rows`` of
-        ``starts``) and fold them into the competence.
+               xi_h: np.ndarray | None = None, starts: tuple | None = None) -> ReplayResult:
+        """Check a replay's errors (the newest ``rows`` windows) and fold them into the competence;
+        ``starts`` = (start times, index of the model that ran each start's cycle) of the windows
+        (:meth:`_latest_starts`), whose last ``rows`` are these: a window started under ``name``
+        goes to :attr:`ahead`.
 
         A valid window with a non-finite error means the model returned non-finite states: the
         result names why and nothing is folded in (the model is excluded at the next selection)."""
@@ -327,18 +321,12 @@ class ReactiveADO:
         if active:
             self.active_errors.extend(float(x) for x in e_h if math.isfinite(x))
         if starts is not None:
-            for x, t0 in zip(e_h[::-1], starts[::-1][:rows]):  # newest first: the two align at the end
-                if math.isfinite(x) and self._ran.get(_time_key(t0)) == name:
+            t0s, ran = starts
+            mine = self.stack.model_index(name)
+            for x, t0, who in zip(e_h[::-1], t0s[::-1][:rows], ran[::-1]):  # newest first: they align at the end
+                if who == mine and math.isfinite(x):
                     self.ahead.append((float(t0), name, float(x)))
         return ReplayResult(name, e_h, active)
-
-    def _note_ran(self, t: float) -> None:
-        """Book the model that ran the cycle at ``t`` (the fallback's M1 when the chosen one failed)."""
-        key = _time_key(t)
-        self._ran[key] = self.stack.planner.active
-        self._ran_order.append(key)
-        while len(self._ran_order) > self._ran_keep:
-            self._ran.pop(self._ran_order.popleft(), None)
 
     def _failed(self, name: str, errors: np.ndarray, active: bool, why: str) -> ReplayResult:
         self.replay_failures += 1
@@ -393,7 +381,6 @@ class ReactiveADO:
         """Fold in the replays that have come back, replay the due models on the history, and
         select the next cycle's model (call once the cycle's command is out; see the module docstring)."""
         t0 = time.perf_counter()
-        self._note_ran(t)
         sync = self._replays_after_cycle(t)
         self._next = self._select()
         self.launch_time = time.perf_counter() - t0 - sync
@@ -417,7 +404,7 @@ class ReactiveADO:
         else:
             due = self.orch.due(t, active=active)
         starts = self._latest_starts()
-        jobs = [(name, self._new_rows(name, starts)) for name in due]
+        jobs = [(name, self._new_rows(name, starts[0])) for name in due]
         jobs = [(name, rows) for name, rows in jobs if rows > 0]
         if not jobs:
             return 0.0

@@ -367,6 +367,7 @@ class History:
                 self.launch_append()
             self._graph = cap_.graph
         self._times = np.zeros(cap, dtype=np.float64)  # host mirror of t (one float per append)
+        self._models = np.zeros(cap, dtype=np.int32)  # host mirror of the model index
         self._head = 0  # next slot to write
         self.size = 0
         self.appended = 0
@@ -400,6 +401,10 @@ class History:
     def times(self) -> np.ndarray:
         """Times [s] of the records held, oldest first (host copy), shape (size,), float64."""
         return self._times[self.order()].copy()
+
+    def models(self) -> np.ndarray:
+        """Model index of the records held, oldest first (host copy, as :meth:`times`), (size,), int32."""
+        return self._models[self.order()].copy()
 
     def append(self, t: float, state, command, model_index: int, latency: float, xi=None) -> int:
         """Append one executed cycle now: :meth:`stage` it and :meth:`launch_append`; returns its flags.
@@ -487,6 +492,7 @@ class History:
                 _log.warning("history: record at t = %.3f s has non-finite entries (flags %d); %d flagged so far",
                              t, flags, self.flagged)
         self._times[slot] = t
+        self._models[slot] = model_index
         self._head = (slot + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         self.appended += 1

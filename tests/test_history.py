@@ -69,6 +69,8 @@ def test_wrap_around_windows_match_numpy_reference(device, rng):
     t, S, U, xi = fill(h, rng, 25)
     assert h.size == 10 and h.appended == 25
     np.testing.assert_array_equal(h.times(), t[15:])
+    np.testing.assert_array_equal(h.models(), np.arange(15, 25) % 3)  # the host mirror of the model index
+    np.testing.assert_array_equal(h.model.numpy()[h.order()], np.arange(15, 25) % 3)  # = the device ring's
     np.testing.assert_array_equal(h.state.numpy()[h.order()], S[15:].astype(np.float32))
     # 2 steps of 0.05 s span 0.1 s = about 5 records: the last 10 records hold 5 or 6 window starts;
     # ask for 8, so the oldest ones do not fit and must come back invalid
