@@ -64,7 +64,7 @@ class TerrainContext:
         self._p = wp.zeros(k + 1, dtype=wp.float32, device=self.device)
         self._steps = None
         self.reference = reference
-        self._ref = None  # (nominal view, states) of the reference rollout, made at the first future()
+        self._ref = None  # (the planner's nominal, its (1, H, NU) view, the rollout's states), at the first future()
         self._pinned = self.device.is_cuda
         if self._pinned:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
@@ -83,11 +83,11 @@ class TerrainContext:
         states = planner.states
         if self.reference is not None:  # the new nominal (after the update) through the reference model
             nominal = planner.nominal
-            if self._ref is None or self._ref[0].shape[1] != nominal.shape[0]:
+            if self._ref is None or self._ref[0] is not nominal:  # a view of this planner's nominal
                 view = nominal.reshape((1, nominal.shape[0], nominal.shape[1]))
-                self._ref = (view, wp.zeros((1, nominal.shape[0], states.shape[2]), dtype=wp.float32, device=self.device))
-            self.reference.rollout(planner.x0, self._ref[0], t, self._ref[1])
-            states = self._ref[1]
+                self._ref = (nominal, view, wp.zeros((1, nominal.shape[0], states.shape[2]), dtype=wp.float32, device=self.device))
+            _, view, states = self._ref
+            self.reference.rollout(planner.x0, view, t, states)
         h = states.shape[1]
         if self._steps is None or self._steps.shape[0] != h:
             self._steps = wp.zeros((h, self.clusters + 1), dtype=wp.float32, device=self.device)
