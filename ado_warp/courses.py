@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ado_warp.course import Course
-from ado_warp.relief import bump, grid, smooth_noise
+from ado_warp.relief import bump, grid, scatter_bumps, smooth_noise
 from ado_warp.routes import _blur, _json_meta, _route_summary, drivable_mask, find_route, global_route
 from ado_warp.terrain_classes import CONCRETE, GRASS, NUM_CLASSES, ROCK, SAND, STONE_DUST
 from ado_warp.terrain_courses import ROCK_SMALL_DENSITY, ROCK_SMALL_HEIGHT
@@ -375,12 +375,7 @@ def transition_course(
     small = np.zeros_like(X)
     cells = np.flatnonzero(rough)
     k = int(rng.poisson(ROCK_SMALL_DENSITY * cells.size * resolution**2))
-    for c in rng.choice(cells, size=k):
-        iy, ix = divmod(int(c), nx)
-        radius, height = rng.uniform(0.05, 0.12), rng.uniform(*ROCK_SMALL_HEIGHT)
-        w = int(math.ceil(radius / resolution)) + 1
-        sl = (slice(max(iy - w, 0), iy + w + 1), slice(max(ix - w, 0), ix + w + 1))
-        small[sl] = np.maximum(small[sl], bump(X[sl], Y[sl], X[iy, ix], Y[iy, ix], radius, height))
+    scatter_bumps(rng, X, Y, cells, k, (0.05, 0.12), ROCK_SMALL_HEIGHT, resolution, small)
     heights = heights + small * fade
     labels = np.where(rough, SAND, CONCRETE).astype(np.int32)
     labels[rough & (small > 0.01)] = ROCK

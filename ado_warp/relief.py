@@ -7,11 +7,13 @@ one of the route search (:func:`ado_warp.routes._blur`), so relief and drivabili
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ado_warp.routes import _blur
 
-__all__ = ["grid", "smooth_noise", "bump"]
+__all__ = ["grid", "smooth_noise", "bump", "scatter_bumps"]
 
 
 def grid(size: float, resolution: float) -> tuple[np.ndarray, np.ndarray, int]:
@@ -69,3 +71,23 @@ def bump(X: np.ndarray, Y: np.ndarray, cx: float, cy: float, radius: float, heig
     """
     r2 = ((X - cx) ** 2 + (Y - cy) ** 2) / radius**2
     return height * np.clip(1.0 - r2, 0.0, None) ** 0.75
+
+
+def scatter_bumps(rng: np.random.Generator, X: np.ndarray, Y: np.ndarray, cells: np.ndarray, count: int,
+                  radius: tuple[float, float], height: tuple[float, float], resolution: float,
+                  out: np.ndarray, *, jitter: bool = False) -> None:
+    """Add ``count`` rocks (:func:`bump`) centred on random ``cells`` (flat indices into X) to ``out``
+    (the maximum of overlapping rocks), radius and height uniform in the given ranges [m];
+    ``jitter`` moves each centre by up to half a cell. Draws, in order: the cells, then per rock
+    radius, height (and the two jitters)."""
+    nx = X.shape[1]
+    for c in rng.choice(cells, size=count):
+        iy, ix = divmod(int(c), nx)
+        r, h = rng.uniform(*radius), rng.uniform(*height)
+        w = int(math.ceil(r / resolution)) + 1
+        sl = (slice(max(iy - w, 0), iy + w + 1), slice(max(ix - w, 0), ix + w + 1))
+        cx, cy = X[iy, ix], Y[iy, ix]
+        if jitter:
+            cx = cx + rng.uniform(-0.5, 0.5) * resolution
+            cy = cy + rng.uniform(-0.5, 0.5) * resolution
+        out[sl] = np.maximum(out[sl], bump(X[sl], Y[sl], cx, cy, r, h))

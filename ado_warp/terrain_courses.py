@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ado_warp.course import Course
-from ado_warp.relief import bump, grid, smooth_noise
+from ado_warp.relief import grid, scatter_bumps, smooth_noise
 from ado_warp.routes import ROUTE_BORDER, _blur, _json_meta, _route_summary, drivable_mask, find_route
 from ado_warp.terrain_classes import NUM_CLASSES, ROCK
 
@@ -63,7 +63,6 @@ def _rock_field(
     cells. The field is multiplied by a soft mask whose support lies inside the garden, so the
     rocks never raise a cell of another class.
     """
-    n = X.shape[0]
     rocks = np.zeros_like(X)
     cells = np.flatnonzero(garden)
     area = cells.size * resolution**2
@@ -76,14 +75,7 @@ def _rock_field(
     ):
         k = int(rng.poisson(density * area))
         counts[kind] = k
-        for c in rng.choice(cells, size=k):
-            iy, ix = divmod(int(c), n)
-            radius, height = rng.uniform(rlo, rhi), rng.uniform(hlo, hhi)
-            w = int(math.ceil(radius / resolution)) + 1
-            sl = (slice(max(iy - w, 0), iy + w + 1), slice(max(ix - w, 0), ix + w + 1))
-            cx = X[iy, ix] + rng.uniform(-0.5, 0.5) * resolution
-            cy = Y[iy, ix] + rng.uniform(-0.5, 0.5) * resolution
-            rocks[sl] = np.maximum(rocks[sl], bump(X[sl], Y[sl], cx, cy, radius, height))
+        scatter_bumps(rng, X, Y, cells, k, (rlo, rhi), (hlo, hhi), resolution, rocks, jitter=True)
     # soft mask: erode by the blur's reach, then blur, so its support stays inside the garden
     sigma = 1.0
     reach = int(math.ceil(3 * sigma))
