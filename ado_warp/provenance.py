@@ -79,3 +79,12 @@ def run_provenance() -> dict[str, str | bool]:
         "warp": _module_version("warp"),
         "mujoco": _module_version("mujoco"),
     }
+
+
+def device_info(device=None) -> dict[str, str]:
+    """The Warp device (None: Warp's default), its name and Warp's version, for benchmark and
+    sweep records."""
+    import warp as wp
+
+    d = wp.get_device(device)
+    return {"device": str(d), "device_name": d.name, "warp": wp.config.version}

@@ -100,7 +100,7 @@ def map_size_for(horizon: int) -> float:
 
     Example: H = 100: reach 1.2 m/s * 100 * 0.15 s = 18 m, so 36 m (720 cells of 0.05 m).
     """
-    from ado_warp.config import ConfigError, MapConfig, check_map_reach, make_section
+    from ado_warp.config import ConfigError, MapConfig, check_map_reach, make_section, rollout_reach
 
     mp = make_section("mppi", {"horizon": int(horizon)})
     base = MapConfig()
@@ -109,7 +109,7 @@ def map_size_for(horizon: int) -> float:
         return float(base.size)
     except ConfigError:
         pass
-    reach = mp.target_speed * mp.horizon * mp.dt
+    reach = rollout_reach(mp)
     cells = math.ceil(2.0 * reach / base.resolution - 1e-9)
     while True:  # float rounding of the reach: add a cell until the check passes
         size = round(cells * base.resolution, 9)
@@ -249,14 +249,6 @@ def measure(models: Sequence[str] = MODELS, ks: Sequence[int] = K_GRID, hs: Sequ
     return rows
 
 
-def device_meta(device=None) -> dict:
-    """Device, its name and Warp's version, for the outputs."""
-    import warp as wp
-
-    d = wp.get_device(device)
-    return {"device": str(d), "device_name": d.name, "warp": wp.config.version}
-
-
 def to_json(rows: Sequence[Point], meta: dict | None = None) -> str:
     """JSON text: ``{"meta": meta, "rows": [...]}`` (times in ms and s as in :class:`Point`)."""
     return json.dumps({"meta": dict(meta or {}), "rows": [asdict(r) for r in rows]}, indent=1)
@@ -271,7 +263,7 @@ def table(rows: Sequence[Point], meta: dict | None = None) -> str:
 
     Args:
         rows: from :func:`measure`.
-        meta: e.g. :func:`device_meta` (device, device_name, warp), shown in the header.
+        meta: e.g. :func:`ado_warp.provenance.device_info` (device, device_name, warp), shown in the header.
     """
     meta = dict(meta or {})
     lines = ["## MPPI cycle latency against K and H", ""]
@@ -430,7 +422,7 @@ def plot(rows: Sequence[Point], path, meta: dict | None = None) -> Path:
     Args:
         rows: from :func:`measure`.
         path: the PNG to write (must end in .png; folders are created).
-        meta: e.g. :func:`device_meta`, named in the title.
+        meta: e.g. :func:`ado_warp.provenance.device_info`, named in the title.
 
     Returns:
         The path written.

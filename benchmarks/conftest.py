@@ -3,6 +3,8 @@
 import pytest
 import warp as wp
 
+from ado_warp.provenance import device_info  # noqa: F401  (the benchmarks' extra_info)
+
 wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
@@ -16,8 +18,3 @@ def device(request):
     """Warp device name: "cpu", and "cuda:0" when present."""
     return request.param
 
-
-def device_info(device: str) -> dict:
-    """extra_info for a benchmark record: device and its name."""
-    d = wp.get_device(device)
-    return {"device": str(d), "device_name": d.name, "warp": wp.config.version}

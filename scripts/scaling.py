@@ -64,6 +64,7 @@ def main(argv=None) -> int:
 
     wp.config.log_level = wp.LOG_WARNING
     from ado_warp import scaling
+    from ado_warp.provenance import device_info
 
     device = warp_device("scaling.py", args.device)
     if device is None:
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
     except ValueError as e:  # a setting the config refuses (e.g. a map too large for a horizon)
         print(f"scaling.py: {e}", file=sys.stderr)
         return 2
-    meta = scaling.device_meta(device) | {"repeats": args.repeats, "warmup": args.warmup, "k_fixed": args.k_fixed,
+    meta = device_info(device) | {"repeats": args.repeats, "warmup": args.warmup, "k_fixed": args.k_fixed,
                                           "h_fixed": args.h_fixed}  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ import pytest
 from ado_warp import scaling
 from ado_warp.config import ConfigError
 from ado_warp.plot import MODEL_BGR
+from ado_warp.provenance import device_info
 
 ROOT = Path(__file__).resolve().parents[1]
 KS, HS, K_FIXED, H_FIXED = (8, 16), (5, 10), 16, 5
@@ -73,7 +74,7 @@ def test_rows_are_complete_and_finite(rows):
 
 
 def test_table_lists_every_point(rows):
-    md = scaling.table(rows, scaling.device_meta("cpu"))
+    md = scaling.table(rows, device_info("cpu"))
     for r in rows:
         line = (f"| {r.model} | {r.impl} | {r.samples} | {r.horizon} | {', '.join(r.sweeps)} | {r.map_size:g} | no | "
                 f"{r.median_ms:.3f} | {r.p90_ms:.3f} |")  # fmt: skip
@@ -97,7 +98,7 @@ def _count(img, area, bgr) -> int:
 
 
 def test_plot_is_a_png_with_lines_in_both_panels(rows, tmp_path):
-    out = scaling.plot(rows, tmp_path / "sub" / "scaling.png", scaling.device_meta("cpu"))
+    out = scaling.plot(rows, tmp_path / "sub" / "scaling.png", device_info("cpu"))
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     img = cv2.imread(str(out))
     assert img.shape == (scaling.PLOT_H, scaling.PLOT_W, 3)
