@@ -272,18 +272,28 @@ class MPPIPlanner:
         if self._path is None:
             raise RuntimeError("no global path: call set_path first")
         t0 = time.perf_counter()
-        self.x0.assign(x.astype(np.float32))
-        self.path.assign(self._path_window(x[:2]).astype(np.float32))
-        model = self.models[self.active]
-        if self.use_graph:
-            wp.capture_launch(self.graphs[self.active])
-        else:
-            self._launch_cycle(model)
+        self._state_in(x)
+        self._path_in(x)
+        self._run()
         cmd = self._read("command").astype(np.float64)
         latency = time.perf_counter() - t0
         if not np.all(np.isfinite(cmd)):
             raise FloatingPointError(f"MPPI produced a non-finite command {cmd} with model {self.active}; state {x}")
         return CycleResult(command=cmd, latency=latency)
+
+    # the parts of step (ado_warp.profile times each of them)
+    def _state_in(self, x: np.ndarray) -> None:
+        self.x0.assign(x.astype(np.float32))
+
+    def _path_in(self, x: np.ndarray) -> None:
+        self.path.assign(self._path_window(x[:2]).astype(np.float32))
+
+    def _run(self, graph: bool | None = None) -> None:
+        """The cycle: its captured graph (``graph`` None: when the planner uses graphs) or its launches."""
+        if self.use_graph if graph is None else graph:
+            wp.capture_launch(self.graphs[self.active])
+        else:
+            self._launch_cycle(self.models[self.active])
 
     def _read(self, name: str) -> np.ndarray:
         """The last cycle's ``command``, ``stats`` or ``critic_mean`` on the host (CUDA: the pinned

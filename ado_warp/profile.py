@@ -304,16 +304,14 @@ def _timed_cycle(planner, x: np.ndarray, *, graph: bool, rec: _Recorder | None =
     """The steps of ``MPPIPlanner.step`` with a host timer between them; (part times [s], command)."""
     t0 = time.perf_counter()
     xs = check_state(x)
-    planner.x0.assign(xs.astype(np.float32))
+    planner._state_in(xs)
     t1 = time.perf_counter()
-    planner.path.assign(planner._path_window(xs[:2]).astype(np.float32))
+    planner._path_in(xs)
     t2 = time.perf_counter()
-    model = planner.models[planner.active]
-    if graph:
-        wp.capture_launch(planner.graphs[planner.active])
-    elif rec is None:
-        planner._launch_cycle(model)
+    if rec is None:
+        planner._run(graph)
     else:
+        model = planner.models[planner.active]
         hooks = planner.pre_cycle, planner.post_cycle
         planner.pre_cycle = tuple(_staged_hook(h, rec, "pre_cycle") for h in hooks[0])
         planner.post_cycle = tuple(_staged_hook(h, rec, "post_cycle") for h in hooks[1])
