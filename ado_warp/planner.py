@@ -130,7 +130,11 @@ class MPPIPlanner:
             raise ValueError(f"mppi.samples = {self.K}: need at least 2 (the nominal and a stop)")
         check_map_reach(terrain.cfg, mp)  # the map it was given, which need not be cfg.map
         d = self.device
-        self.x0 = wp.zeros(NX, dtype=wp.float32, device=d)
+        # the cycle's inputs, contiguous (state, then the path window's (x, y, s) points) so that one
+        # copy brings them in: x0 and path are views of it
+        self._input = wp.zeros(NX + 3 * PATH_WINDOW, dtype=wp.float32, device=d)
+        self.x0 = self._input[:NX]
+        self.path = wp.array(ptr=self._input.ptr + NX * 4, dtype=wp.vec3, shape=PATH_WINDOW, device=d, copy=False)
         self.nominal = wp.zeros((self.H, NU), dtype=wp.float32, device=d)
         self.controls = wp.zeros((self.K, self.H, NU), dtype=wp.float32, device=d)
         self.states = wp.zeros((self.K, self.H, NX), dtype=wp.float32, device=d)
@@ -144,12 +148,17 @@ class MPPIPlanner:
         self.critic_mean = self._readout[NU + 4 :]
         self.temperature = wp.array([mp.temperature], dtype=wp.float32, device=d)
         self.seed = wp.array([mp.seed], dtype=wp.int32, device=d)
-        self.path = wp.zeros(PATH_WINDOW, dtype=wp.vec3, device=d)
         self.path_length = wp.zeros(1, dtype=wp.float32, device=d)
         # on CUDA the command and the readouts go to pinned host memory inside the cycle (graph), and
         # the cycle waits on its own stream only: a ``.numpy()`` read would use CUDA's default stream,
         # which also waits for other streams' work (the orchestrator's replays)
+        # the inputs are written into pinned host memory and copied in as the graph's first node
         self._pinned = d.is_cuda
+        if self._pinned:
+            self._input_h = wp.zeros(self._input.shape, dtype=wp.float32, device="cpu", pinned=True)
+            self._input_np = self._input_h.numpy()
+        else:
+            self._input_np = self._input.numpy()  # a CPU array's numpy view is its memory
         if self._pinned:
             self._readout_h = wp.zeros(self._readout.shape, dtype=wp.float32, device="cpu", pinned=True)
             r = self._readout_h.numpy()  # views of the pinned memory
@@ -221,6 +230,8 @@ class MPPIPlanner:
     # ------------------------------------------------------------- cycle
     def _launch_cycle(self, model) -> None:
         d = self.device
+        if self._pinned:
+            wp.copy(self._input, self._input_h)
         for hook in self.pre_cycle:
             hook()
         wp.launch(mk.advance_seed_kernel, dim=1, inputs=[self.seed], device=d)
@@ -282,11 +293,12 @@ class MPPIPlanner:
         return CycleResult(command=cmd, latency=latency)
 
     # the parts of step (ado_warp.profile times each of them)
+    # (CUDA: into the pinned staging buffer, which the cycle's graph copies in; CPU: the arrays themselves)
     def _state_in(self, x: np.ndarray) -> None:
-        self.x0.assign(x.astype(np.float32))
+        self._input_np[:NX] = x
 
     def _path_in(self, x: np.ndarray) -> None:
-        self.path.assign(self._path_window(x[:2]).astype(np.float32))
+        self._input_np[NX:] = self._path_window(x[:2]).reshape(-1)
 
     def _run(self, graph: bool | None = None) -> None:
         """The cycle: its captured graph (``graph`` None: when the planner uses graphs) or its launches."""

@@ -286,6 +286,7 @@ def _save(planner) -> dict:
     saved = {n: getattr(planner, n).numpy().copy() for n in _PLANNER_ARRAYS}
     if planner._pinned:
         saved["_readout_h"] = planner._readout_h.numpy().copy()
+        saved["_input_h"] = planner._input_h.numpy().copy()
     saved["_path_index"] = planner._path_index
     return saved
 
@@ -296,6 +297,7 @@ def _restore(planner, saved: dict) -> None:
     if planner._pinned:
         wp.synchronize_device(planner.device)
         planner._readout_h.numpy()[...] = saved["_readout_h"]  # host memory: write in place (views stay valid)
+        planner._input_h.numpy()[...] = saved["_input_h"]
     planner._path_index = saved["_path_index"]
     wp.synchronize_device(planner.device)
 
