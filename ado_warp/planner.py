@@ -140,6 +140,8 @@ class MPPIPlanner:
         self.states = wp.zeros((self.K, self.H, NX), dtype=wp.float32, device=d)
         self.cost = wp.zeros(self.K, dtype=wp.float32, device=d)
         self.critic = wp.zeros((self.K, mk.N_CRITICS), dtype=wp.float32, device=d)
+        self._remaining = wp.zeros((self.K, self.H), dtype=wp.float32, device=d)  # critics' scratch
+        self._counted = wp.zeros(self.K, dtype=wp.int32, device=d)
         self.weights = wp.zeros(self.K, dtype=wp.float32, device=d)
         # the cycle's outputs for the host, contiguous so that one copy brings them back
         self._readout = wp.zeros(NU + 4 + mk.N_CRITICS, dtype=wp.float32, device=d)
@@ -237,13 +239,8 @@ class MPPIPlanner:
         wp.launch(mk.advance_seed_kernel, dim=1, inputs=[self.seed], device=d)
         wp.launch(mk.sample_controls_kernel, dim=self.K, inputs=[self.sampling, self.seed, self.nominal], outputs=[self.controls], device=d)
         model.rollout(self.x0, self.controls, self.terrain, self.states)
-        wp.launch(
-            mk.critics_kernel,
-            dim=self.K,
-            inputs=[self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length, self.controls, self.states],
-            outputs=[self.cost, self.critic],
-            device=d,
-        )
+        mk.launch_critics(self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length,
+                          self.controls, self.states, self._remaining, self._counted, self.cost, self.critic, device=d)
         wp.launch_tiled(
             mk.softmax_weights_kernel,
             dim=1,

@@ -6,7 +6,8 @@
 1. ``planner.step(state)`` itself: its ``latency`` is the whole cycle as the planner runs it (the
    captured graph on CUDA, the direct launches where the planner has no graph).
 2. The same steps as :meth:`ado_warp.planner.MPPIPlanner.step`, with a host timer between them:
-   state check and copy in, path window and copy in, the launch (``wp.capture_launch`` of the
+   state check and staging, path window and staging (the staged inputs are copied in by the
+   cycle's first launch, inside the graph on CUDA), the launch (``wp.capture_launch`` of the
    graph, or the cycle's launches without one), and waiting for and reading back the command.
 3. CUDA with a graph only: the graph cycle again under Warp's CUDA activity timing
    (``wp.timing_begin``), for the graph's time on the device. Warp records no kernel *inside* a
@@ -20,7 +21,7 @@
    CUDA this time is only the enqueue cost.
 5. CUDA only: the uncaptured cycle again under Warp's CUDA activity timing; each kernel record is
    matched, in launch order, to the recorded launch, which gives each kernel's device time, and
-   the copies (memcpy HtoD of the state and path, DtoH of the read-out) and memsets come with
+   the copies (memcpy HtoD of the staged state and path, DtoH of the read-out) and memsets come with
    their device times too.
 
 Times are grouped per cycle: a kernel launched n times per cycle (e.g. once per horizon step) is
@@ -51,7 +52,8 @@ from ado_warp.planner import check_state
 PLANNER_STAGES = {
     mk.advance_seed_kernel.key: "sampling",
     mk.sample_controls_kernel.key: "sampling",
-    mk.critics_kernel.key: "critics",
+    mk.path_critic_kernel.key: "critics",
+    mk.step_critics_kernel.key: "critics",
     mk.softmax_weights_kernel.key: "weights",
     mk.update_nominal_kernel.key: "update",
 }
@@ -60,7 +62,7 @@ PLANNER_STAGES = {
 
 STAGE_ORDER = ("pre_cycle", "sampling", "rollout", "critics", "weights", "update", "post_cycle", "cycle")
 
-HOST_PARTS = ("state check + copy in", "path window + copy in", "launch", "wait + read back command")
+HOST_PARTS = ("state check + staging", "path window + staging", "launch", "wait + read back command")
 """The host-side parts of :meth:`ado_warp.planner.MPPIPlanner.step`, in order."""
 
 _PLANNER_ARRAYS = ("x0", "nominal", "controls", "states", "cost", "critic", "weights", "_readout", "temperature", "seed",

@@ -19,7 +19,7 @@ perturbation cost, the softmax weighting and the update of the nominal), followe
   encoder + head), shipped weights.
 
 The running cost (:class:`TorchCritics`, called with the step index t) does the work of the Warp
-critics (:func:`ado_warp.kernels.mppi.critics_kernel`) per step and sample:
+critics (:func:`ado_warp.kernels.mppi.launch_critics`) per step and sample:
 
 - the same: path tracking (nearest point of the 48-point path window; all segments at t = 0, then
   +-4 segments around the previous step's nearest), target speed tapered near the goal, roll and
@@ -339,12 +339,11 @@ def test_critics_match_warp():
     length = resample_path(GOAL_PATH)[-1, 2]
     cost = wp.zeros(k, dtype=wp.float32, device="cpu")
     critic = wp.zeros((k, mk.N_CRITICS), dtype=wp.float32, device="cpu")
-    wp.launch(mk.critics_kernel, dim=k, device="cpu",
-              inputs=[critic_params(cfg.mppi), vehicle_geom(veh), terrain.heights, terrain.meta, wp.array(x0, device="cpu"),
+    mk.launch_critics(critic_params(cfg.mppi), vehicle_geom(veh), terrain.heights, terrain.meta, wp.array(x0, device="cpu"),
                       wp.array(win.astype(np.float32), dtype=wp.vec3, device="cpu"),
-                      wp.array([length], dtype=wp.float32, device="cpu"), wp.array(controls, device="cpu"),
-                      out],
-              outputs=[cost, critic])  # fmt: skip
+                      wp.array([length], dtype=wp.float32, device="cpu"), wp.array(controls, device="cpu"), out,
+                      wp.zeros((k, h), dtype=wp.float32, device="cpu"), wp.zeros(k, dtype=wp.int32, device="cpu"),
+                      cost, critic, device="cpu")
     critics = TorchCritics(cfg, tt, torch.tensor(win, dtype=torch.float32), length, h)
     critics.x0 = torch.tensor(x0)
     tc = torch.tensor(controls)

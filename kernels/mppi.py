@@ -1,8 +1,8 @@
 """MPPI kernels (paper Sec. III-A, V-A2): noise sampling, critics, importance weights, update.
 
 One cycle, every step a kernel (captured as one CUDA graph per model on GPU):
-``advance_seed -> sample_controls -> model.rollout -> critics -> softmax_weights ->
-update_nominal``. The host reads back only the command.
+``advance_seed -> sample_controls -> model.rollout -> critics (path, then per step) ->
+softmax_weights -> update_nominal``. The host reads back only the command.
 """
 
 import warp as wp
@@ -24,7 +24,7 @@ N_CRITICS = 7
 CRITIC_NAMES = ("path", "speed", "progress", "attitude", "crash", "unknown", "control")
 NONFINITE_COST = 1.0e9
 """A sample whose cost is not finite (its rollout has NaN or inf states) costs at least this
-(``1e3 crash_cost + 1e9`` in :func:`critics_kernel`): a minimum cost at or above it means no
+(``1e3 crash_cost + 1e9`` in :func:`step_critics_kernel`): a minimum cost at or above it means no
 sample of the cycle had a finite rollout."""
 
 PATH_SEARCH = wp.constant(4)
@@ -194,125 +194,6 @@ def track_step(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, ax: float, 
     return wp.vec2(jump, hb)
 
 
-@wp.kernel
-def critics_kernel(
-    # Params:
-    cp: CriticParams,
-    geom: VehicleGeom,
-    # In:
-    heights: wp.array2d(dtype=wp.float32),
-    meta: wp.array(dtype=MapMeta),
-    x0: wp.array(dtype=wp.float32),
-    path: wp.array(dtype=wp.vec3),
-    path_length: wp.array(dtype=wp.float32),
-    controls: wp.array3d(dtype=wp.float32),
-    states: wp.array3d(dtype=wp.float32),
-    # Out:
-    cost_out: wp.array(dtype=wp.float32),
-    critic_out: wp.array2d(dtype=wp.float32),
-):
-    """Total cost of sample k (running costs over the horizon + terminal cost), per critic too.
-
-    ``path`` holds a window of the global path (x, y, s), ``path_length[0]`` its total length [m].
-    A non-finite total becomes a large finite cost, so one bad rollout never poisons the weights.
-    """
-    k = wp.tid()
-    m = meta[0]
-    horizon = states.shape[1]
-    n_seg = path.shape[0] - 1
-    total = path_length[0]
-    fallback = x0[Z] - geom.ride_height
-    c_path = float(0.0)
-    c_speed = float(0.0)
-    c_att = float(0.0)
-    c_crash = float(0.0)
-    c_unknown = float(0.0)
-    c_control = float(0.0)
-    seg = int(0)
-    remaining = total
-    hl = 0.5 * geom.wheelbase
-    hw = 0.5 * geom.track
-    # leading wheels' tracks (front wheels forward, rear wheels in reverse), from the start pose
-    prev_x = x0[X]
-    prev_y = x0[Y]
-    prev_yaw = x0[YAW]
-    h_left = float(wp.nan)
-    h_right = float(wp.nan)
-    arrived = bool(False)
-    for t in range(horizon):
-        px = states[k, t, X]
-        py = states[k, t, Y]
-        yaw = states[k, t, YAW]
-        first = int(0)
-        last = n_seg
-        if t > 0:
-            first = wp.max(seg - PATH_SEARCH, 0)
-            last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-        near = nearest_on_path(path, first, last, wp.vec2(px, py))
-        seg = int(near[2])
-        remaining = total - near[1]
-        if arrived:
-            continue
-        arrived = remaining <= cp.goal_radius
-        c_path += cp.w_path * near[0]
-        # target speed tapers to zero near the goal
-        vt = cp.target_speed * wp.clamp(remaining / cp.slow_radius, 0.0, 1.0)
-        dv = states[k, t, VX] - vt
-        c_speed += cp.w_speed * dv * dv
-        roll = states[k, t, ROLL]
-        pitch = states[k, t, PITCH]
-        c_att += cp.w_attitude * (roll * roll + pitch * pitch)
-        if wp.abs(roll) > cp.rollover_limit or wp.abs(pitch) > cp.rollover_limit:
-            c_crash += cp.crash_cost
-        fit = plane_fit(heights, m, geom, px, py, yaw, fallback)
-        # a wheel off the plane of the other three by more than max_step (4 |twist|: one raised wheel's height)
-        if 4.0 * wp.abs(fit[3]) > cp.max_step:
-            c_crash += cp.crash_cost
-        # a ledge along the leading wheels' tracks since the previous step
-        lead = wp.where(controls[k, t, SPEED] >= 0.0, hl, -hl)
-        c0 = wp.cos(prev_yaw)
-        s0 = wp.sin(prev_yaw)
-        c1 = wp.cos(yaw)
-        s1 = wp.sin(yaw)
-        tl = track_step(heights, m, prev_x + c0 * lead - s0 * hw, prev_y + s0 * lead + c0 * hw, h_left,
-                        px + c1 * lead - s1 * hw, py + s1 * lead + c1 * hw, fallback)
-        tr = track_step(heights, m, prev_x + c0 * lead + s0 * hw, prev_y + s0 * lead - c0 * hw, h_right,
-                        px + c1 * lead + s1 * hw, py + s1 * lead - c1 * hw, fallback)
-        if wp.max(tl[0], tr[0]) > cp.max_step:
-            c_crash += cp.crash_cost
-        h_left = tl[1]
-        h_right = tr[1]
-        step_len = wp.sqrt((px - prev_x) * (px - prev_x) + (py - prev_y) * (py - prev_y))
-        c_unknown += cp.w_unknown * (1.0 - fit[4]) * step_len
-        prev_x = px
-        prev_y = py
-        prev_yaw = yaw
-        # chassis strike: terrain under the centre or the front bumper above the chassis bottom
-        a = -wp.tan(fit[2])
-        b = wp.tan(fit[1]) / wp.cos(fit[2])
-        plane_c = fit[0] - geom.ride_height * wp.sqrt(1.0 + a * a + b * b)
-        hc = height_bilinear(heights, m, px, py, plane_c)
-        hf = height_bilinear(heights, m, px + 0.5 * geom.length * c1, py + 0.5 * geom.length * s1, plane_c)
-        if hc[0] - plane_c > geom.clearance or hf[0] - (plane_c + a * 0.5 * geom.length) > geom.clearance:
-            c_crash += cp.crash_cost
-        if t > 0:
-            du = controls[k, t, SPEED] - controls[k, t - 1, SPEED]
-            ds = controls[k, t, STEER] - controls[k, t - 1, STEER]
-            c_control += cp.w_control * (du * du + ds * ds)
-    c_progress = cp.w_progress * remaining
-    cost = c_path + c_speed + c_progress + c_att + c_crash + c_unknown + c_control
-    if not wp.isfinite(cost):
-        cost = 1.0e3 * cp.crash_cost + 1.0e9
-    cost_out[k] = cost
-    critic_out[k, C_PATH] = c_path
-    critic_out[k, C_SPEED] = c_speed
-    critic_out[k, C_PROGRESS] = c_progress
-    critic_out[k, C_ATTITUDE] = c_att
-    critic_out[k, C_CRASH] = c_crash
-    critic_out[k, C_UNKNOWN] = c_unknown
-    critic_out[k, C_CONTROL] = c_control
-
-
 REDUCE_BLOCK = 256
 """Threads of a block that reduces over the K samples (CUDA; CPU runs a block as one thread).
 
@@ -332,6 +213,223 @@ def block_min(x: float) -> float:
 def block_sum(x: float) -> float:
     """Sum of ``x`` over the threads of the block, returned to every thread."""
     return wp.tile_extract(wp.tile_sum(wp.tile(x)), 0)
+
+
+@wp.func
+def track_end_height(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, ax: float, ay: float, bx: float, by: float,
+                     fallback: float) -> float:
+    """The height :func:`track_step` returns for the segment a -> b (its last sample, NaN where unknown),
+    computed the same way, so that a step can start its tracks without the previous step's lookups."""
+    s = height_bilinear(heights, meta, ax + 1.0 * (bx - ax), ay + 1.0 * (by - ay), fallback)
+    return wp.where(s[1] > 0.5, s[0], wp.nan)
+
+
+@wp.kernel
+def path_critic_kernel(
+    # Params:
+    cp: CriticParams,
+    # In:
+    path: wp.array(dtype=wp.vec3),
+    path_length: wp.array(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    # Out:
+    remaining_out: wp.array2d(dtype=wp.float32),
+    counted_out: wp.array(dtype=wp.int32),
+    critic_out: wp.array2d(dtype=wp.float32),
+):
+    """The path-following part of sample k's cost, one thread per sample (the only part of the critics
+    that is sequential over the horizon): each step's nearest path point is searched near the previous
+    step's (the path is monotone).
+
+    Writes the remaining path length at every step (``remaining_out`` (K, H) [m]), the number of steps
+    that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
+    ``goal_radius`` of it are free), the path cost over those steps and the terminal progress cost
+    (``critic_out[k, C_PATH]``, ``critic_out[k, C_PROGRESS]``). See :func:`step_critics_kernel`.
+    """
+    k = wp.tid()
+    horizon = states.shape[1]
+    n_seg = path.shape[0] - 1
+    total = path_length[0]
+    c_path = float(0.0)
+    seg = int(0)
+    remaining = total
+    counted = horizon
+    for t in range(horizon):
+        first = int(0)
+        last = n_seg
+        if t > 0:
+            first = wp.max(seg - PATH_SEARCH, 0)
+            last = wp.min(seg + PATH_SEARCH + 1, n_seg)
+        near = nearest_on_path(path, first, last, wp.vec2(states[k, t, X], states[k, t, Y]))
+        seg = int(near[2])
+        remaining = total - near[1]
+        remaining_out[k, t] = remaining
+        if t < counted:
+            c_path += cp.w_path * near[0]
+            if remaining <= cp.goal_radius:
+                counted = t + 1
+    counted_out[k] = counted
+    critic_out[k, C_PATH] = c_path
+    critic_out[k, C_PROGRESS] = cp.w_progress * remaining
+
+
+CRITIC_BLOCK = 32
+"""Threads per sample of :func:`step_critics_kernel` on CUDA (one warp; a horizon longer than the
+block gives each thread a run of consecutive steps). The kernel is a module of its own, so this
+block size does not compile the rest of this module a second time."""
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def step_critics_kernel(
+    # Params:
+    cp: CriticParams,
+    geom: VehicleGeom,
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    x0: wp.array(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    remaining: wp.array2d(dtype=wp.float32),
+    counted: wp.array(dtype=wp.int32),
+    # Out:
+    cost_out: wp.array(dtype=wp.float32),
+    critic_out: wp.array2d(dtype=wp.float32),
+):
+    """The per-step critics of sample k and its total cost, one block per sample, its threads sharing
+    the steps (launch: ``wp.launch_tiled(dim=K, block_dim=CRITIC_BLOCK)``, after
+    :func:`path_critic_kernel`, whose columns of ``critic_out`` it adds in).
+
+    Each thread takes a run of consecutive steps; a run that starts after step 0 starts its
+    leading-wheel tracks from the heights the step before would have handed on (the same lookups,
+    :func:`track_end_height`), so the result does not depend on the block size but for the order of
+    the sums. A non-finite total becomes a large finite cost, so one bad rollout never poisons the
+    weights.
+    """
+    k, lane = wp.tid()
+    nb = wp.block_dim()
+    m = meta[0]
+    horizon = states.shape[1]
+    fallback = x0[Z] - geom.ride_height
+    hl = 0.5 * geom.wheelbase
+    hw = 0.5 * geom.track
+    chunk = (horizon + nb - 1) // nb
+    t0 = lane * chunk
+    t1 = wp.min(wp.min(t0 + chunk, horizon), counted[k])
+    c_speed = float(0.0)
+    c_att = float(0.0)
+    c_crash = float(0.0)
+    c_unknown = float(0.0)
+    c_control = float(0.0)
+    if t0 < t1:
+        # leading wheels' tracks (front wheels forward, rear wheels in reverse), from the pose before t0
+        prev_x = x0[X]
+        prev_y = x0[Y]
+        prev_yaw = x0[YAW]
+        h_left = float(wp.nan)
+        h_right = float(wp.nan)
+        if t0 > 0:
+            # the heights at the end of step t0 - 1's tracks, which run from the pose before it
+            bx = states[k, t0 - 1, X]
+            by = states[k, t0 - 1, Y]
+            byaw = states[k, t0 - 1, YAW]
+            if t0 > 1:
+                prev_x = states[k, t0 - 2, X]
+                prev_y = states[k, t0 - 2, Y]
+                prev_yaw = states[k, t0 - 2, YAW]
+            lead = wp.where(controls[k, t0 - 1, SPEED] >= 0.0, hl, -hl)
+            c0 = wp.cos(prev_yaw)
+            s0 = wp.sin(prev_yaw)
+            c1 = wp.cos(byaw)
+            s1 = wp.sin(byaw)
+            h_left = track_end_height(heights, m, prev_x + c0 * lead - s0 * hw, prev_y + s0 * lead + c0 * hw,
+                                      bx + c1 * lead - s1 * hw, by + s1 * lead + c1 * hw, fallback)
+            h_right = track_end_height(heights, m, prev_x + c0 * lead + s0 * hw, prev_y + s0 * lead - c0 * hw,
+                                       bx + c1 * lead + s1 * hw, by + s1 * lead - c1 * hw, fallback)
+            prev_x = bx
+            prev_y = by
+            prev_yaw = byaw
+        for t in range(t0, t1):
+            px = states[k, t, X]
+            py = states[k, t, Y]
+            yaw = states[k, t, YAW]
+            # target speed tapers to zero near the goal
+            vt = cp.target_speed * wp.clamp(remaining[k, t] / cp.slow_radius, 0.0, 1.0)
+            dv = states[k, t, VX] - vt
+            c_speed += cp.w_speed * dv * dv
+            roll = states[k, t, ROLL]
+            pitch = states[k, t, PITCH]
+            c_att += cp.w_attitude * (roll * roll + pitch * pitch)
+            if wp.abs(roll) > cp.rollover_limit or wp.abs(pitch) > cp.rollover_limit:
+                c_crash += cp.crash_cost
+            fit = plane_fit(heights, m, geom, px, py, yaw, fallback)
+            # a wheel off the plane of the other three by more than max_step (4 |twist|: one raised wheel's height)
+            if 4.0 * wp.abs(fit[3]) > cp.max_step:
+                c_crash += cp.crash_cost
+            # a ledge along the leading wheels' tracks since the previous step
+            lead = wp.where(controls[k, t, SPEED] >= 0.0, hl, -hl)
+            c0 = wp.cos(prev_yaw)
+            s0 = wp.sin(prev_yaw)
+            c1 = wp.cos(yaw)
+            s1 = wp.sin(yaw)
+            tl = track_step(heights, m, prev_x + c0 * lead - s0 * hw, prev_y + s0 * lead + c0 * hw, h_left,
+                            px + c1 * lead - s1 * hw, py + s1 * lead + c1 * hw, fallback)
+            tr = track_step(heights, m, prev_x + c0 * lead + s0 * hw, prev_y + s0 * lead - c0 * hw, h_right,
+                            px + c1 * lead + s1 * hw, py + s1 * lead - c1 * hw, fallback)
+            if wp.max(tl[0], tr[0]) > cp.max_step:
+                c_crash += cp.crash_cost
+            h_left = tl[1]
+            h_right = tr[1]
+            step_len = wp.sqrt((px - prev_x) * (px - prev_x) + (py - prev_y) * (py - prev_y))
+            c_unknown += cp.w_unknown * (1.0 - fit[4]) * step_len
+            prev_x = px
+            prev_y = py
+            prev_yaw = yaw
+            # chassis strike: terrain under the centre or the front bumper above the chassis bottom
+            a = -wp.tan(fit[2])
+            b = wp.tan(fit[1]) / wp.cos(fit[2])
+            plane_c = fit[0] - geom.ride_height * wp.sqrt(1.0 + a * a + b * b)
+            hc = height_bilinear(heights, m, px, py, plane_c)
+            hf = height_bilinear(heights, m, px + 0.5 * geom.length * c1, py + 0.5 * geom.length * s1, plane_c)
+            if hc[0] - plane_c > geom.clearance or hf[0] - (plane_c + a * 0.5 * geom.length) > geom.clearance:
+                c_crash += cp.crash_cost
+            if t > 0:
+                du = controls[k, t, SPEED] - controls[k, t - 1, SPEED]
+                ds = controls[k, t, STEER] - controls[k, t - 1, STEER]
+                c_control += cp.w_control * (du * du + ds * ds)
+    c_speed = block_sum(c_speed)
+    c_att = block_sum(c_att)
+    c_crash = block_sum(c_crash)
+    c_unknown = block_sum(c_unknown)
+    c_control = block_sum(c_control)
+    if lane == 0:
+        c_path = critic_out[k, C_PATH]
+        c_progress = critic_out[k, C_PROGRESS]
+        cost = c_path + c_speed + c_progress + c_att + c_crash + c_unknown + c_control
+        if not wp.isfinite(cost):
+            cost = 1.0e3 * cp.crash_cost + 1.0e9
+        cost_out[k] = cost
+        critic_out[k, C_SPEED] = c_speed
+        critic_out[k, C_ATTITUDE] = c_att
+        critic_out[k, C_CRASH] = c_crash
+        critic_out[k, C_UNKNOWN] = c_unknown
+        critic_out[k, C_CONTROL] = c_control
+
+
+def launch_critics(cp, geom, heights, meta, x0, path, path_length, controls, states, remaining, counted, cost_out, critic_out,
+                   *, device, block_dim: int = CRITIC_BLOCK) -> None:
+    """Total cost of each sample (running costs over the horizon + terminal cost), per critic too.
+
+    ``path`` holds a window of the global path (x, y, s), ``path_length[0]`` its total length [m];
+    ``remaining`` (K, H) float32 and ``counted`` (K,) int32 are scratch. Two launches:
+    :func:`path_critic_kernel` (sequential over the horizon, one thread per sample), then
+    :func:`step_critics_kernel` (one block per sample, the steps shared by its threads).
+    """
+    wp.launch(path_critic_kernel, dim=states.shape[0], inputs=[cp, path, path_length, states],
+              outputs=[remaining, counted, critic_out], device=device)
+    wp.launch_tiled(step_critics_kernel, dim=states.shape[0],
+                    inputs=[cp, geom, heights, meta, x0, controls, states, remaining, counted],
+                    outputs=[cost_out, critic_out], block_dim=block_dim, device=device)
 
 
 @wp.struct

@@ -38,7 +38,8 @@ def built(tmp_path_factory):
 def _expected():
     """(module, CUDA block size) of every launch of a CUDA planner, from the models' own documented
     choices (AUTO_IMPL["cuda"], the factories, the block constants), not from the recorder."""
-    want = {(mppi.advance_seed_kernel.module, 256), (bicycle.bicycle_planar_kernel.module, 256)}
+    want = {(mppi.advance_seed_kernel.module, 256), (bicycle.bicycle_planar_kernel.module, 256),
+            (mppi.step_critics_kernel.module, mppi.CRITIC_BLOCK)}
     assert m2.AUTO_IMPL["cuda"] == "fused-tile" and m3.AUTO_IMPL["cuda"] == "tile"
     want.add((m2.m2_fused_kernel(m2.HIDDEN, m2.ACTIVATION, True).module, m2.FUSED_BLOCK))
     want.add((m3.m3_inputs_kernel.module, 256))
@@ -59,17 +60,19 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     mods = aot.planner_modules()
     got = {(p.module, p.block_dim) for p in mods}
     assert got == _expected()
-    # 2 (mppi, bicycle) + 1 (M2 fused) + 1 (M3 module) + 6 (M3: conv0, conv1, encoder.fc, 3 head layers) + 3 (stack)
-    assert len(mods) == 13
+    # 3 (mppi, its step critics, bicycle) + 1 (M2 fused) + 1 (M3 module) + 6 (M3: conv0, conv1, encoder.fc,
+    # 3 head layers) + 3 (stack)
+    assert len(mods) == 14
     by_name = {p.name: p for p in mods}
     assert by_name["ado_warp.kernels.mppi"].models == ["m1", "m2", "m3"]
     assert set(by_name["ado_warp.kernels.mppi"].kernels) == {
-        "advance_seed_kernel", "sample_controls_kernel", "critics_kernel", "softmax_weights_kernel", "update_nominal_kernel"}
+        "advance_seed_kernel", "sample_controls_kernel", "path_critic_kernel", "softmax_weights_kernel", "update_nominal_kernel"}
     # modules of functions only (layout, the nn factories' own module) have nothing to compile: never listed
     assert "ado_warp.kernels.layout" not in by_name and "ado_warp.kernels.nn" not in by_name
     # M2's layer-by-layer kernels (its own module) are not launched on CUDA, so not built
     assert "ado_warp.models.m2" not in by_name
-    assert [p.name for p in aot.planner_modules(models=("m1",), stack=False)] == ["ado_warp.kernels.mppi", "ado_warp.kernels.bicycle"]
+    assert [p.name for p in aot.planner_modules(models=("m1",), stack=False)] == [
+        "ado_warp.kernels.mppi", "ado_warp.kernels.bicycle", mppi.step_critics_kernel.module.name]
     with pytest.raises(ValueError, match="m9"):
         aot.planner_modules(models=("m9",))
 
@@ -91,7 +94,7 @@ def test_build_writes_every_module_with_the_live_hash(built):
         assert m["bytes"] == sum(f.stat().st_size for f in folder.iterdir())
         assert m["compile_s"] > 0
         assert m["name"] in stdout
-    assert "13 modules" in stdout
+    assert "14 modules" in stdout
 
 
 def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):

@@ -166,7 +166,7 @@ def critic_params(**over):
     return cfg, planner_critic_params(cfg.mppi)
 
 
-def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0))):
+def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0)), block_dim=mk.CRITIC_BLOCK):
     K, H, _ = states.shape
     terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
     terrain.set_heights(heights(terrain))
@@ -175,13 +175,12 @@ def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0
     x0[Z] = cfg.vehicle.ride_height
     cost = wp.zeros(K, dtype=wp.float32, device=device)
     critic = wp.zeros((K, mk.N_CRITICS), dtype=wp.float32, device=device)
-    wp.launch(
-        mk.critics_kernel, dim=K,
-        inputs=[cp, vehicle_geom(cfg.vehicle), terrain.heights, terrain.meta, wp.array(x0, device=device),
-                wp.array(p.astype(np.float32), dtype=wp.vec3, device=device),
-                wp.array([resample_path(path)[-1, 2]], dtype=wp.float32, device=device),
-                wp.array(controls.astype(np.float32), device=device), wp.array(states.astype(np.float32), device=device)],
-        outputs=[cost, critic], device=device)
+    mk.launch_critics(cp, vehicle_geom(cfg.vehicle), terrain.heights, terrain.meta, wp.array(x0, device=device),
+                      wp.array(p.astype(np.float32), dtype=wp.vec3, device=device),
+                      wp.array([resample_path(path)[-1, 2]], dtype=wp.float32, device=device),
+                      wp.array(controls.astype(np.float32), device=device), wp.array(states.astype(np.float32), device=device),
+                      wp.zeros((K, H), dtype=wp.float32, device=device), wp.zeros(K, dtype=wp.int32, device=device),
+                      cost, critic, device=device, block_dim=block_dim)
     return cost.numpy(), critic.numpy()
 
 
@@ -292,6 +291,40 @@ def test_critics_ledge_under_both_front_wheels(device, kind, value, crashed):
     _, critic = run_critics(cfg, cp, states, controls, fn, device)
     assert (critic[0, mk.CRITIC_NAMES.index("crash")] > 0) == crashed
 
+
+
+@pytest.mark.parametrize("block_dim", [mk.CRITIC_BLOCK, 7])
+def test_critics_do_not_depend_on_how_the_block_shares_the_steps(device, rng, block_dim, wide_cpu_blocks):
+    """The per-step critics split the horizon into runs of steps, one per thread of a sample's block;
+    a run after step 0 restarts the leading-wheel tracks from the heights the step before hands on.
+    Against one thread per sample (the horizon in order), on M1 rollouts of noisy forward and reverse
+    controls over rocks, ledges and unknown cells, some reaching the goal: every critic agrees up to
+    the order of the sums (block 7: runs of 5 steps; block 32: one step each, threads left over)."""
+    cfg, cp = critic_params(crash_cost=50.0, goal_radius=0.3)
+    K, H = 64, 30
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
+    xs = terrain.origin[0] + np.arange(terrain.n) * terrain.resolution
+    X_, Y_ = np.meshgrid(xs, xs)
+    h = 0.04 * np.sin(3.0 * X_) * np.cos(2.0 * Y_) + np.where(X_ > 1.0, 0.09, 0.0)  # a ledge at x = 1 m
+    h = h + rng.uniform(0.0, 0.05, h.shape) * (rng.uniform(size=h.shape) < 0.1)  # scattered rocks
+    h[(np.abs(X_ - 1.6) < 0.3) & (Y_ > 0.0)] = np.nan  # unknown ground
+    terrain.set_heights(h.astype(np.float32))
+    controls = np.stack([rng.uniform(-0.6, 2.0, (K, H)), rng.uniform(-0.4, 0.4, (K, H))], axis=-1).astype(np.float32)
+    controls[: K // 4, :, 0] = np.where(np.arange(H) % 7 < 4, 1.5, -0.8)  # reversals: the leading wheels change
+    x0 = np.zeros(NX, np.float32)
+    x0[Z] = cfg.vehicle.ride_height
+    out = wp.zeros((K, H, NX), dtype=wp.float32, device=device)
+    M1(cfg.vehicle, dt=cfg.mppi.dt, device=device).rollout(wp.array(x0, device=device), wp.array(controls, device=device),
+                                                           terrain, out)
+    states = out.numpy()
+    path = ((0.0, 0.0), (2.0, 0.0))  # 2 m: the fast samples arrive
+    ref_cost, ref = run_critics(cfg, cp, states, controls, lambda t: h.astype(np.float32), device, path=path, block_dim=1)
+    cost, got = run_critics(cfg, cp, states, controls, lambda t: h.astype(np.float32), device, path=path, block_dim=block_dim)
+    crash = mk.CRITIC_NAMES.index("crash")
+    assert 0 < np.count_nonzero(ref[:, crash]) < K  # some samples hit the ledge or the rocks, some do not
+    assert np.count_nonzero(ref[:, mk.CRITIC_NAMES.index("unknown")]) > 0
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(cost, ref_cost, rtol=1e-5)
 
 def make_planner(device, samples=256, seed=0, **mppi):
     cfg = make_config(mppi=dict(samples=samples, seed=seed, **mppi))
