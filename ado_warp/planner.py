@@ -236,7 +236,6 @@ class MPPIPlanner:
             wp.copy(self._input, self._input_h)
         for hook in self.pre_cycle:
             hook()
-        wp.launch(mk.advance_seed_kernel, dim=1, inputs=[self.seed], device=d)
         wp.launch(mk.sample_controls_kernel, dim=self.K, inputs=[self.sampling, self.seed, self.nominal], outputs=[self.controls], device=d)
         model.rollout(self.x0, self.controls, self.terrain, self.states)
         mk.launch_critics(self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length,
@@ -253,7 +252,7 @@ class MPPIPlanner:
             mk.update_nominal_kernel,
             dim=self.H + mk.N_CRITICS,
             inputs=[self.shift, self.weights, self.controls, self.critic],
-            outputs=[self.nominal, self.command, self.critic_mean],
+            outputs=[self.nominal, self.command, self.critic_mean, self.seed],
             block_dim=mk.REDUCE_BLOCK,
             device=d,
         )

@@ -50,7 +50,6 @@ from ado_warp.kernels import mppi as mk
 from ado_warp.planner import check_state
 
 PLANNER_STAGES = {
-    mk.advance_seed_kernel.key: "sampling",
     mk.sample_controls_kernel.key: "sampling",
     mk.path_critic_kernel.key: "critics",
     mk.step_critics_kernel.key: "critics",

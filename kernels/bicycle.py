@@ -1,8 +1,8 @@
 """Kinematic bicycle kernels and the M1 terrain pose (paper Sec. V-B1).
 
 M1 splits the SE(3) state: x, y, yaw come from planar bicycle kinematics (cheap, no terrain), then
-z, roll, pitch come from the plane fit at the four predicted wheel contacts, one thread per
-(sample, step), so no step waits for another step's terrain query.
+z, roll, pitch come from the plane fit at the four predicted wheel contacts, parallel over the
+(sample, step) pairs, so no step waits for another step's terrain query.
 
 The body origin is the midpoint between the axles; with the rear and front axles at
 ``-+wheelbase/2`` the kinematic slip angle at the origin is ``beta = atan(tan(steer) / 2)``.
@@ -37,54 +37,64 @@ def integrate_planar(pose: wp.vec3, rates: wp.vec3, dt: float) -> wp.vec3:
     )
 
 
+@wp.func
+def write_state(states_out: wp.array3d(dtype=wp.float32), k: int, t: int, pose: wp.vec3, z: float, roll: float, pitch: float,
+                rates: wp.vec3):
+    """states_out[k, t] = (x, y, yaw of ``pose``, z, roll, pitch, vx, vy, wz of ``rates``)."""
+    states_out[k, t, X] = pose[0]
+    states_out[k, t, Y] = pose[1]
+    states_out[k, t, Z] = z
+    states_out[k, t, ROLL] = roll
+    states_out[k, t, PITCH] = pitch
+    states_out[k, t, YAW] = pose[2]
+    states_out[k, t, VX] = rates[0]
+    states_out[k, t, VY] = rates[1]
+    states_out[k, t, WZ] = rates[2]
+
+
+M1_BLOCK = 32
+"""Threads per sample of :func:`m1_rollout_kernel` on CUDA (one warp; a longer horizon gives each
+thread a run of consecutive steps)."""
+
+
 @wp.kernel
-def bicycle_planar_kernel(
+def m1_rollout_kernel(
     # Params:
     geom: VehicleGeom,
     dt: float,
     # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
     x0: wp.array2d(dtype=wp.float32),
     controls: wp.array3d(dtype=wp.float32),
     # Out:
     states_out: wp.array3d(dtype=wp.float32),
 ):
-    """Planar bicycle rollout of one sample: x, y, yaw, vx, vy, wz of states_out[k, t] (K, H, NX).
+    """M1 rollout of sample k (states_out (K, H, NX)), one block per sample, its threads sharing the
+    steps (launch: ``wp.launch_tiled(dim=K, block_dim=M1_BLOCK)``).
 
-    x0 (1 or K, NX): one initial state for all samples, or one per sample.
+    Each thread integrates the planar bicycle from x0 through the steps before its run without
+    writing them (the planar pose is cheap and needs no terrain), then writes its run of steps:
+    x, y, yaw, vx, vy, wz, and z, roll, pitch from the plane fit at the four wheel contacts, so the
+    terrain queries run parallel over the horizon and no thread waits for another. The same
+    operations in the same order as one thread per sample: the states do not depend on the block
+    size. Unknown cells fall back to the ground height under the sample's initial state; x0 is
+    (1 or K, NX), one initial state for all samples or one per sample.
     """
-    k = wp.tid()
+    k, lane = wp.tid()
+    nb = wp.block_dim()
+    horizon = controls.shape[1]
+    chunk = (horizon + nb - 1) // nb
+    t0 = lane * chunk
+    t1 = wp.min(t0 + chunk, horizon)
+    m = meta[0]
     j = start_row(x0, k)
+    fallback = x0[j, Z] - geom.ride_height
     pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
-    for t in range(controls.shape[1]):
+    for t in range(t1):
         steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
         rates = bicycle_rates(controls[k, t, SPEED], steer, geom.wheelbase)
         pose = integrate_planar(pose, rates, dt)
-        states_out[k, t, X] = pose[0]
-        states_out[k, t, Y] = pose[1]
-        states_out[k, t, YAW] = pose[2]
-        states_out[k, t, VX] = rates[0]
-        states_out[k, t, VY] = rates[1]
-        states_out[k, t, WZ] = rates[2]
-
-
-@wp.kernel
-def terrain_pose_kernel(
-    # Params:
-    geom: VehicleGeom,
-    # In:
-    heights: wp.array2d(dtype=wp.float32),
-    meta: wp.array(dtype=MapMeta),
-    x0: wp.array2d(dtype=wp.float32),
-    # Out:
-    states_out: wp.array3d(dtype=wp.float32),
-):
-    """z, roll, pitch of states_out[k, t] from the plane fit at its (x, y, yaw); one thread each.
-
-    Unknown cells fall back to the ground height under the sample's initial state (x0 (1 or K, NX)).
-    """
-    k, t = wp.tid()
-    fallback = x0[start_row(x0, k), Z] - geom.ride_height
-    fit = plane_fit(heights, meta[0], geom, states_out[k, t, X], states_out[k, t, Y], states_out[k, t, YAW], fallback)
-    states_out[k, t, Z] = fit[0]
-    states_out[k, t, ROLL] = fit[1]
-    states_out[k, t, PITCH] = fit[2]
+        if t >= t0:
+            fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)
+            write_state(states_out, k, t, pose, fit[0], fit[1], fit[2], rates)

@@ -1,8 +1,8 @@
 """MPPI kernels (paper Sec. III-A, V-A2): noise sampling, critics, importance weights, update.
 
 One cycle, every step a kernel (captured as one CUDA graph per model on GPU):
-``advance_seed -> sample_controls -> model.rollout -> critics (path, then per step) ->
-softmax_weights -> update_nominal``. The host reads back only the command.
+``sample_controls -> model.rollout -> critics (path, then per step) -> softmax_weights ->
+update_nominal`` (which also advances the noise counter). The host reads back only the command.
 """
 
 import warp as wp
@@ -86,12 +86,6 @@ class CriticParams:
 
 
 @wp.kernel
-def advance_seed_kernel(seed: wp.array(dtype=wp.int32)):
-    """seed[0] += 1: each cycle draws new noise, reproducibly (counter-based RNG)."""
-    seed[0] = seed[0] + 1
-
-
-@wp.kernel
 def sample_controls_kernel(
     # Params:
     params: SamplingParams,
@@ -104,9 +98,11 @@ def sample_controls_kernel(
     """controls[k, t] = clip(nominal[t] + eps[k, t]) with AR(1)-smoothed Gaussian noise eps.
 
     Sample 0 is the nominal itself and sample 1 a full stop, so the update can always keep them.
+    The noise of a cycle is drawn with the counter ``seed[0] + 1``, which :func:`update_nominal_kernel`
+    stores at the end of the cycle: each cycle draws new noise, reproducibly (counter-based RNG).
     """
     k = wp.tid()
-    rng = wp.rand_init(seed[0], k)
+    rng = wp.rand_init(seed[0] + 1, k)
     a = params.smoothing
     b = wp.sqrt(1.0 - a * a)
     eps = wp.vec2(wp.randn(rng) * params.sigma[0], wp.randn(rng) * params.sigma[1])
@@ -559,6 +555,7 @@ def update_nominal_kernel(
     nominal_out: wp.array2d(dtype=wp.float32),
     command_out: wp.array(dtype=wp.float32),
     critic_mean_out: wp.array(dtype=wp.float32),
+    seed_out: wp.array(dtype=wp.int32),
 ):
     """Weighted control average, the command, the shifted warm start and the weighted critics.
 
@@ -566,7 +563,8 @@ def update_nominal_kernel(
     controls[k, t], block t < H writes the next cycle's nominal u at t + shift (``shift`` = control
     period / model step >= 0, any size), linearly interpolated between the two model steps around
     it and held at the last step: it never extrapolates, so it stays within the control bounds.
-    Block 0 also writes the command u[0]. Block H + c writes the weighted mean of critic c.
+    Block 0 also writes the command u[0] and advances the noise counter ``seed_out[0]`` by one (the
+    sampling of this cycle read it before). Block H + c writes the weighted mean of critic c.
     """
     b, lane = wp.tid()
     nb = wp.block_dim()
@@ -585,6 +583,7 @@ def update_nominal_kernel(
             if lane == 0:
                 command_out[SPEED] = first[0]
                 command_out[STEER] = first[1]
+                seed_out[0] = seed_out[0] + 1
         if lane == 0:
             u = (1.0 - f) * u0 + f * u1
             nominal_out[b, SPEED] = u[0]

@@ -12,8 +12,9 @@ from ado_warp.models.base import start_states
 class M1:
     """Planar kinematic bicycle for x, y, yaw; plane fit at the four wheel contacts for z, roll, pitch.
 
-    Two launches: one thread per sample integrates the planar pose (no terrain), then one thread
-    per (sample, step) fits the terrain plane, so terrain queries run parallel over the horizon.
+    One launch (:func:`ado_warp.kernels.bicycle.m1_rollout_kernel`): a block per sample whose threads
+    share the steps; each integrates the planar pose (no terrain) up to its steps and fits the
+    terrain plane there, so terrain queries run parallel over the horizon.
     """
 
     name = "m1"
@@ -27,13 +28,7 @@ class M1:
 
     def rollout(self, x0: wp.array, controls: wp.array, terrain, out: wp.array) -> None:
         """See :meth:`ado_warp.models.base.DynamicsModel.rollout`."""
-        k, h = controls.shape[0], controls.shape[1]
+        k = controls.shape[0]
         x0 = start_states(x0, k)
-        wp.launch(bk.bicycle_planar_kernel, dim=k, inputs=[self.geom, self.dt, x0, controls], outputs=[out], device=self.device)
-        wp.launch(
-            bk.terrain_pose_kernel,
-            dim=(k, h),
-            inputs=[self.geom, terrain.heights, terrain.meta, x0],
-            outputs=[out],
-            device=self.device,
-        )
+        wp.launch_tiled(bk.m1_rollout_kernel, dim=k, inputs=[self.geom, self.dt, terrain.heights, terrain.meta, x0, controls],
+                        outputs=[out], block_dim=bk.M1_BLOCK, device=self.device)

@@ -47,7 +47,7 @@ import numpy as np
 import warp as wp
 
 from ado_warp.kernels import nn
-from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar
+from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar, write_state
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
 from ado_warp.models.base import LearnedModel, start_states
@@ -156,15 +156,7 @@ def m2_write_row(
     att = wp.vec2(fit[1] + out_scale[3] * residual[3], fit[2] + out_scale[4] * residual[4])
     if k < 0:
         return att
-    states_out[k, t, X] = pose[0]
-    states_out[k, t, Y] = pose[1]
-    states_out[k, t, Z] = fit[0]
-    states_out[k, t, ROLL] = att[0]
-    states_out[k, t, PITCH] = att[1]
-    states_out[k, t, YAW] = pose[2]
-    states_out[k, t, VX] = rates[0]
-    states_out[k, t, VY] = rates[1]
-    states_out[k, t, WZ] = rates[2]
+    write_state(states_out, k, t, pose, fit[0], att[0], att[1], rates)
     return att
 
 

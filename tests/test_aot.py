@@ -38,7 +38,7 @@ def built(tmp_path_factory):
 def _expected():
     """(module, CUDA block size) of every launch of a CUDA planner, from the models' own documented
     choices (AUTO_IMPL["cuda"], the factories, the block constants), not from the recorder."""
-    want = {(mppi.advance_seed_kernel.module, 256), (bicycle.bicycle_planar_kernel.module, 256),
+    want = {(mppi.sample_controls_kernel.module, 256), (bicycle.m1_rollout_kernel.module, bicycle.M1_BLOCK),
             (mppi.step_critics_kernel.module, mppi.CRITIC_BLOCK)}
     assert m2.AUTO_IMPL["cuda"] == "fused-tile" and m3.AUTO_IMPL["cuda"] == "tile"
     want.add((m2.m2_fused_kernel(m2.HIDDEN, m2.ACTIVATION, True).module, m2.FUSED_BLOCK))
@@ -66,7 +66,7 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     by_name = {p.name: p for p in mods}
     assert by_name["ado_warp.kernels.mppi"].models == ["m1", "m2", "m3"]
     assert set(by_name["ado_warp.kernels.mppi"].kernels) == {
-        "advance_seed_kernel", "sample_controls_kernel", "path_critic_kernel", "softmax_weights_kernel", "update_nominal_kernel"}
+        "sample_controls_kernel", "path_critic_kernel", "softmax_weights_kernel", "update_nominal_kernel"}
     # modules of functions only (layout, the nn factories' own module) have nothing to compile: never listed
     assert "ado_warp.kernels.layout" not in by_name and "ado_warp.kernels.nn" not in by_name
     # M2's layer-by-layer kernels (its own module) are not launched on CUDA, so not built

@@ -7,6 +7,8 @@ import pytest
 import warp as wp
 
 from ado_warp.config import MapConfig, VehicleConfig
+from ado_warp.kernels import bicycle as bk
+from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.models import M1, make_model
 from ado_warp.state import NU, NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
@@ -56,7 +58,8 @@ def run_m1(x0, controls, terrain, device):
     return out.numpy()
 
 
-def test_m1_rollout_matches_float64_reference_on_a_tilted_plane(device, rng):
+def test_m1_rollout_matches_float64_reference_on_a_tilted_plane(device, rng, wide_cpu_blocks):
+    # (CPU blocks at their CUDA width: each of a sample's threads integrates up to its own step)
     # on a plane the bilinear map is exact, so the reference's analytic heights are the map's
     plane = lambda x, y: 0.2 + 0.12 * x - 0.08 * y  # noqa: E731
     terrain = terrain_with(plane, device)
@@ -97,6 +100,30 @@ def test_m1_rollout_on_bumpy_terrain(device, rng):
     # rough terrain amplifies float32 position error through the height gradient (~2 m/m here)
     np.testing.assert_allclose(got[..., [Z, ROLL, PITCH]], ref[..., [Z, ROLL, PITCH]], atol=5e-4)
 
+
+
+@pytest.mark.parametrize("block_dim", [7, bk.M1_BLOCK])
+def test_m1_states_do_not_depend_on_the_block_size(device, rng, block_dim, wide_cpu_blocks):
+    """A block per sample whose threads share the horizon (runs of 5 steps at width 7, one step each
+    at 32 with threads left over) gives bit for bit the states of one thread per sample."""
+    terrain = TerrainMap(MapConfig(size=6.4, resolution=0.05), VEH, centre=(0.0, 0.0), device=device)
+    h = (0.1 * rng.standard_normal((terrain.n, terrain.n))).astype(np.float32)
+    h[:, : terrain.n // 3] = np.nan  # unknown ground: the fallback height
+    terrain.set_heights(h)
+    K, H = 12, 30
+    controls = np.stack([rng.uniform(-1.0, 2.0, (K, H)), rng.uniform(-0.6, 0.6, (K, H))], -1).astype(np.float32)
+    x0 = wp.array(np.r_[np.zeros(2), [0.1], np.zeros(NX - 3)].astype(np.float32).reshape(1, NX), device=device)
+    u = wp.array(controls, device=device)
+
+    def run(b):
+        out = wp.zeros((K, H, NX), dtype=wp.float32, device=device)
+        wp.launch_tiled(bk.m1_rollout_kernel, dim=K, inputs=[vehicle_geom(VEH), DT, terrain.heights, terrain.meta, x0, u],
+                        outputs=[out], block_dim=b, device=device)
+        return out.numpy()
+
+    ref = run(1)
+    assert np.all(np.isfinite(ref))
+    np.testing.assert_array_equal(run(block_dim), ref)
 
 def test_m1_hand_computed_straight_and_turn(device):
     """Straight: v = 1 m/s, 10 steps of 0.15 s -> x = 1.5 m. Turn: steer s, yaw rate

@@ -120,8 +120,10 @@ def test_update_nominal_matches_float64_weighted_average(device, rng, K, H, shif
     command = wp.zeros(2, dtype=wp.float32, device=device)
     critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=device)
     f32 = lambda a: wp.array(a.astype(np.float32), device=device)  # noqa: E731
+    seed = wp.array([41], dtype=wp.int32, device=device)
     wp.launch_tiled(mk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(critic)],
-                    outputs=[nominal, command, critic_mean], block_dim=block_dim, device=device)
+                    outputs=[nominal, command, critic_mean, seed], block_dim=block_dim, device=device)
+    assert seed.numpy()[0] == 42  # the noise counter advances once per cycle, whatever the block size
     u = np.einsum("k,khc->hc", w, controls)
     np.testing.assert_allclose(nominal.numpy(), shifted(u, shift), atol=1e-5)
     np.testing.assert_allclose(command.numpy(), u[0], atol=1e-5)
@@ -151,7 +153,8 @@ def test_warm_start_shift_above_one_step_stays_within_bounds(device, rng, shift)
     critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=device)
     f32 = lambda a: wp.array(a.astype(np.float32), device=device)  # noqa: E731
     wp.launch_tiled(mk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(np.zeros((K, mk.N_CRITICS)))],
-                    outputs=[nominal, command, critic_mean], block_dim=mk.REDUCE_BLOCK, device=device)
+                    outputs=[nominal, command, critic_mean, wp.zeros(1, dtype=wp.int32, device=device)],
+                    block_dim=mk.REDUCE_BLOCK, device=device)
     u = controls.mean(0)
     np.testing.assert_allclose(nominal.numpy(), shifted(u, shift), atol=1e-5)
     np.testing.assert_allclose(command.numpy(), u[0], atol=1e-5)
