@@ -172,21 +172,21 @@ class _Kernel:
 
 def test_cuda_records_are_matched_to_launches_in_order():
     """The CUDA branch's matching, fed records shaped as Warp 1.19 names them (no GPU needed)."""
-    crit, dense = _Kernel("critics_kernel"), _Kernel("dense_kernel__locals__dense")
+    crit, dense = _Kernel("step_critics_kernel"), _Kernel("dense_kernel__locals__dense")
     launches = [_Launch(dense, "rollout", "(4, 8)", 1e-6), _Launch(dense, "rollout", "(4, 8)", 1e-6),
                 _Launch(crit, "critics", "4", 2e-6)]  # fmt: skip
     recs = [
         _Rec("memcpy HtoD", wp.TIMING_MEMCPY, 0.001),
         _Rec("forward kernel dense_kernel__locals__dense_1a2b3c4d", wp.TIMING_KERNEL, 0.010),
         _Rec("forward kernel dense_kernel__locals__dense_1a2b3c4d", wp.TIMING_KERNEL, 0.020),
-        _Rec("forward kernel critics_kernel_0f0f0f0f", wp.TIMING_KERNEL, 0.030),
+        _Rec("forward kernel step_critics_kernel_0f0f0f0f", wp.TIMING_KERNEL, 0.030),
         _Rec("memcpy DtoH", wp.TIMING_MEMCPY, 0.002),
     ]
     times, others = _match_device_times(launches, recs)
     assert times == pytest.approx([10e-6, 20e-6, 30e-6])  # ms -> s
     assert [o.name for o in others] == ["memcpy HtoD", "memcpy DtoH"]
     rows = _kernel_rows([launches, launches], [times, times])
-    assert [(r.name, r.stage, r.calls) for r in rows] == [("dense_kernel.dense", "rollout", 2), ("critics_kernel", "critics", 1)]
+    assert [(r.name, r.stage, r.calls) for r in rows] == [("dense_kernel.dense", "rollout", 2), ("step_critics_kernel", "critics", 1)]
     assert rows[0].time.mean_us == pytest.approx(30.0)  # 10 + 20 us per cycle
     assert rows[0].launch_host.mean_us == pytest.approx(2.0)
     # a launch Warp recorded nothing for (empty grid) gets 0; the others keep their records
