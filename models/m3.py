@@ -28,9 +28,13 @@ Rollout structure: per step, one batched launch per stage over all K samples: pa
 buffers allocated once per K, so the rollout can be captured in a CUDA graph. The per-step
 launches keep every stage parallel over K x (outputs) threads, where a fused per-sample kernel
 would serialise 22k MAC and 225 lookups per thread. Layers run on the scalar or the tile path of
-:mod:`ado_warp.kernels.nn` per ``impl`` (see :data:`AUTO_IMPL`).
+:mod:`ado_warp.kernels.nn` per ``impl`` (see :data:`AUTO_IMPL`). ``impl="fused"`` runs the whole
+rollout as one launch instead (:func:`m3_fused_kernel`): a block of threads per sample shares out
+each stage of a step (patch cells, conv outputs, dense outputs) through shared-memory tiles, so the
+work stays parallel within a sample without the 8 H launches.
 """
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +64,9 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m3.npz"
 TRAIN_SCRIPT = "scripts/train_models.py --models m3"
 """The script that trains M3 and writes :data:`DEFAULT_WEIGHTS`."""
 
-IMPLS = ("scalar", "tile", "tile-dense")
-"""Layer paths: all scalar, all tile, or tile for the dense layers and scalar for the convolutions."""
+IMPLS = ("scalar", "tile", "tile-dense", "fused")
+"""Layer paths: all scalar, all tile, or tile for the dense layers and scalar for the convolutions
+(each one launch per layer and step), or the whole rollout in one launch (:func:`m3_fused_kernel`)."""
 AUTO_IMPL = {"cpu": "scalar", "cuda": "tile"}
 """``impl="auto"`` per device type. K = 2000, H = 30 rollout on an NVIDIA H100 (2026-12-15, graph
 replay, Warp's own tile GEMM): tile 2.13 ms, tile-dense 3.98 ms, scalar 4.48 ms; on the CPU a block
@@ -139,6 +144,71 @@ def patch_geom(patch: dict) -> PatchGeom:
     return g
 
 
+@wp.func
+def patch_cell(pg: PatchGeom, heights: wp.array2d(dtype=wp.float32), meta: MapMeta, x: float, y: float, yaw: float,
+               ground: float, c: int) -> float:
+    """Patch cell c's map height minus ``ground`` [m] for a body at (x, y, yaw) (see the module docstring);
+    unknown cells give 0."""
+    fwd = pg.ahead + (float(c // pg.cols) - 0.5 * float(pg.rows - 1)) * pg.resolution
+    left = (float(c % pg.cols) - 0.5 * float(pg.cols - 1)) * pg.resolution
+    cy = wp.cos(yaw)
+    sy = wp.sin(yaw)
+    hk = height_bilinear(heights, meta, x + cy * fwd - sy * left, y + sy * fwd + cy * left, ground)
+    return hk[0] - ground
+
+
+@wp.func
+def m3_features(geom: VehicleGeom, vel: wp.vec3, roll: float, pitch: float, speed: float, steer: float,
+                in_mean: wp.array(dtype=wp.float32), in_std: wp.array(dtype=wp.float32)) -> vec_feat:
+    """The normalised :data:`FEATURES` of a step (body rates ``vel``, attitude, control; steer clamped)."""
+    st = wp.clamp(steer, -geom.max_steer, geom.max_steer)
+    f = vec_feat(vel[0], vel[1], vel[2], wp.sin(roll), wp.cos(roll), wp.sin(pitch), wp.cos(pitch), speed, st)
+    for i in range(N_FEATURES):
+        f[i] = (f[i] - in_mean[i]) / in_std[i]
+    return f
+
+
+@wp.func
+def m3_integrate(s: vec6, d: vec_out) -> vec6:
+    """(x, y, z, roll, pitch, yaw) after a step of de-normalised head outputs ``d`` (module docstring)."""
+    cy = wp.cos(s[5])
+    sy = wp.sin(s[5])
+    return vec6(s[0] + cy * d[0] - sy * d[1], s[1] + sy * d[0] + cy * d[1], s[2] + d[2], s[3] + d[3], s[4] + d[4], s[5] + d[5])
+
+
+@wp.func
+def m3_write_row(states_out: wp.array3d(dtype=wp.float32), k: int, t: int, s: vec6, d: vec_out):
+    """states_out[k, t] from the pose ``s`` and the predicted rates (the last three entries of ``d``)."""
+    states_out[k, t, X] = s[0]
+    states_out[k, t, Y] = s[1]
+    states_out[k, t, Z] = s[2]
+    states_out[k, t, ROLL] = s[3]
+    states_out[k, t, PITCH] = s[4]
+    states_out[k, t, YAW] = s[5]
+    states_out[k, t, VX] = d[6]
+    states_out[k, t, VY] = d[7]
+    states_out[k, t, WZ] = d[8]
+
+
+@wp.func
+def start_pose(x0: wp.array2d(dtype=wp.float32), states: wp.array3d(dtype=wp.float32), k: int, t: int) -> vec6:
+    """(x, y, z, roll, pitch, yaw) at step t's start: states[k, t - 1], or the start state at t = 0."""
+    if t > 0:
+        return vec6(states[k, t - 1, X], states[k, t - 1, Y], states[k, t - 1, Z], states[k, t - 1, ROLL],
+                    states[k, t - 1, PITCH], states[k, t - 1, YAW])
+    j = start_row(x0, k)
+    return vec6(x0[j, X], x0[j, Y], x0[j, Z], x0[j, ROLL], x0[j, PITCH], x0[j, YAW])
+
+
+@wp.func
+def start_rates(x0: wp.array2d(dtype=wp.float32), states: wp.array3d(dtype=wp.float32), k: int, t: int) -> wp.vec3:
+    """Body rates (vx, vy, wz) at step t's start (as :func:`start_pose`)."""
+    if t > 0:
+        return wp.vec3(states[k, t - 1, VX], states[k, t - 1, VY], states[k, t - 1, WZ])
+    j = start_row(x0, k)
+    return wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
+
+
 @wp.kernel
 def m3_inputs_kernel(
     # Params:
@@ -164,41 +234,14 @@ def m3_inputs_kernel(
     (K, rows cols) holds the relative, scaled heights; feat_out (K, 9) the normalised :data:`FEATURES`.
     """
     k, c = wp.tid()
-    j = start_row(x0, k)
-    x = x0[j, X]
-    y = x0[j, Y]
-    z = x0[j, Z]
-    roll = x0[j, ROLL]
-    pitch = x0[j, PITCH]
-    yaw = x0[j, YAW]
-    if t > 0:
-        x = states[k, t - 1, X]
-        y = states[k, t - 1, Y]
-        z = states[k, t - 1, Z]
-        roll = states[k, t - 1, ROLL]
-        pitch = states[k, t - 1, PITCH]
-        yaw = states[k, t - 1, YAW]
-    ground = z - geom.ride_height
-    fwd = pg.ahead + (float(c // pg.cols) - 0.5 * float(pg.rows - 1)) * pg.resolution
-    left = (float(c % pg.cols) - 0.5 * float(pg.cols - 1)) * pg.resolution
-    cy = wp.cos(yaw)
-    sy = wp.sin(yaw)
-    hk = height_bilinear(heights, meta[0], x + cy * fwd - sy * left, y + sy * fwd + cy * left, ground)
-    patch_out[k, c] = (hk[0] - ground) / patch_scale[0]
+    s = start_pose(x0, states, k, t)
+    ground = s[2] - geom.ride_height
+    patch_out[k, c] = patch_cell(pg, heights, meta[0], s[0], s[1], s[5], ground, c) / patch_scale[0]
     if c == 0:
-        vx = x0[j, VX]
-        vy = x0[j, VY]
-        wz = x0[j, WZ]
-        if t > 0:
-            vx = states[k, t - 1, VX]
-            vy = states[k, t - 1, VY]
-            wz = states[k, t - 1, WZ]
-        steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-        f = vec_feat(
-            vx, vy, wz, wp.sin(roll), wp.cos(roll), wp.sin(pitch), wp.cos(pitch), controls[k, t, SPEED], steer
-        )
+        f = m3_features(geom, start_rates(x0, states, k, t), s[3], s[4], controls[k, t, SPEED], controls[k, t, STEER],
+                        in_mean, in_std)
         for i in range(N_FEATURES):
-            feat_out[k, i] = (f[i] - in_mean[i]) / in_std[i]
+            feat_out[k, i] = f[i]
 
 
 @wp.kernel
@@ -215,25 +258,172 @@ def m3_integrate_kernel(
 ):
     """De-normalise the head output and integrate: states_out[k, t] from states_out[k, t - 1] (x0 at t = 0)."""
     k = wp.tid()
-    j = start_row(x0, k)
-    s = vec6(x0[j, X], x0[j, Y], x0[j, Z], x0[j, ROLL], x0[j, PITCH], x0[j, YAW])
-    if t > 0:
-        for i in range(6):
-            s[i] = states_out[k, t - 1, i]
     d = vec_out()
     for i in range(N_OUTPUTS):
         d[i] = out_mean[i] + out_std[i] * head_out[k, i]
-    cy = wp.cos(s[5])
-    sy = wp.sin(s[5])
-    states_out[k, t, X] = s[0] + cy * d[0] - sy * d[1]
-    states_out[k, t, Y] = s[1] + sy * d[0] + cy * d[1]
-    states_out[k, t, Z] = s[2] + d[2]
-    states_out[k, t, ROLL] = s[3] + d[3]
-    states_out[k, t, PITCH] = s[4] + d[4]
-    states_out[k, t, YAW] = s[5] + d[5]
-    states_out[k, t, VX] = d[6]
-    states_out[k, t, VY] = d[7]
-    states_out[k, t, WZ] = d[8]
+    m3_write_row(states_out, k, t, m3_integrate(start_pose(x0, states_out, k, t), d), d)
+
+
+FUSED_BLOCK = 64
+"""Threads per sample of the fused rollout (:func:`m3_fused_kernel`) on CUDA."""
+
+
+@functools.cache
+def m3_fused_kernel():
+    """The whole M3 rollout in one kernel: one block per sample, the horizon looped inside, each
+    step's patch, convolutions and dense layers shared out over the block's threads.
+
+    Launch: ``wp.launch_tiled(dim=K, block_dim=FUSED_BLOCK)``. Each stage's outputs go to a
+    shared-memory tile (``tile_scatter_masked``, whose barrier makes them visible to the next
+    stage); every thread holds the sample's state and integrates it the same way, thread 0 writes
+    it. The sums run in the order of the layer-by-layer scalar path, so both give the same states
+    up to the compiler's contractions. One launch per rollout instead of 8 H (the layer path).
+
+    Returns:
+        A kernel ``(geom, pg, heights, meta, x0, controls, conv0 w, b, conv1 w, b, encoder.fc w, b,
+        head.fc0 w, b, head.fc1 w, b, head.fc2 w, b, in_mean, in_std, patch_scale, out_mean, out_std,
+        states_out)``.
+    """
+    arch = m3_arch(0.0)
+    layers = {layer["name"]: layer for layer in arch["layers"]}
+    l0, l1 = layers["encoder.conv0"], layers["encoder.conv1"]
+    if l0["padding"] or l1["padding"] or l0["kernel"] != l1["kernel"] or l0["stride"] != l1["stride"]:
+        raise ValueError("the fused M3 kernel takes two unpadded convolutions of one kernel size and stride")
+    ks, st = l0["kernel"], l0["stride"]
+    rows, cols = arch["patch"]["rows"], arch["patch"]["cols"]
+    n_patch = rows * cols
+    c0, h0, w0 = l0["out"], nn.conv_out_size(rows, ks, st, 0), nn.conv_out_size(cols, ks, st, 0)
+    c1, h1, w1 = l1["out"], nn.conv_out_size(h0, ks, st, 0), nn.conv_out_size(w0, ks, st, 0)
+    n0, n1 = c0 * h0 * w0, c1 * h1 * w1
+    n_emb, n_in = layers["encoder.fc"]["out"], EMBEDDING + N_FEATURES
+    f0, f1 = layers["head.fc0"]["out"], layers["head.fc1"]["out"]
+    act0, act1 = nn.activation(l0["act"]), nn.activation(l1["act"])
+    act_e = nn.activation(layers["encoder.fc"]["act"])
+    act_h0, act_h1 = nn.activation(layers["head.fc0"]["act"]), nn.activation(layers["head.fc1"]["act"])
+    act_h2 = nn.activation(layers["head.fc2"]["act"])
+    c0_in = l0["in"]
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def m3_rollout(
+        # Params:
+        geom: VehicleGeom,
+        pg: PatchGeom,
+        # In:
+        heights: wp.array2d(dtype=wp.float32),
+        meta: wp.array(dtype=MapMeta),
+        x0: wp.array2d(dtype=wp.float32),
+        controls: wp.array3d(dtype=wp.float32),
+        wc0: wp.array4d(dtype=wp.float32),
+        bc0: wp.array1d(dtype=wp.float32),
+        wc1: wp.array4d(dtype=wp.float32),
+        bc1: wp.array1d(dtype=wp.float32),
+        we: wp.array2d(dtype=wp.float32),
+        be: wp.array1d(dtype=wp.float32),
+        wh0: wp.array2d(dtype=wp.float32),
+        bh0: wp.array1d(dtype=wp.float32),
+        wh1: wp.array2d(dtype=wp.float32),
+        bh1: wp.array1d(dtype=wp.float32),
+        wh2: wp.array2d(dtype=wp.float32),
+        bh2: wp.array1d(dtype=wp.float32),
+        in_mean: wp.array(dtype=wp.float32),
+        in_std: wp.array(dtype=wp.float32),
+        patch_scale: wp.array(dtype=wp.float32),
+        out_mean: wp.array(dtype=wp.float32),
+        out_std: wp.array(dtype=wp.float32),
+        # Out:
+        states_out: wp.array3d(dtype=wp.float32),
+    ):
+        k, lane = wp.tid()
+        nb = wp.block_dim()
+        m = meta[0]
+        s = start_pose(x0, states_out, k, 0)
+        vel = start_rates(x0, states_out, k, 0)
+        t_patch = wp.tile_zeros(shape=wp.static(n_patch), dtype=wp.float32, storage="shared")
+        t_c0 = wp.tile_zeros(shape=wp.static(n0), dtype=wp.float32, storage="shared")
+        t_c1 = wp.tile_zeros(shape=wp.static(n1), dtype=wp.float32, storage="shared")
+        t_in = wp.tile_zeros(shape=wp.static(n_in), dtype=wp.float32, storage="shared")
+        t_h0 = wp.tile_zeros(shape=wp.static(f0), dtype=wp.float32, storage="shared")
+        t_h1 = wp.tile_zeros(shape=wp.static(f1), dtype=wp.float32, storage="shared")
+        t_out = wp.tile_zeros(shape=wp.static(N_OUTPUTS), dtype=wp.float32, storage="shared")
+        for t in range(controls.shape[1]):
+            ground = s[2] - geom.ride_height
+            for r in range((wp.static(n_patch) + nb - 1) // nb):
+                i = r * nb + lane
+                c = wp.min(i, wp.static(n_patch) - 1)
+                v = patch_cell(pg, heights, m, s[0], s[1], s[5], ground, c) / patch_scale[0]
+                wp.tile_scatter_masked(t_patch, c, v, i < wp.static(n_patch))
+            for r in range((wp.static(n0) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(n0) - 1)
+                co = o // wp.static(h0 * w0)
+                oy = (o // wp.static(w0)) % wp.static(h0)
+                ox = o % wp.static(w0)
+                acc = bc0[co]
+                for ci in range(wp.static(c0_in)):
+                    for ky in range(wp.static(ks)):
+                        for kx in range(wp.static(ks)):
+                            iy = oy * wp.static(st) + ky
+                            ix = ox * wp.static(st) + kx
+                            acc += wc0[co, ci, ky, kx] * t_patch[(ci * wp.static(rows) + iy) * wp.static(cols) + ix]
+                wp.tile_scatter_masked(t_c0, o, wp.static(act0)(acc), i < wp.static(n0))
+            for r in range((wp.static(n1) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(n1) - 1)
+                co = o // wp.static(h1 * w1)
+                oy = (o // wp.static(w1)) % wp.static(h1)
+                ox = o % wp.static(w1)
+                acc = bc1[co]
+                for ci in range(wp.static(c0)):
+                    for ky in range(wp.static(ks)):
+                        for kx in range(wp.static(ks)):
+                            iy = oy * wp.static(st) + ky
+                            ix = ox * wp.static(st) + kx
+                            acc += wc1[co, ci, ky, kx] * t_c0[(ci * wp.static(h0) + iy) * wp.static(w0) + ix]
+                wp.tile_scatter_masked(t_c1, o, wp.static(act1)(acc), i < wp.static(n1))
+            # the head's input: the embedding, then the step's features
+            f = m3_features(geom, vel, s[3], s[4], controls[k, t, SPEED], controls[k, t, STEER], in_mean, in_std)
+            for r in range((wp.static(n_in) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(n_in) - 1)
+                v = float(0.0)
+                if o < wp.static(n_emb):
+                    acc = be[o]
+                    for n in range(wp.static(n1)):
+                        acc += we[o, n] * t_c1[n]
+                    v = wp.static(act_e)(acc)
+                else:
+                    v = f[o - wp.static(n_emb)]
+                wp.tile_scatter_masked(t_in, o, v, i < wp.static(n_in))
+            for r in range((wp.static(f0) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(f0) - 1)
+                acc = bh0[o]
+                for n in range(wp.static(n_in)):
+                    acc += wh0[o, n] * t_in[n]
+                wp.tile_scatter_masked(t_h0, o, wp.static(act_h0)(acc), i < wp.static(f0))
+            for r in range((wp.static(f1) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(f1) - 1)
+                acc = bh1[o]
+                for n in range(wp.static(f0)):
+                    acc += wh1[o, n] * t_h0[n]
+                wp.tile_scatter_masked(t_h1, o, wp.static(act_h1)(acc), i < wp.static(f1))
+            for r in range((wp.static(N_OUTPUTS) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(N_OUTPUTS) - 1)
+                acc = bh2[o]
+                for n in range(wp.static(f1)):
+                    acc += wh2[o, n] * t_h1[n]
+                wp.tile_scatter_masked(t_out, o, wp.static(act_h2)(acc), i < wp.static(N_OUTPUTS))
+            d = vec_out()
+            for i in range(N_OUTPUTS):
+                d[i] = out_mean[i] + out_std[i] * t_out[i]
+            s = m3_integrate(s, d)
+            vel = wp.vec3(d[6], d[7], d[8])
+            if lane == 0:
+                m3_write_row(states_out, k, t, s, d)
+
+    return m3_rollout
 
 
 class M3(LearnedModel):
@@ -309,8 +499,19 @@ class M3(LearnedModel):
         """
         k, h = controls.shape[0], controls.shape[1]
         x0 = start_states(x0, k)
+        p = self.params
+        if self.impl == "fused":
+            wp.launch_tiled(
+                m3_fused_kernel(), dim=k,
+                inputs=[self.geom, self.patch, terrain.heights, terrain.meta, x0, controls]
+                + [p[f"{n}.{w}"] for n in ("encoder.conv0", "encoder.conv1", "encoder.fc", "head.fc0", "head.fc1", "head.fc2")
+                   for w in ("weight", "bias")]
+                + [p["norm.in_mean"], p["norm.in_std"], p["norm.patch_scale"], p["norm.out_mean"], p["norm.out_std"]],
+                outputs=[out], block_dim=FUSED_BLOCK, device=self.device,
+            )  # fmt: skip
+            return
         self.prepare(k)
-        bufs, p, d = self._bufs[k], self.params, self.device
+        bufs, d = self._bufs[k], self.device
         n_patch = self.patch.rows * self.patch.cols
         for t in range(h):
             wp.launch(
