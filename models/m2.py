@@ -27,6 +27,11 @@ buffers, so a rollout can be captured in a CUDA graph:
   registers; the tile variant stages the weights once in shared memory and evaluates each layer
   for the block's samples with one cooperative ``wp.tile_matmul`` (``wp.tile`` of the per-thread
   features in, ``wp.untile`` of the residuals out to the scalar physics).
+* ``"fused-block"``: one kernel too, but one block of threads per sample
+  (:func:`m2_block_kernel`): each layer's units are shared out over the block's threads and
+  handed to the next layer through shared-memory tiles, so K samples fill K blocks (the fused
+  kernels above put 32 samples in a block: 63 blocks at K = 2000 on a 132-SM H100). Not yet
+  timed on a GPU; ``auto`` does not pick it.
 * ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
   each parallel over K x n_out threads; the generic layer-by-layer path.
@@ -72,7 +77,7 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m2.npz"
 TRAIN_SCRIPT = "scripts/train_models.py --models m2"
 """The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
 
-IMPLS = ("fused-scalar", "fused-tile", "layers-scalar", "layers-tile")
+IMPLS = ("fused-scalar", "fused-tile", "fused-block", "layers-scalar", "layers-tile")
 AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-tile"}
 """``impl="auto"`` per device type (from the K = 2000, H = 30 timings in the module docstring)."""
 FUSED_BLOCK = 32
@@ -312,6 +317,91 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
     return m2_rollout
 
 
+BLOCK_THREADS = 64
+"""Threads per sample of the block rollout (:func:`m2_block_kernel`) on CUDA."""
+
+
+@functools.cache
+def m2_block_kernel(hidden: int, act: str):
+    """The whole M2 rollout in one kernel, one block per sample: every thread holds the sample's
+    state, the hidden and output units of each layer are shared out over the threads, each layer's
+    outputs go to a shared-memory tile (``tile_scatter_masked``, whose barrier makes them visible to
+    the next layer). The sums run in the order of the per-thread path (``fused-scalar``).
+
+    Launch: ``wp.launch_tiled(dim=K, block_dim=BLOCK_THREADS)``. Same arguments as
+    :func:`m2_fused_kernel`'s kernel.
+    """
+    fn = nn.activation(act)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def m2_rollout_block(
+        # Params:
+        geom: VehicleGeom,
+        dt: float,
+        # In:
+        heights: wp.array2d(dtype=wp.float32),
+        meta: wp.array(dtype=MapMeta),
+        x0: wp.array2d(dtype=wp.float32),
+        controls: wp.array3d(dtype=wp.float32),
+        w0: wp.array2d(dtype=wp.float32),
+        b0: wp.array1d(dtype=wp.float32),
+        w1: wp.array2d(dtype=wp.float32),
+        b1: wp.array1d(dtype=wp.float32),
+        w2: wp.array2d(dtype=wp.float32),
+        b2: wp.array1d(dtype=wp.float32),
+        in_mean: wp.array(dtype=wp.float32),
+        in_std: wp.array(dtype=wp.float32),
+        out_scale: wp.array(dtype=wp.float32),
+        # Out:
+        states_out: wp.array3d(dtype=wp.float32),
+    ):
+        k, lane = wp.tid()
+        nb = wp.block_dim()
+        m = meta[0]
+        j = start_row(x0, k)
+        fallback = x0[j, Z] - geom.ride_height
+        pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
+        vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
+        att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
+        t_h0 = wp.tile_zeros(shape=wp.static(hidden), dtype=wp.float32, storage="shared")
+        t_h1 = wp.tile_zeros(shape=wp.static(hidden), dtype=wp.float32, storage="shared")
+        t_r = wp.tile_zeros(shape=wp.static(N_OUTPUTS), dtype=wp.float32, storage="shared")
+        row = wp.where(lane == 0, k, -1)  # thread 0 writes the states
+        for t in range(controls.shape[1]):
+            speed = controls[k, t, SPEED]
+            steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
+            f = m2_features(geom, vel, att[0], att[1], speed, steer, in_mean, in_std)
+            for r in range((wp.static(hidden) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(hidden) - 1)
+                acc = b0[o]
+                for n in range(wp.static(N_FEATURES)):
+                    acc += w0[o, n] * f[n]
+                wp.tile_scatter_masked(t_h0, o, wp.static(fn)(acc), i < wp.static(hidden))
+            for r in range((wp.static(hidden) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(hidden) - 1)
+                acc = b1[o]
+                for n in range(wp.static(hidden)):
+                    acc += w1[o, n] * t_h0[n]
+                wp.tile_scatter_masked(t_h1, o, wp.static(fn)(acc), i < wp.static(hidden))
+            for r in range((wp.static(N_OUTPUTS) + nb - 1) // nb):
+                i = r * nb + lane
+                o = wp.min(i, wp.static(N_OUTPUTS) - 1)
+                acc = b2[o]
+                for n in range(wp.static(hidden)):
+                    acc += w2[o, n] * t_h1[n]
+                wp.tile_scatter_masked(t_r, o, acc, i < wp.static(N_OUTPUTS))
+            residual = vec_out()
+            for n in range(N_OUTPUTS):
+                residual[n] = t_r[n]
+            vel = m2_rates(geom, speed, steer, residual, out_scale)
+            pose = integrate_planar(pose, vel, dt)
+            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, out_scale, row, t, states_out)
+
+    return m2_rollout_block
+
+
 # --------------------------------------------------------------------------- model
 
 
@@ -343,7 +433,9 @@ class M2(LearnedModel):
     def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
         self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m2_arch(float(dt)))
         layers = self.arch["layers"]
-        if self.impl.startswith("fused"):
+        if self.impl == "fused-block":
+            self._kernel = m2_block_kernel(layers[0]["out"], layers[0]["act"])
+        elif self.impl.startswith("fused"):
             self._kernel = m2_fused_kernel(layers[0]["out"], layers[0]["act"], self.impl == "fused-tile")
 
     def prepare(self, k: int) -> None:
@@ -367,19 +459,16 @@ class M2(LearnedModel):
         x0 = start_states(x0, k)
         p, d = self.params, self.device
         if self.impl.startswith("fused"):
-            n = (k + FUSED_BLOCK - 1) // FUSED_BLOCK * FUSED_BLOCK
-            wp.launch(
-                self._kernel,
-                dim=n,
-                inputs=[
-                    self.geom, self.dt, terrain.heights, terrain.meta, x0, controls,
-                    p["fc0.weight"], p["fc0.bias"], p["fc1.weight"], p["fc1.bias"], p["fc2.weight"], p["fc2.bias"],
-                    p["norm.in_mean"], p["norm.in_std"], p["norm.out_scale"],
-                ],
-                outputs=[out],
-                block_dim=FUSED_BLOCK,
-                device=d,
-            )  # fmt: skip
+            args = [
+                self.geom, self.dt, terrain.heights, terrain.meta, x0, controls,
+                p["fc0.weight"], p["fc0.bias"], p["fc1.weight"], p["fc1.bias"], p["fc2.weight"], p["fc2.bias"],
+                p["norm.in_mean"], p["norm.in_std"], p["norm.out_scale"],
+            ]  # fmt: skip
+            if self.impl == "fused-block":
+                wp.launch_tiled(self._kernel, dim=k, inputs=args, outputs=[out], block_dim=BLOCK_THREADS, device=d)
+            else:
+                n = (k + FUSED_BLOCK - 1) // FUSED_BLOCK * FUSED_BLOCK
+                wp.launch(self._kernel, dim=n, inputs=args, outputs=[out], block_dim=FUSED_BLOCK, device=d)
             return
         self.prepare(k)
         bufs = self._bufs[k]

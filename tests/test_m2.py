@@ -234,3 +234,20 @@ def test_m2_shipped_weights_match_torch_at_full_horizon(rng, impl):
     np.testing.assert_allclose(got, ref64, atol=ATOL_H30, err_msg=f"{impl} vs float64 torch")
     # the rows drove somewhere (a model stuck at x0 would also "match" a stuck mirror)
     assert np.linalg.norm(got[:, -1, X : Y + 1] - x0[:, X : Y + 1], axis=1).min() > 0.1
+
+
+@pytest.mark.parametrize("wide", [False, True], ids=["one-thread-blocks", "cuda-width-blocks"])
+def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide):
+    """The block rollout (a block per sample, the hidden units shared out over its threads through
+    shared-memory tiles) against one thread per sample (``fused-scalar``), which sums in the same
+    order: the same states up to rounding, at one thread per block and at the CUDA block width."""
+    import warp as wp
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
+    terrain = rough_terrain(rng)
+    x0 = realistic_starts(rng, terrain, 6)
+    controls = smooth_controls(rng, 6, H30)
+    block = warp_rollout(M2(VEH, dt=DT, device="cpu", impl="fused-block"), x0, controls, terrain, "cpu")
+    thread = warp_rollout(M2(VEH, dt=DT, device="cpu", impl="fused-scalar"), x0, controls, terrain, "cpu")
+    assert np.all(np.isfinite(block))
+    np.testing.assert_allclose(block, thread, rtol=1e-5, atol=1e-5)
