@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import warp as wp
 
 from ado_warp.kernels.layout import NX
@@ -91,3 +92,11 @@ class LearnedModel:
             raise ValueError(f"impl = {impl!r}; choose one of {self.IMPLS} or 'auto'")
         self.impl = impl
         self._bufs: dict[int, dict] = {}
+
+    def transposed(self, name: str) -> wp.array:
+        """A contiguous (n_in, n_out) copy of the dense weight ``name`` (n_out, n_in), made once:
+        kernels whose threads compute neighbouring outputs read it along the threads (coalesced)."""
+        cache = self.__dict__.setdefault("_transposed", {})
+        if name not in cache:
+            cache[name] = wp.array(np.ascontiguousarray(self.params[name].numpy().T), dtype=wp.float32, device=self.device)
+        return cache[name]

@@ -329,7 +329,9 @@ def m2_block_kernel(hidden: int, act: str):
     the next layer). The sums run in the order of the per-thread path (``fused-scalar``).
 
     Launch: ``wp.launch_tiled(dim=K, block_dim=BLOCK_THREADS)``. Same arguments as
-    :func:`m2_fused_kernel`'s kernel.
+    :func:`m2_fused_kernel`'s kernel, but the dense weights transposed, (n_in, n_out)
+    (:meth:`~ado_warp.models.base.LearnedModel.transposed`): the threads, one output each, then
+    read neighbouring addresses.
     """
     fn = nn.activation(act)
 
@@ -376,21 +378,21 @@ def m2_block_kernel(hidden: int, act: str):
                 o = wp.min(i, wp.static(hidden) - 1)
                 acc = b0[o]
                 for n in range(wp.static(N_FEATURES)):
-                    acc += w0[o, n] * f[n]
+                    acc += w0[n, o] * f[n]
                 wp.tile_scatter_masked(t_h0, o, wp.static(fn)(acc), i < wp.static(hidden))
             for r in range((wp.static(hidden) + nb - 1) // nb):
                 i = r * nb + lane
                 o = wp.min(i, wp.static(hidden) - 1)
                 acc = b1[o]
                 for n in range(wp.static(hidden)):
-                    acc += w1[o, n] * t_h0[n]
+                    acc += w1[n, o] * t_h0[n]
                 wp.tile_scatter_masked(t_h1, o, wp.static(fn)(acc), i < wp.static(hidden))
             for r in range((wp.static(N_OUTPUTS) + nb - 1) // nb):
                 i = r * nb + lane
                 o = wp.min(i, wp.static(N_OUTPUTS) - 1)
                 acc = b2[o]
                 for n in range(wp.static(hidden)):
-                    acc += w2[o, n] * t_h1[n]
+                    acc += w2[n, o] * t_h1[n]
                 wp.tile_scatter_masked(t_r, o, acc, i < wp.static(N_OUTPUTS))
             residual = vec_out()
             for n in range(N_OUTPUTS):
@@ -435,6 +437,8 @@ class M2(LearnedModel):
         layers = self.arch["layers"]
         if self.impl == "fused-block":
             self._kernel = m2_block_kernel(layers[0]["out"], layers[0]["act"])
+            for n in ("fc0", "fc1", "fc2"):
+                self.transposed(n + ".weight")
         elif self.impl.startswith("fused"):
             self._kernel = m2_fused_kernel(layers[0]["out"], layers[0]["act"], self.impl == "fused-tile")
 
@@ -459,9 +463,10 @@ class M2(LearnedModel):
         x0 = start_states(x0, k)
         p, d = self.params, self.device
         if self.impl.startswith("fused"):
+            w = self.transposed if self.impl == "fused-block" else lambda n: p[n]
             args = [
                 self.geom, self.dt, terrain.heights, terrain.meta, x0, controls,
-                p["fc0.weight"], p["fc0.bias"], p["fc1.weight"], p["fc1.bias"], p["fc2.weight"], p["fc2.bias"],
+                w("fc0.weight"), p["fc0.bias"], w("fc1.weight"), p["fc1.bias"], w("fc2.weight"), p["fc2.bias"],
                 p["norm.in_mean"], p["norm.in_std"], p["norm.out_scale"],
             ]  # fmt: skip
             if self.impl == "fused-block":

@@ -266,6 +266,8 @@ def m3_integrate_kernel(
 
 FUSED_BLOCK = 64
 """Threads per sample of the fused rollout (:func:`m3_fused_kernel`) on CUDA."""
+DENSE_LAYERS = ("encoder.fc", "head.fc0", "head.fc1", "head.fc2")
+"""The dense layers, in order (the fused rollout takes their weights transposed)."""
 
 
 @functools.cache
@@ -282,7 +284,9 @@ def m3_fused_kernel():
     Returns:
         A kernel ``(geom, pg, heights, meta, x0, controls, conv0 w, b, conv1 w, b, encoder.fc w, b,
         head.fc0 w, b, head.fc1 w, b, head.fc2 w, b, in_mean, in_std, patch_scale, out_mean, out_std,
-        states_out)``.
+        states_out)``; the dense weights transposed, (n_in, n_out)
+        (:meth:`~ado_warp.models.base.LearnedModel.transposed`), so that the threads, one output
+        each, read neighbouring addresses.
     """
     arch = m3_arch(0.0)
     layers = {layer["name"]: layer for layer in arch["layers"]}
@@ -389,7 +393,7 @@ def m3_fused_kernel():
                 if o < wp.static(n_emb):
                     acc = be[o]
                     for n in range(wp.static(n1)):
-                        acc += we[o, n] * t_c1[n]
+                        acc += we[n, o] * t_c1[n]
                     v = wp.static(act_e)(acc)
                 else:
                     v = f[o - wp.static(n_emb)]
@@ -399,21 +403,21 @@ def m3_fused_kernel():
                 o = wp.min(i, wp.static(f0) - 1)
                 acc = bh0[o]
                 for n in range(wp.static(n_in)):
-                    acc += wh0[o, n] * t_in[n]
+                    acc += wh0[n, o] * t_in[n]
                 wp.tile_scatter_masked(t_h0, o, wp.static(act_h0)(acc), i < wp.static(f0))
             for r in range((wp.static(f1) + nb - 1) // nb):
                 i = r * nb + lane
                 o = wp.min(i, wp.static(f1) - 1)
                 acc = bh1[o]
                 for n in range(wp.static(f0)):
-                    acc += wh1[o, n] * t_h0[n]
+                    acc += wh1[n, o] * t_h0[n]
                 wp.tile_scatter_masked(t_h1, o, wp.static(act_h1)(acc), i < wp.static(f1))
             for r in range((wp.static(N_OUTPUTS) + nb - 1) // nb):
                 i = r * nb + lane
                 o = wp.min(i, wp.static(N_OUTPUTS) - 1)
                 acc = bh2[o]
                 for n in range(wp.static(f1)):
-                    acc += wh2[o, n] * t_h1[n]
+                    acc += wh2[n, o] * t_h1[n]
                 wp.tile_scatter_masked(t_out, o, wp.static(act_h2)(acc), i < wp.static(N_OUTPUTS))
             d = vec_out()
             for i in range(N_OUTPUTS):
@@ -455,6 +459,9 @@ class M3(LearnedModel):
         self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m3_arch(float(dt)))
         self.patch = patch_geom(self.arch["patch"])
         self._tile = {"dense": self.impl in ("tile", "tile-dense"), "conv2d": self.impl == "tile"}
+        if self.impl == "fused":
+            for n in DENSE_LAYERS:
+                self.transposed(n + ".weight")
 
     def prepare(self, k: int) -> None:
         """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""
@@ -504,8 +511,8 @@ class M3(LearnedModel):
             wp.launch_tiled(
                 m3_fused_kernel(), dim=k,
                 inputs=[self.geom, self.patch, terrain.heights, terrain.meta, x0, controls]
-                + [p[f"{n}.{w}"] for n in ("encoder.conv0", "encoder.conv1", "encoder.fc", "head.fc0", "head.fc1", "head.fc2")
-                   for w in ("weight", "bias")]
+                + [p["encoder.conv0.weight"], p["encoder.conv0.bias"], p["encoder.conv1.weight"], p["encoder.conv1.bias"]]
+                + [a for n in DENSE_LAYERS for a in (self.transposed(n + ".weight"), p[n + ".bias"])]
                 + [p["norm.in_mean"], p["norm.in_std"], p["norm.patch_scale"], p["norm.out_mean"], p["norm.out_std"]],
                 outputs=[out], block_dim=FUSED_BLOCK, device=self.device,
             )  # fmt: skip
