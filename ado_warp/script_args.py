@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-__all__ = ["LIBRARY", "at_least", "model_list", "warp_device"]
+__all__ = ["LIBRARY", "at_least", "impl_choices", "model_list", "warp_device"]
 
 LIBRARY = ("m1", "m2", "m3")
 """The model library's names, in library order."""
@@ -21,6 +21,22 @@ def model_list(parser: argparse.ArgumentParser, option: str, text: str) -> tuple
     if not names or any(m not in LIBRARY for m in names):
         parser.error(f"{option} {text!r}: expected m1, m2, m3, a comma-separated list of them, or all")
     return names
+
+
+def impl_choices(parser: argparse.ArgumentParser, option: str, items: list[str] | None) -> dict[str, str]:
+    """Repeated ``MODEL=IMPL`` options (e.g. ``m3=fused``) -> {model: impl}; each implementation
+    must be one the model offers (``IMPLS`` of the learned models; M1 has one)."""
+    from ado_warp.models import REGISTRY
+
+    out: dict[str, str] = {}
+    for item in items or ():
+        name, sep, impl = item.partition("=")
+        offered = getattr(REGISTRY.get(name.strip()), "IMPLS", ())
+        if not sep or impl.strip() not in offered:
+            known = "; ".join(f"{m}: {', '.join(REGISTRY[m].IMPLS)}" for m in LIBRARY if hasattr(REGISTRY[m], "IMPLS"))
+            parser.error(f"{option} {item!r}: expected MODEL=IMPL with one of ({known})")
+        out[name.strip()] = impl.strip()
+    return out
 
 
 def at_least(parser: argparse.ArgumentParser, option: str, value, minimum, why: str = "") -> None:

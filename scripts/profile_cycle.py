@@ -4,10 +4,13 @@ Example (from the repository root)::
 
     python scripts/profile_cycle.py --model all --device cuda:0 --out runs/profile
     python scripts/profile_cycle.py --model m1 --device cpu --samples 64 --horizon 10 --repeats 5 --out runs/profile-cpu
+    python scripts/profile_cycle.py --model m2,m3 --impl m2=fused-block --impl m3=fused --device cuda:0 --out runs/profile
 
 The scene is the MPPI cycle benchmark's (``benchmarks/test_bench_mppi.py``: a rough random map of
 smooth bumps, 0.3 m relief, seed 0; the path (0, 0) -> (6, 0.5) m; the robot at rest at the origin).
-Writes ``<out>/<model>/breakdown.md`` (the table) and ``<out>/<model>/breakdown.json`` (the
+``--impl MODEL=IMPL`` picks a learned model's implementation (default: its ``auto`` choice) and
+writes to ``<out>/<model>-<impl>``. Writes ``<out>/<model>/breakdown.md`` (the table) and
+``<out>/<model>/breakdown.json`` (the
 :class:`ado_warp.profile.CycleProfile`) for each model and prints the tables. On CUDA the kernel
 times are device times (Warp's CUDA activity timing of an uncaptured cycle); on the CPU they are
 host wall times of each launch. Exit codes: 0 done, 2 bad input (option or device).
@@ -20,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from ado_warp.script_args import at_least, model_list, warp_device
+from ado_warp.script_args import at_least, impl_choices, model_list, warp_device
 
 
 def main(argv=None) -> int:
@@ -30,9 +33,12 @@ def main(argv=None) -> int:
     p.add_argument("--horizon", type=int, default=30, help="H, steps per rollout (default 30)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
     p.add_argument("--repeats", type=int, default=20, help="timed rounds per model (default 20)")
+    p.add_argument("--impl", action="append", metavar="MODEL=IMPL",
+                   help="a learned model's implementation, e.g. m3=fused (repeatable; default each model's auto choice)")
     p.add_argument("--out", default="runs/profile", help="output folder (default runs/profile)")
     args = p.parse_args(argv)
     names = model_list(p, "--model", args.model)
+    impls = impl_choices(p, "--impl", args.impl)
     at_least(p, "--samples", args.samples, 2, "the nominal and a stop")
     at_least(p, "--horizon", args.horizon, 1)
     at_least(p, "--repeats", args.repeats, 1)
@@ -58,7 +64,8 @@ def main(argv=None) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
         t = time.perf_counter()
         try:
-            model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device)
+            opts = {"impl": impls[name]} if name in impls else {}
+            model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, **opts)
             planner = MPPIPlanner(cfg, model, terrain)
         except ValueError as e:  # e.g. a horizon beyond the map's reach
             print(f"profile_cycle.py: {name}: {e}", file=sys.stderr)
@@ -68,7 +75,7 @@ def main(argv=None) -> int:
         print(f"[{i}/{len(names)}] {name}: ready in {time.perf_counter() - t:.2f} s; profiling {args.repeats} repeats",
               file=sys.stderr, flush=True)  # fmt: skip
         prof = profile_cycle(planner, x0, repeats=args.repeats)
-        d = out / name
+        d = out / (f"{name}-{impls[name]}" if name in impls else name)
         d.mkdir(parents=True, exist_ok=True)
         table = prof.table()
         (d / "breakdown.md").write_text(table)

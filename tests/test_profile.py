@@ -241,6 +241,16 @@ def test_the_cli_writes_a_breakdown_per_model(tmp_path):
     assert "[1/2] m1" in r.stderr and "[2/2] m2" in r.stderr
 
 
+def test_the_cli_profiles_a_chosen_implementation(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "profile_cycle.py"), "--model", "m2", "--impl", "m2=fused-block",
+                        "--device", "cpu", "--samples", "8", "--horizon", "3", "--repeats", "1", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads((tmp_path / "m2-fused-block" / "breakdown.json").read_text())
+    assert d["model"] == "m2" and d["impl"] == "fused-block"
+    assert any(k["name"] == "m2_block_kernel.m2_rollout_block" for k in d["kernels"])
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -250,6 +260,9 @@ def test_the_cli_writes_a_breakdown_per_model(tmp_path):
         (["--horizon", "0"], "--horizon 0"),
         (["--repeats", "0"], "--repeats 0"),
         (["--samples", "many"], "--samples"),
+        (["--impl", "m3=quantum"], "--impl 'm3=quantum'"),
+        (["--impl", "m1=fused"], "--impl 'm1=fused'"),
+        (["--impl", "fused"], "--impl 'fused'"),
     ],
 )
 def test_the_cli_refuses_bad_options_with_exit_code_2(tmp_path, args, message):
