@@ -25,10 +25,13 @@ size/activation in its own Warp module (``module="unique"``), with ``wp.static``
 the activation, so there are no per-size copies of the code and each variant compiles once.
 
 The ``*_vec`` factories give the same dense layer as a ``@wp.func`` on a per-thread vector, for
-models that fuse a small MLP into a larger per-sample kernel.
+models that fuse a small MLP into a larger per-sample kernel. The ``*_shared`` factories give a
+layer as a ``@wp.func`` that a block of threads working on one sample calls together: its outputs
+are shared out over the threads and written to a shared-memory tile.
 """
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -231,6 +234,35 @@ def dense_vec(n_in: int, n_out: int, act: str):
     return layer, vin, vout
 
 
+@functools.cache
+def dense_shared(n_in: int, n_out: int, act: str):
+    """Dense layer of one sample shared out over the threads of a block, as a ``@wp.func``:
+    ``func(x, w_t (n_in, n_out), b (n_out,), y, lane, nb)`` writes ``y[o] = act(b[o] + sum_n
+    w_t[n, o] x[n])`` for o < n_out, one output per thread per round, summed in the order of
+    :func:`dense_vec`.
+
+    ``x`` is anything indexable by n: a vector every thread holds, or a shared-memory tile; ``y``
+    a shared tile of at least n_out entries (written with ``wp.tile_scatter_masked``, whose barrier
+    makes it visible to every thread when the call returns). ``w_t`` is the weight transposed
+    (contiguous), so that threads computing neighbouring outputs read neighbouring addresses.
+    Every thread of the block must call it (``lane``, ``nb``: its index and the block size).
+    """
+    _check_sizes(n_in=n_in, n_out=n_out)
+    fn = activation(act)
+
+    @wp.func(name=f"dense_shared_{n_in}_{n_out}_{act}", module="unique")
+    def layer(x: Any, w_t: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, lane: int, nb: int):
+        for r in range((wp.static(n_out) + nb - 1) // nb):
+            i = r * nb + lane
+            o = wp.min(i, wp.static(n_out) - 1)
+            acc = b[o]
+            for n in range(wp.static(n_in)):
+                acc += w_t[n, o] * x[n]
+            wp.tile_scatter_masked(y, o, wp.static(fn)(acc), i < wp.static(n_out))
+
+    return layer
+
+
 # --------------------------------------------------------------------------- conv2d
 
 
@@ -284,6 +316,40 @@ def conv2d_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
         y_out[k, o] = wp.static(fn)(acc)
 
     return conv2d
+
+
+@functools.cache
+def conv2d_shared(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stride: int, act: str):
+    """Unpadded 2D convolution of one sample shared out over the threads of a block, as a
+    ``@wp.func``: ``func(x, w (c_out, c_in, k, k), b (c_out,), y, lane, nb)`` reads the shared tile
+    ``x`` (c_in h_in w_in, channel-major as :func:`conv2d_kernel`) and writes the shared tile ``y``
+    (c_out h_out w_out), one output per thread per round, summed in the order of
+    :func:`conv2d_kernel` (see :func:`dense_shared` for the calling rules).
+    """
+    _check_sizes(c_in=c_in, h_in=h_in, w_in=w_in, c_out=c_out, kernel=kernel, stride=stride)
+    h_out = conv_out_size(h_in, kernel, stride, 0)
+    w_out = conv_out_size(w_in, kernel, stride, 0)
+    n_out = c_out * h_out * w_out
+    fn = activation(act)
+
+    @wp.func(name=f"conv2d_shared_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}_{act}", module="unique")
+    def layer(x: Any, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, lane: int, nb: int):
+        for r in range((wp.static(n_out) + nb - 1) // nb):
+            i = r * nb + lane
+            o = wp.min(i, wp.static(n_out) - 1)
+            co = o // wp.static(h_out * w_out)
+            oy = (o // wp.static(w_out)) % wp.static(h_out)
+            ox = o % wp.static(w_out)
+            acc = b[co]
+            for ci in range(wp.static(c_in)):
+                for ky in range(wp.static(kernel)):
+                    for kx in range(wp.static(kernel)):
+                        iy = oy * wp.static(stride) + ky
+                        ix = ox * wp.static(stride) + kx
+                        acc += w[co, ci, ky, kx] * x[(ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
+            wp.tile_scatter_masked(y, o, wp.static(fn)(acc), i < wp.static(n_out))
+
+    return layer
 
 
 @functools.cache

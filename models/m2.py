@@ -324,16 +324,18 @@ BLOCK_THREADS = 64
 @functools.cache
 def m2_block_kernel(hidden: int, act: str):
     """The whole M2 rollout in one kernel, one block per sample: every thread holds the sample's
-    state, the hidden and output units of each layer are shared out over the threads, each layer's
-    outputs go to a shared-memory tile (``tile_scatter_masked``, whose barrier makes them visible to
-    the next layer). The sums run in the order of the per-thread path (``fused-scalar``).
+    state, the hidden and output units of each layer are shared out over the threads and handed to
+    the next layer through shared-memory tiles (:func:`ado_warp.kernels.nn.dense_shared`). The sums
+    run in the order of the per-thread path (``fused-scalar``).
 
     Launch: ``wp.launch_tiled(dim=K, block_dim=BLOCK_THREADS)``. Same arguments as
     :func:`m2_fused_kernel`'s kernel, but the dense weights transposed, (n_in, n_out)
     (:meth:`~ado_warp.models.base.LearnedModel.transposed`): the threads, one output each, then
     read neighbouring addresses.
     """
-    fn = nn.activation(act)
+    fc0 = nn.dense_shared(N_FEATURES, hidden, act)
+    fc1 = nn.dense_shared(hidden, hidden, act)
+    fc2 = nn.dense_shared(hidden, N_OUTPUTS, "none")
 
     @wp.kernel(module="unique", enable_backward=False)
     def m2_rollout_block(
@@ -373,27 +375,9 @@ def m2_block_kernel(hidden: int, act: str):
             speed = controls[k, t, SPEED]
             steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
             f = m2_features(geom, vel, att[0], att[1], speed, steer, in_mean, in_std)
-            for r in range((wp.static(hidden) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(hidden) - 1)
-                acc = b0[o]
-                for n in range(wp.static(N_FEATURES)):
-                    acc += w0[n, o] * f[n]
-                wp.tile_scatter_masked(t_h0, o, wp.static(fn)(acc), i < wp.static(hidden))
-            for r in range((wp.static(hidden) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(hidden) - 1)
-                acc = b1[o]
-                for n in range(wp.static(hidden)):
-                    acc += w1[n, o] * t_h0[n]
-                wp.tile_scatter_masked(t_h1, o, wp.static(fn)(acc), i < wp.static(hidden))
-            for r in range((wp.static(N_OUTPUTS) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(N_OUTPUTS) - 1)
-                acc = b2[o]
-                for n in range(wp.static(hidden)):
-                    acc += w2[n, o] * t_h1[n]
-                wp.tile_scatter_masked(t_r, o, acc, i < wp.static(N_OUTPUTS))
+            fc0(f, w0, b0, t_h0, lane, nb)
+            fc1(t_h0, w1, b1, t_h1, lane, nb)
+            fc2(t_h1, w2, b2, t_r, lane, nb)
             residual = vec_out()
             for n in range(N_OUTPUTS):
                 residual[n] = t_r[n]

@@ -277,8 +277,9 @@ def m3_fused_kernel():
 
     Launch: ``wp.launch_tiled(dim=K, block_dim=FUSED_BLOCK)``. Each stage's outputs go to a
     shared-memory tile (``tile_scatter_masked``, whose barrier makes them visible to the next
-    stage); every thread holds the sample's state and integrates it the same way, thread 0 writes
-    it. The sums run in the order of the layer-by-layer scalar path, so both give the same states
+    stage; the layers are :func:`ado_warp.kernels.nn.conv2d_shared` and
+    :func:`ado_warp.kernels.nn.dense_shared`); every thread holds the sample's state and integrates
+    it the same way, thread 0 writes it. The sums run in the order of the layer-by-layer scalar path, so both give the same states
     up to the compiler's contractions. One launch per rollout instead of 8 H (the layer path).
 
     Returns:
@@ -299,13 +300,15 @@ def m3_fused_kernel():
     c0, h0, w0 = l0["out"], nn.conv_out_size(rows, ks, st, 0), nn.conv_out_size(cols, ks, st, 0)
     c1, h1, w1 = l1["out"], nn.conv_out_size(h0, ks, st, 0), nn.conv_out_size(w0, ks, st, 0)
     n0, n1 = c0 * h0 * w0, c1 * h1 * w1
-    n_emb, n_in = layers["encoder.fc"]["out"], EMBEDDING + N_FEATURES
+    n_emb = layers["encoder.fc"]["out"]
+    n_in = n_emb + N_FEATURES
     f0, f1 = layers["head.fc0"]["out"], layers["head.fc1"]["out"]
-    act0, act1 = nn.activation(l0["act"]), nn.activation(l1["act"])
-    act_e = nn.activation(layers["encoder.fc"]["act"])
-    act_h0, act_h1 = nn.activation(layers["head.fc0"]["act"]), nn.activation(layers["head.fc1"]["act"])
-    act_h2 = nn.activation(layers["head.fc2"]["act"])
-    c0_in = l0["in"]
+    conv0 = nn.conv2d_shared(l0["in"], rows, cols, c0, ks, st, l0["act"])
+    conv1 = nn.conv2d_shared(c0, h0, w0, c1, ks, st, l1["act"])
+    emb = nn.dense_shared(n1, n_emb, layers["encoder.fc"]["act"])
+    head0 = nn.dense_shared(n_in, f0, layers["head.fc0"]["act"])
+    head1 = nn.dense_shared(f0, f1, layers["head.fc1"]["act"])
+    head2 = nn.dense_shared(f1, N_OUTPUTS, layers["head.fc2"]["act"])
 
     @wp.kernel(module="unique", enable_backward=False)
     def m3_rollout(
@@ -356,69 +359,18 @@ def m3_fused_kernel():
                 c = wp.min(i, wp.static(n_patch) - 1)
                 v = patch_cell(pg, heights, m, s[0], s[1], s[5], ground, c) / patch_scale[0]
                 wp.tile_scatter_masked(t_patch, c, v, i < wp.static(n_patch))
-            for r in range((wp.static(n0) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(n0) - 1)
-                co = o // wp.static(h0 * w0)
-                oy = (o // wp.static(w0)) % wp.static(h0)
-                ox = o % wp.static(w0)
-                acc = bc0[co]
-                for ci in range(wp.static(c0_in)):
-                    for ky in range(wp.static(ks)):
-                        for kx in range(wp.static(ks)):
-                            iy = oy * wp.static(st) + ky
-                            ix = ox * wp.static(st) + kx
-                            acc += wc0[co, ci, ky, kx] * t_patch[(ci * wp.static(rows) + iy) * wp.static(cols) + ix]
-                wp.tile_scatter_masked(t_c0, o, wp.static(act0)(acc), i < wp.static(n0))
-            for r in range((wp.static(n1) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(n1) - 1)
-                co = o // wp.static(h1 * w1)
-                oy = (o // wp.static(w1)) % wp.static(h1)
-                ox = o % wp.static(w1)
-                acc = bc1[co]
-                for ci in range(wp.static(c0)):
-                    for ky in range(wp.static(ks)):
-                        for kx in range(wp.static(ks)):
-                            iy = oy * wp.static(st) + ky
-                            ix = ox * wp.static(st) + kx
-                            acc += wc1[co, ci, ky, kx] * t_c0[(ci * wp.static(h0) + iy) * wp.static(w0) + ix]
-                wp.tile_scatter_masked(t_c1, o, wp.static(act1)(acc), i < wp.static(n1))
+            conv0(t_patch, wc0, bc0, t_c0, lane, nb)
+            conv1(t_c0, wc1, bc1, t_c1, lane, nb)
             # the head's input: the embedding, then the step's features
+            emb(t_c1, we, be, t_in, lane, nb)
             f = m3_features(geom, vel, s[3], s[4], controls[k, t, SPEED], controls[k, t, STEER], in_mean, in_std)
-            for r in range((wp.static(n_in) + nb - 1) // nb):
+            for r in range((N_FEATURES + nb - 1) // nb):
                 i = r * nb + lane
-                o = wp.min(i, wp.static(n_in) - 1)
-                v = float(0.0)
-                if o < wp.static(n_emb):
-                    acc = be[o]
-                    for n in range(wp.static(n1)):
-                        acc += we[n, o] * t_c1[n]
-                    v = wp.static(act_e)(acc)
-                else:
-                    v = f[o - wp.static(n_emb)]
-                wp.tile_scatter_masked(t_in, o, v, i < wp.static(n_in))
-            for r in range((wp.static(f0) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(f0) - 1)
-                acc = bh0[o]
-                for n in range(wp.static(n_in)):
-                    acc += wh0[n, o] * t_in[n]
-                wp.tile_scatter_masked(t_h0, o, wp.static(act_h0)(acc), i < wp.static(f0))
-            for r in range((wp.static(f1) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(f1) - 1)
-                acc = bh1[o]
-                for n in range(wp.static(f0)):
-                    acc += wh1[n, o] * t_h0[n]
-                wp.tile_scatter_masked(t_h1, o, wp.static(act_h1)(acc), i < wp.static(f1))
-            for r in range((wp.static(N_OUTPUTS) + nb - 1) // nb):
-                i = r * nb + lane
-                o = wp.min(i, wp.static(N_OUTPUTS) - 1)
-                acc = bh2[o]
-                for n in range(wp.static(f1)):
-                    acc += wh2[n, o] * t_h1[n]
-                wp.tile_scatter_masked(t_out, o, wp.static(act_h2)(acc), i < wp.static(N_OUTPUTS))
+                o = wp.min(i, N_FEATURES - 1)
+                wp.tile_scatter_masked(t_in, wp.static(n_emb) + o, f[o], i < N_FEATURES)
+            head0(t_in, wh0, bh0, t_h0, lane, nb)
+            head1(t_h0, wh1, bh1, t_h1, lane, nb)
+            head2(t_h1, wh2, bh2, t_out, lane, nb)
             d = vec_out()
             for i in range(N_OUTPUTS):
                 d[i] = out_mean[i] + out_std[i] * t_out[i]

@@ -94,3 +94,11 @@ def torch_terrain64(terrain):
 # margin; 1% on the output layer's weights moves the 30-step states by 0.1..0.4.
 ATOL_H30 = 3e-4
 H30 = 30
+
+
+def cpu_rollouts_at_h30(rng, *models, k=6):
+    """The same k realistic starts and smooth H = 30 controls on a rough map through each model (CPU)."""
+    terrain = rough_terrain(rng)
+    x0 = realistic_starts(rng, terrain, k)
+    controls = smooth_controls(rng, k, H30)
+    return [warp_rollout(m, x0, controls, terrain, "cpu") for m in models]

@@ -17,6 +17,7 @@ from ado_warp.terrain import TerrainMap
 from rollout_helpers import (
     ATOL_H30,
     H30,
+    cpu_rollouts_at_h30,
     random_controls,
     random_terrain,
     realistic_starts,
@@ -244,10 +245,7 @@ def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide):
     import warp as wp
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
-    terrain = rough_terrain(rng)
-    x0 = realistic_starts(rng, terrain, 6)
-    controls = smooth_controls(rng, 6, H30)
-    block = warp_rollout(M2(VEH, dt=DT, device="cpu", impl="fused-block"), x0, controls, terrain, "cpu")
-    thread = warp_rollout(M2(VEH, dt=DT, device="cpu", impl="fused-scalar"), x0, controls, terrain, "cpu")
+    block, thread = cpu_rollouts_at_h30(rng, M2(VEH, dt=DT, device="cpu", impl="fused-block"),
+                                        M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
     assert np.all(np.isfinite(block))
     np.testing.assert_allclose(block, thread, rtol=1e-5, atol=1e-5)

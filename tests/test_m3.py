@@ -14,6 +14,7 @@ from ado_warp.terrain import TerrainMap
 from rollout_helpers import (
     ATOL_H30,
     H30,
+    cpu_rollouts_at_h30,
     random_controls,
     random_terrain,
     realistic_starts,
@@ -193,10 +194,6 @@ def test_m3_fused_rollout_matches_the_layer_path(rng, monkeypatch, wide):
     import warp as wp
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
-    terrain = rough_terrain(rng)
-    x0 = realistic_starts(rng, terrain, 6)
-    controls = smooth_controls(rng, 6, H30)
-    fused = warp_rollout(M3(VEH, dt=DT, device="cpu", impl="fused"), x0, controls, terrain, "cpu")
-    layers = warp_rollout(M3(VEH, dt=DT, device="cpu", impl="scalar"), x0, controls, terrain, "cpu")
+    fused, layers = cpu_rollouts_at_h30(rng, M3(VEH, dt=DT, device="cpu", impl="fused"), M3(VEH, dt=DT, device="cpu", impl="scalar"))
     assert np.all(np.isfinite(fused))
     np.testing.assert_allclose(fused, layers, rtol=1e-5, atol=1e-5)

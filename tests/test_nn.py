@@ -99,6 +99,54 @@ def test_dense_vec_func_matches_torch(device, rng):
     np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
 
 
+
+# one sample's conv -> conv -> dense chain (M3's encoder sizes), shared out over a block
+_CONV0 = nn.conv2d_shared(1, 15, 15, 8, 3, 2, "elu")
+_CONV1 = nn.conv2d_shared(8, 7, 7, 16, 3, 2, "elu")
+_DENSE = nn.dense_shared(144, 16, "none")
+
+
+@wp.kernel
+def _shared_chain(x: wp.array2d(dtype=wp.float32), w0: wp.array4d(dtype=wp.float32), b0: wp.array1d(dtype=wp.float32),
+                  w1: wp.array4d(dtype=wp.float32), b1: wp.array1d(dtype=wp.float32), w2t: wp.array2d(dtype=wp.float32),
+                  b2: wp.array1d(dtype=wp.float32), y_out: wp.array2d(dtype=wp.float32)):
+    k, lane = wp.tid()
+    nb = wp.block_dim()
+    t_x = wp.tile_zeros(shape=225, dtype=wp.float32, storage="shared")
+    t_a = wp.tile_zeros(shape=392, dtype=wp.float32, storage="shared")
+    t_b = wp.tile_zeros(shape=144, dtype=wp.float32, storage="shared")
+    t_y = wp.tile_zeros(shape=16, dtype=wp.float32, storage="shared")
+    for r in range((225 + nb - 1) // nb):
+        i = wp.min(r * nb + lane, 224)
+        wp.tile_scatter_masked(t_x, i, x[k, i], r * nb + lane < 225)
+    _CONV0(t_x, w0, b0, t_a, lane, nb)
+    _CONV1(t_a, w1, b1, t_b, lane, nb)
+    _DENSE(t_b, w2t, b2, t_y, lane, nb)
+    if lane == 0:
+        for j in range(16):
+            y_out[k, j] = t_y[j]
+
+
+@pytest.mark.usefixtures("wide_cpu_blocks")
+@pytest.mark.parametrize("block_dim", [1, 7, 64])
+def test_shared_layers_match_torch(device, rng, block_dim):
+    """The block-shared conv and dense funcs (a block per sample, outputs shared out over its
+    threads in rounds, handed on through shared tiles) against torch, at any block size."""
+    k = 5
+    x = rng.standard_normal((k, 225)).astype(np.float32)
+    w0, b0 = rng.uniform(-0.5, 0.5, (8, 1, 3, 3)).astype(np.float32), rng.uniform(-0.5, 0.5, 8).astype(np.float32)
+    w1, b1 = rng.uniform(-0.2, 0.2, (16, 8, 3, 3)).astype(np.float32), rng.uniform(-0.5, 0.5, 16).astype(np.float32)
+    w2, b2 = rng.uniform(-0.1, 0.1, (16, 144)).astype(np.float32), rng.uniform(-0.5, 0.5, 16).astype(np.float32)
+    y = wp.zeros((k, 16), dtype=wp.float32, device=device)
+    wp.launch_tiled(_shared_chain, dim=k, inputs=[_wp(x, device), _wp(w0, device), _wp(b0, device), _wp(w1, device), _wp(b1, device),
+                                                  _wp(w2.T, device), _wp(b2, device)],
+                    outputs=[y], block_dim=block_dim, device=device)  # fmt: skip
+    t = lambda a: torch.from_numpy(a)  # noqa: E731
+    a = F.elu(F.conv2d(t(x).reshape(k, 1, 15, 15), t(w0), t(b0), stride=2))
+    a = F.elu(F.conv2d(a, t(w1), t(b1), stride=2))
+    ref = F.linear(a.flatten(1), t(w2), t(b2)).numpy()
+    np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
+
 def test_factories_are_cached_and_reject_bad_sizes():
     assert nn.dense_kernel(10, 64, "tanh") is nn.dense_kernel(10, 64, "tanh")
     with pytest.raises(ValueError, match="unknown activation 'gelu'"):
