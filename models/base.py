@@ -92,11 +92,11 @@ class LearnedModel:
             raise ValueError(f"impl = {impl!r}; choose one of {self.IMPLS} or 'auto'")
         self.impl = impl
         self._bufs: dict[int, dict] = {}
+        self._transposed: dict[str, wp.array] = {}
 
     def transposed(self, name: str) -> wp.array:
         """A contiguous (n_in, n_out) copy of the dense weight ``name`` (n_out, n_in), made once:
         kernels whose threads compute neighbouring outputs read it along the threads (coalesced)."""
-        cache = self.__dict__.setdefault("_transposed", {})
-        if name not in cache:
-            cache[name] = wp.array(np.ascontiguousarray(self.params[name].numpy().T), dtype=wp.float32, device=self.device)
-        return cache[name]
+        if name not in self._transposed:
+            self._transposed[name] = wp.array(np.ascontiguousarray(self.params[name].numpy().T), dtype=wp.float32, device=self.device)
+        return self._transposed[name]
