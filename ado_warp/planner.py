@@ -151,20 +151,19 @@ class MPPIPlanner:
         self.temperature = wp.array([mp.temperature], dtype=wp.float32, device=d)
         self.seed = wp.array([mp.seed], dtype=wp.int32, device=d)
         self.path_length = wp.zeros(1, dtype=wp.float32, device=d)
-        # on CUDA the command and the readouts go to pinned host memory inside the cycle (graph), and
+        # on CUDA the inputs are written into pinned host memory and copied in as the graph's first
+        # node; the command and the readouts go to pinned host memory inside the cycle (graph), and
         # the cycle waits on its own stream only: a ``.numpy()`` read would use CUDA's default stream,
         # which also waits for other streams' work (the orchestrator's replays)
-        # the inputs are written into pinned host memory and copied in as the graph's first node
         self._pinned = d.is_cuda
         if self._pinned:
             self._input_h = wp.zeros(self._input.shape, dtype=wp.float32, device="cpu", pinned=True)
             self._input_np = self._input_h.numpy()
-        else:
-            self._input_np = self._input.numpy()  # a CPU array's numpy view is its memory
-        if self._pinned:
             self._readout_h = wp.zeros(self._readout.shape, dtype=wp.float32, device="cpu", pinned=True)
             r = self._readout_h.numpy()  # views of the pinned memory
             self._host_np = {"command": r[:NU], "stats": r[NU : NU + 4], "critic_mean": r[NU + 4 :]}
+        else:
+            self._input_np = self._input.numpy()  # on the CPU an array's numpy view is its memory
         self._path = None
         self._path_index = 0
         self.geom = vehicle_geom(cfg.vehicle)

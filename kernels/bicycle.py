@@ -10,7 +10,7 @@ The body origin is the midpoint between the axles; with the rear and front axles
 
 import warp as wp
 
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row, step_run
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
 
 wp.set_module_options({"enable_backward": False})
@@ -84,9 +84,9 @@ def m1_rollout_kernel(
     k, lane = wp.tid()
     nb = wp.block_dim()
     horizon = controls.shape[1]
-    chunk = (horizon + nb - 1) // nb
-    t0 = lane * chunk
-    t1 = wp.min(t0 + chunk, horizon)
+    run = step_run(horizon, lane, nb)
+    t0 = run[0]
+    t1 = run[1]
     m = meta[0]
     j = start_row(x0, k)
     fallback = x0[j, Z] - geom.ride_height

@@ -24,3 +24,12 @@ NU = wp.constant(_s.NU)
 def start_row(x0: wp.array2d(dtype=wp.float32), k: int) -> int:
     """Row of the start states ``x0`` (1 or K, NX) that sample k starts from: k, or 0 when shared."""
     return wp.min(k, x0.shape[0] - 1)
+
+
+@wp.func
+def step_run(horizon: int, lane: int, nb: int) -> wp.vec2i:
+    """The steps [first, end) of thread ``lane`` when a block of ``nb`` threads shares a horizon:
+    runs of ceil(horizon / nb) consecutive steps, in thread order (empty for the threads left over)."""
+    chunk = (horizon + nb - 1) // nb
+    first = lane * chunk
+    return wp.vec2i(first, wp.min(first + chunk, horizon))

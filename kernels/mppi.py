@@ -7,7 +7,7 @@ update_nominal`` (which also advances the noise counter). The host reads back on
 
 import warp as wp
 
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, step_run
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, plane_fit
 
 wp.set_module_options({"enable_backward": False})
@@ -309,9 +309,9 @@ def step_critics_kernel(
     fallback = x0[Z] - geom.ride_height
     hl = 0.5 * geom.wheelbase
     hw = 0.5 * geom.track
-    chunk = (horizon + nb - 1) // nb
-    t0 = lane * chunk
-    t1 = wp.min(wp.min(t0 + chunk, horizon), counted[k])
+    run = step_run(horizon, lane, nb)
+    t0 = run[0]
+    t1 = wp.min(run[1], counted[k])
     c_speed = float(0.0)
     c_att = float(0.0)
     c_crash = float(0.0)

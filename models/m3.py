@@ -41,6 +41,7 @@ import numpy as np
 import warp as wp
 
 from ado_warp.kernels import nn
+from ado_warp.kernels.bicycle import write_state
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear
 from ado_warp.models.base import LearnedModel, start_states
@@ -179,15 +180,7 @@ def m3_integrate(s: vec6, d: vec_out) -> vec6:
 @wp.func
 def m3_write_row(states_out: wp.array3d(dtype=wp.float32), k: int, t: int, s: vec6, d: vec_out):
     """states_out[k, t] from the pose ``s`` and the predicted rates (the last three entries of ``d``)."""
-    states_out[k, t, X] = s[0]
-    states_out[k, t, Y] = s[1]
-    states_out[k, t, Z] = s[2]
-    states_out[k, t, ROLL] = s[3]
-    states_out[k, t, PITCH] = s[4]
-    states_out[k, t, YAW] = s[5]
-    states_out[k, t, VX] = d[6]
-    states_out[k, t, VY] = d[7]
-    states_out[k, t, WZ] = d[8]
+    write_state(states_out, k, t, wp.vec3(s[0], s[1], s[5]), s[2], s[3], s[4], wp.vec3(d[6], d[7], d[8]))
 
 
 @wp.func
