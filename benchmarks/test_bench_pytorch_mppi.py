@@ -39,7 +39,7 @@ critics (:func:`ado_warp.kernels.mppi.launch_critics`) per step and sample:
 What pytorch_mppi does differently by design (its own algorithm, not a cost term): i.i.d. Gaussian
 noise (the Warp sampler smooths it AR(1) and keeps the nominal as sample 0; pytorch_mppi's
 ``sample_null_action`` gives the stop sample), a fixed temperature lambda (Warp adapts it to an
-effective-sample-size band, up to 24 bisection passes over K; the peer's lambda is
+effective-sample-size band, up to 24 bisection steps in 8 passes over K; the peer's lambda is
 ``mppi.temperature``, the Warp cycle's starting value) and its perturbation cost
 lambda u^T Sigma^-1 eps. No CUDA graph and no ``torch.compile`` (both optional for a user; eager
 is what the library runs by default).

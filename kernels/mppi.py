@@ -445,8 +445,39 @@ class WeightParams:
     ess_max: float
 
 
-BISECT_STEPS = wp.constant(24)
+BISECT_STEPS = 24
 """Bisection steps on log(lambda) when the effective sample size leaves its band."""
+BISECT_LEVELS = wp.constant(3)
+"""Bisection steps decided per pass over the samples: a pass evaluates the 2^3 - 1 = 7 midpoints
+the next three steps can visit (the tree below the current interval), so the 24 steps take 8
+passes and 8 block reductions instead of 24 passes and 48."""
+BISECT_PASSES = wp.constant(BISECT_STEPS // BISECT_LEVELS)
+assert BISECT_PASSES * BISECT_LEVELS == BISECT_STEPS
+BISECT_NODES = wp.constant(2**BISECT_LEVELS - 1)
+bisect_sums = wp.types.vector(length=2 * BISECT_NODES, dtype=wp.float32)
+"""(sum w, sum w^2) at each tree node's lambda, interleaved."""
+bisect_mids = wp.types.vector(length=BISECT_NODES, dtype=wp.float32)
+
+
+@wp.func
+def bisect_tree(lo: float, hi: float) -> bisect_mids:
+    """The midpoints bisection visits below [lo, hi] in the next BISECT_LEVELS steps, in heap order
+    (node i's halves: 2i + 1 below its midpoint, 2i + 2 above), each computed as the sequential
+    bisection computes it (0.5 * (lo + hi) of its own interval), so the path taken is the same."""
+    mids = bisect_mids()
+    los = bisect_mids()
+    his = bisect_mids()
+    los[0] = lo
+    his[0] = hi
+    for i in range(BISECT_NODES):
+        m = 0.5 * (los[i] + his[i])
+        mids[i] = m
+        if 2 * i + 2 < BISECT_NODES:
+            los[2 * i + 1] = los[i]
+            his[2 * i + 1] = m
+            los[2 * i + 2] = m
+            his[2 * i + 2] = his[i]
+    return mids
 
 
 @wp.func
@@ -480,8 +511,11 @@ def softmax_weights_kernel(
     The temperature is scale-free: ``temperature_out[0]`` holds last cycle's lambda; while the
     effective sample size ESS = (sum w)^2 / sum w^2 (Kish) stays in [ess_min, ess_max] it is kept,
     otherwise it is re-solved by bisection on log(lambda) over [temperature_min, temperature_max]
-    for ESS = sqrt(ess_min * ess_max) (ESS grows monotonically with lambda). Multiplying every cost
-    by s multiplies lambda by s and leaves the weights unchanged (inside the bounds). Where even
+    for ESS = sqrt(ess_min * ess_max) (ESS grows monotonically with lambda): BISECT_STEPS steps,
+    BISECT_LEVELS of them decided per pass over the samples from the tree of midpoints below the
+    interval (one vector block reduction per pass), landing on the lambda of one step per pass.
+    Multiplying every cost by s multiplies lambda by s and leaves the weights unchanged (inside the
+    bounds). Where even
     temperature_max cannot reach the band (all but a few samples crash) lambda stays at the bound:
     the band yields to keeping crashing samples out of the average.
 
@@ -503,13 +537,28 @@ def softmax_weights_kernel(
         target = wp.log(wp.sqrt(params.ess_min * params.ess_max))
         lo = wp.log(params.temperature_min)
         hi = wp.log(params.temperature_max)
-        for _step in range(BISECT_STEPS):
-            mid = 0.5 * (lo + hi)
-            sm = weight_sums(cost, lane, nb, cmin, wp.exp(mid))
-            if wp.log(sm[0] * sm[0] / sm[1]) < target:
-                lo = mid
-            else:
-                hi = mid
+        for _pass in range(BISECT_PASSES):
+            mids = bisect_tree(lo, hi)
+            lams = bisect_mids()
+            for j in range(BISECT_NODES):
+                lams[j] = wp.exp(mids[j])
+            part = bisect_sums()
+            for i in range(lane, n, nb):
+                c = cost[i]
+                for j in range(BISECT_NODES):
+                    w = wp.exp(-(c - cmin) / lams[j])
+                    part[2 * j] = part[2 * j] + w
+                    part[2 * j + 1] = part[2 * j + 1] + w * w
+            # one reduction of all nodes' sums: each component summed in block_sum's order
+            sums_all = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+            node = int(0)
+            for _level in range(BISECT_LEVELS):
+                if wp.log(sums_all[2 * node] * sums_all[2 * node] / sums_all[2 * node + 1]) < target:
+                    lo = mids[node]
+                    node = 2 * node + 2
+                else:
+                    hi = mids[node]
+                    node = 2 * node + 1
         lam = wp.exp(0.5 * (lo + hi))
     s = float(0.0)
     for i in range(lane, n, nb):

@@ -87,6 +87,57 @@ def test_adaptive_temperature_puts_ess_in_band_and_is_scale_free(device, rng, bl
     np.testing.assert_allclose(w2, w, rtol=2e-3, atol=1e-7)
 
 
+@wp.kernel(module="unique", enable_backward=False)
+def _sequential_bisection_kernel(params: mk.WeightParams, cost: wp.array(dtype=wp.float32), lam_out: wp.array(dtype=wp.float32)):
+    """Reference: the plain bisection (one pass over the samples and one reduction per step) on
+    log(lambda) the weights kernel re-solves with, from the same block sums."""
+    _block, lane = wp.tid()
+    nb = wp.block_dim()
+    m = float(1.0e30)
+    for i in range(lane, cost.shape[0], nb):
+        m = wp.min(m, cost[i])
+    cmin = mk.block_min(m)
+    target = wp.log(wp.sqrt(params.ess_min * params.ess_max))
+    lo = wp.log(params.temperature_min)
+    hi = wp.log(params.temperature_max)
+    for _step in range(24):
+        mid = 0.5 * (lo + hi)
+        sm = mk.weight_sums(cost, lane, nb, cmin, wp.exp(mid))
+        if wp.log(sm[0] * sm[0] / sm[1]) < target:
+            lo = mid
+        else:
+            hi = mid
+    if lane == 0:
+        lam_out[0] = wp.exp(0.5 * (lo + hi))
+
+
+@pytest.mark.parametrize("block_dim", BLOCKS)
+def test_re_solved_temperature_is_the_sequential_bisections_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
+    """The weights kernel decides three bisection steps per pass (the tree of midpoints below the
+    interval); it must land on the very lambda of one step per pass, or the closed loop changes."""
+    assert mk.BISECT_STEPS == 24
+    lams = []
+    for trial in range(6):
+        K = int(rng.integers(300, 3000))
+        cost = rng.gamma(0.5 + trial, 5.0, K) * 10.0 ** rng.uniform(0, 3)
+        cost[rng.integers(0, K, K // 10)] += 1e4  # a crashing tenth
+        band = (float(rng.uniform(5, 60)), 0.0)
+        band = (band[0], band[0] * float(rng.uniform(1.5, 6)))
+        if trial == 5:
+            band = (1.5 * K, 3.0 * K)  # out of reach: lambda runs up to its bound
+        # from the lower bound (ESS about 1, below every band): the kernel re-solves
+        _, stats = softmax_weights(cost, 1e-9, device, block_dim, band=band, bounds=(1e-4, 1e6))
+        p = mk.WeightParams()
+        p.temperature_min, p.temperature_max, p.ess_min, p.ess_max = 1e-4, 1e6, band[0], band[1]
+        lam = wp.zeros(1, dtype=wp.float32, device=device)
+        c = wp.array(cost.astype(np.float32), device=device)
+        wp.launch_tiled(_sequential_bisection_kernel, dim=1, inputs=[p, c], outputs=[lam], block_dim=block_dim, device=device)
+        assert stats[3] == lam.numpy()[0], (trial, K, band)
+        lams.append(float(stats[3]))
+    # the random bands were re-solved inside the bounds, the last one up to its bound
+    assert all(1e-3 < v < 1e5 for v in lams[:5]) and lams[5] > 0.999e6, lams
+
+
 def test_adaptive_temperature_is_kept_while_in_band(device, rng):
     """A previous lambda whose ESS lies in the band is used as it is (no re-solve)."""
     K = 1000
