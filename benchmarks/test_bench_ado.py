@@ -11,7 +11,9 @@ H = 30, M1 in control on a rough map:
 * ``proactive``: as ``ado`` with proactive ADO over the shipped calibration's K clusters, every map
   cell seen (random responsibilities): each cycle adds the context of its record and the clusters
   along the nominal (two kernels in the planner's graph) and Eq. 3 over K + 1 clusters. Its
-  ``planner_ms`` and ``choose_ms`` beside ``ado``'s are the per-cycle cost of the proactive score.
+  ``planner_ms`` and ``choose_ms`` beside ``ado``'s are the per-cycle cost of the proactive score;
+  :func:`test_proactive_part_of_the_cycle_interleaved` measures that difference with the two
+  stacks' cycles interleaved in one process (no drift between runs).
 
 Each timed call is one cycle 20 ms of robot time after the last, the car moving at 1 m/s over the
 scene's fixed map (no depth frames), after a warm-up drive that fills the history with more than
@@ -75,12 +77,9 @@ class _Drive:
         self._next = time.perf_counter() + self.dt
 
 
-@pytest.mark.parametrize("paced", [False, True], ids=["back-to-back", "paced"])
-@pytest.mark.parametrize("scenario", ["planner", "stack", "ado", "proactive"])
-def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario, paced):
+def _scenario(device, scenario):
+    """(stack, its drive warmed up, the model names) of one scenario (module docstring)."""
     ado = scenario in ("ado", "proactive")
-    if device == "cpu" and (ado or paced):
-        pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
     smap = None
     if scenario == "proactive":
         cal = SemanticCalibration.load(DEFAULT_SEMANTICS)
@@ -105,6 +104,24 @@ def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario
     for _ in range(WARMUP_CYCLES if ado else 20):
         drive()
     drive.outputs.clear()
+    return stack, drive, names
+
+
+def _median_ms(xs):
+    return round(float(np.median(xs)) * 1e3, 4)
+
+
+PARTS = {"planner_ms": "latency", "history_ms": "history_time", "choose_ms": "choose_time", "post_ms": "post_time"}
+"""``extra_info`` keys of the stack's parts and the ``StackOutput`` fields they are the medians of."""
+
+
+@pytest.mark.parametrize("paced", [False, True], ids=["back-to-back", "paced"])
+@pytest.mark.parametrize("scenario", ["planner", "stack", "ado", "proactive"])
+def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario, paced):
+    ado = scenario in ("ado", "proactive")
+    if device == "cpu" and (ado or paced):
+        pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
+    stack, drive, names = _scenario(device, scenario)
     x = drive.x.copy()
     target = (lambda: stack.planner.step(x)) if scenario == "planner" else drive
     if paced:
@@ -113,10 +130,38 @@ def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario
         benchmark(target)
     info = {}
     if drive.outputs:
-        med = lambda xs: round(float(np.median(xs)) * 1e3, 4)  # noqa: E731
-        info = {"planner_ms": med([o.latency for o in drive.outputs]), "history_ms": med([o.history_time for o in drive.outputs]),
-                "choose_ms": med([o.choose_time for o in drive.outputs]), "post_ms": med([o.post_time for o in drive.outputs])}
+        info = {part: _median_ms([getattr(o, attr) for o in drive.outputs]) for part, attr in PARTS.items()}
         if ado:
             info.update(launches=stack.chooser.launches, deferred=stack.chooser.deferred,
                         replay_gpu_ms=round(stack.chooser.replay_time * 1e3, 4))
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, scenario=scenario, models=names, **info)
+
+
+def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
+    """Reactive and proactive ADO stacks side by side in one process, their cycles interleaved
+    (each round: one cycle of each, the order alternating, 20 ms of wall time after the last round):
+    the per-cycle cost of the proactive score as the difference of the two planners' medians
+    (the context kernels and the reference rollout in the graph) plus that of their selections,
+    free of the drift between separate benchmark runs. ``extra_info``: both planners' and both
+    selections' medians, the difference and its share of the reactive (M1) cycle."""
+    if device == "cpu":
+        pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
+    r_stack, r_drive, _ = _scenario(device, "ado")
+    p_stack, p_drive, _ = _scenario(device, "proactive")
+    order = [r_drive, p_drive]
+    clock = _Drive(r_stack, r_drive.x, 1.0 / r_drive.dt)  # its wait_for_period paces the rounds
+
+    def one_round():
+        order[0]()
+        order[1]()
+        order.reverse()
+
+    benchmark.pedantic(one_round, setup=clock.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
+    parts = {part: {n: _median_ms([getattr(o, attr) for o in d.outputs]) for n, d in (("reactive", r_drive), ("proactive", p_drive))}
+             for part, attr in PARTS.items()}  # fmt: skip
+    lat, sel = parts["planner_ms"], parts["choose_ms"]
+    # on the critical path: the planner's cycle and picking up the selection (Eq. 3 itself runs after the command)
+    extra_us = (lat["proactive"] - lat["reactive"] + sel["proactive"] - sel["reactive"]) * 1e3
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, **parts, proactive_extra_us=round(extra_us, 2),
+                                share_of_m1_cycle=round(extra_us / (lat["reactive"] * 1e3), 4))  # fmt: skip
+    assert all(np.isfinite(o.command).all() for d in (r_drive, p_drive) for o in d.outputs)
