@@ -146,17 +146,17 @@ def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
     selections' medians, the difference and its share of the reactive (M1) cycle."""
     if device == "cpu":
         pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
-    r_stack, r_drive, _ = _scenario(device, "ado")
-    p_stack, p_drive, _ = _scenario(device, "proactive")
+    _, r_drive, _ = _scenario(device, "ado")
+    _, p_drive, _ = _scenario(device, "proactive")
     order = [r_drive, p_drive]
-    clock = _Drive(r_stack, r_drive.x, 1.0 / r_drive.dt)  # its wait_for_period paces the rounds
 
     def one_round():
         order[0]()
         order[1]()
         order.reverse()
 
-    benchmark.pedantic(one_round, setup=clock.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
+    # each round 20 ms after the last (the reactive drive's clock, whatever the order)
+    benchmark.pedantic(one_round, setup=r_drive.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
     parts = {part: {n: _median_ms([getattr(o, attr) for o in d.outputs]) for n, d in (("reactive", r_drive), ("proactive", p_drive))}
              for part, attr in PARTS.items()}  # fmt: skip
     lat, sel = parts["planner_ms"], parts["choose_ms"]
