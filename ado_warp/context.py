@@ -1,21 +1,21 @@
 """The terrain context of proactive ADO on the device: what the semantic layers of the map say about
 the executed cycles and about the trajectory ahead (paper Sec. IV-B, Eq. 3).
 
-:class:`TerrainContext` owns two launches that the control stack hands to its planner, so both run
-inside the planner's captured graph and need no launch or synchronisation of their own:
+:class:`TerrainContext` owns one launch a cycle that the control stack hands to its planner as a
+``post_cycle`` hook, so it runs inside the planner's captured graph after the nominal update and
+needs no launch or synchronisation of its own (:meth:`TerrainContext.update`,
+:func:`ado_warp.kernels.proactive.context_kernel`):
 
-* :meth:`TerrainContext.record` (a ``pre_cycle`` hook, after the history append): the newest
-  history record's ``xi`` = ``P(k | xi)`` of the map cell under its position, or none (NaN and the
-  no-context flag) where the semantic map has not seen the ground
-  (:func:`ado_warp.kernels.proactive.record_context_kernel`). The replay windows carry the context
-  of their start record, which weighs the per-cluster update (Sec. IV-B).
-* :meth:`TerrainContext.future` (a ``post_cycle`` hook, after the nominal update): ``P(k |
-  xi_future)`` along the new nominal trajectory, the steps weighted by ``lam^j``, plus the share
-  of unknown ground as a last entry (:func:`ado_warp.kernels.proactive.future_clusters_kernel`),
-  copied to pinned host memory in the same graph; :attr:`TerrainContext.p_future` reads it after
-  the cycle (the next cycle's selection uses it).
+* the newest history record's ``xi`` = ``P(k | xi)`` of the map cells around its position, or
+  none (NaN and the no-context flag) where the semantic map has not seen the ground. The replay
+  windows carry the context of their start record, which weighs the per-cluster update
+  (Sec. IV-B). The record is the one the cycle's graph appended; the map does not change inside
+  the graph, so reading it after the update gives what a read after the append would;
+* ``P(k | xi_future)`` along the new nominal trajectory, the steps weighted by ``lam^j``, plus the
+  share of unknown ground as a last entry, copied to pinned host memory in the same graph;
+  :attr:`TerrainContext.p_future` reads it after the cycle (the next cycle's selection uses it).
 
-Imports: numpy, warp and the proactive kernels (the map and the history come in as objects).
+Imports: numpy, warp, the proactive kernels and the state layout (the map and the history come in as objects).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from ado_warp.kernels import proactive as pk
+from ado_warp.state import NX
 
 __all__ = ["TerrainContext"]
 
@@ -39,7 +40,7 @@ class TerrainContext:
         radius: the neighbourhood of a point whose known cells give its context [m]
             (``ado.context_radius``; rounded to whole cells).
         reference: a dynamics model that rolls out the planner's nominal controls for the clusters
-            ahead (:meth:`future`); the control stack gives its library's first model (M1, the
+            ahead (:meth:`update`); the control stack gives its library's first model (M1, the
             cheapest). None reads the active model's rollout of sample 0 instead.
 
     Why a reference model: the nominal controls are shared by every model, their predicted paths
@@ -62,41 +63,47 @@ class TerrainContext:
         self.device = terrain.device
         self.radius_cells = int(round(float(radius) / terrain.resolution))
         self._p = wp.zeros(k + 1, dtype=wp.float32, device=self.device)
-        self._steps = None
+        self._steps = None  # the kernel's (H, K) scratch, at the first update
+        self._none = (wp.zeros((1, 1, NX), dtype=wp.float32, device=self.device),
+                      wp.zeros((1, k), dtype=wp.float32, device=self.device))
         self.reference = reference
-        self._ref = None  # (the planner's nominal, its (1, H, NU) view, the rollout's states), at the first future()
+        self._ref = None  # (the planner's nominal, its (1, H, NU) view, the rollout's states), at the first update(planner)
         self._pinned = self.device.is_cuda
         if self._pinned:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
             self._p_np = self._p_h.numpy()
 
-    def record(self) -> None:
-        """Enqueue the context of the newest history record (capturable)."""
+    def update(self, planner=None) -> None:
+        """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
+        along its nominal trajectory, in one launch (capturable; the stack's ``post_cycle`` hook)."""
         t, h = self.terrain, self.history
-        wp.launch(pk.record_context_kernel, dim=1,
-                  inputs=[self.radius_cells, t.meta, t.features, t.responsibilities, h._ring, h.state],
-                  outputs=[h.xi, h.flag], device=self.device)
-
-    def future(self, planner) -> None:
-        """Enqueue ``P(k | xi_future)`` along the planner's nominal trajectory (capturable)."""
-        t = self.terrain
-        states = planner.states
-        if self.reference is not None:  # the new nominal (after the update) through the reference model
-            nominal = planner.nominal
-            if self._ref is None or self._ref[0] is not nominal:  # a view of this planner's nominal
-                view = nominal.reshape((1, nominal.shape[0], nominal.shape[1]))
-                self._ref = (nominal, view, wp.zeros((1, nominal.shape[0], states.shape[2]), dtype=wp.float32, device=self.device))
-            _, view, states = self._ref
-            self.reference.rollout(planner.x0, view, t, states)
-        h = states.shape[1]
-        if self._steps is None or self._steps.shape[0] != h:
-            self._steps = wp.zeros((h, self.clusters + 1), dtype=wp.float32, device=self.device)
-        wp.launch(pk.future_steps_kernel, dim=h,
-                  inputs=[self.radius_cells, t.meta, t.features, t.responsibilities, states],
-                  outputs=[self._steps], device=self.device)
-        wp.launch(pk.future_clusters_kernel, dim=1, inputs=[self.lam, self._steps], outputs=[self._p], device=self.device)
-        if self._pinned:
+        if planner is None:  # the future part off: placeholders, not read or written
+            states, steps = self._none
+        else:
+            states = self._future_states(planner)
+            if self._steps is None or self._steps.shape[0] != states.shape[1]:
+                self._steps = wp.zeros((states.shape[1], self.clusters), dtype=wp.float32, device=self.device)
+            steps = self._steps
+        wp.launch_tiled(pk.context_kernel(self.clusters), dim=1,
+                        inputs=[self.radius_cells, self.lam, 1, int(planner is not None),
+                                t.meta, t.features, t.responsibilities, h._ring, h.state, states],
+                        outputs=[h.xi, h.flag, steps, self._p], block_dim=pk.CONTEXT_BLOCK, device=self.device)
+        if planner is not None and self._pinned:
             wp.copy(self._p_h, self._p)
+
+    def _future_states(self, planner):
+        """The states the clusters ahead are read along: the reference model's rollout of the
+        planner's (updated) nominal controls from x0, enqueued here, or the planner's sample 0."""
+        if self.reference is None:
+            return planner.states
+        nominal = planner.nominal
+        if self._ref is None or self._ref[0] is not nominal:  # a view of this planner's nominal
+            view = nominal.reshape((1, nominal.shape[0], nominal.shape[1]))
+            self._ref = (nominal, view, wp.zeros((1, nominal.shape[0], planner.states.shape[2]), dtype=wp.float32,
+                                                 device=self.device))
+        _, view, states = self._ref
+        self.reference.rollout(planner.x0, view, self.terrain, states)
+        return states
 
     @property
     def p_future(self) -> np.ndarray:

@@ -223,8 +223,7 @@ class ControlStack:
         if semantics is not None:
             self.context = TerrainContext(terrain, self.history, cfg.ado.future_discount, cfg.ado.context_radius,
                                           reference=models[0])
-            pre.append(self.context.record)
-            post.append(self.context.future)
+            post.append(self.context.update)
         self.semantic_frames = 0
         self.semantic_failures = 0
         self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post)

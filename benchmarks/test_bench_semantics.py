@@ -5,8 +5,9 @@ Run: ``pytest benchmarks/test_bench_semantics.py --benchmark-json=bench.json``. 
 PCA, the mixture responsibilities and the projection onto the map (``SemanticMap.update``), for a
 frame of the default camera size (64 x 48 px, 8 px patches) and a realistic one (320 x 240 px), with
 the shipped calibration (K = 10). Per control cycle: the proactive part of the selection, i.e. the
-clusters along the nominal (``TerrainContext.future``, one launch; inside the planner's graph on
-CUDA) plus reading it and scoring Eq. 3 on the host (``ProactiveADO._p_future`` +
+newest record's context and the clusters along the nominal (``TerrainContext.update``, one
+launch; inside the planner's graph on CUDA) plus reading it and scoring Eq. 3 on the host
+(``ProactiveADO._p_future`` +
 ``Orchestrator.select``), beside the reactive selection alone.
 """
 
@@ -98,7 +99,7 @@ def test_selection_per_cycle(benchmark, device, mode):
 
     if mode == "proactive":
         def run():
-            ctx.future(planner)
+            ctx.update(planner)
             wp.synchronize_device(terrain.device)  # in the control stack the planner's own read-back waits
             p = np.asarray(ctx.p_future, np.float64)
             orch.select(p / p.sum())

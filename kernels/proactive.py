@@ -7,20 +7,24 @@ patch lands in one cell (5 cm) while it shows the ground of a much larger footpr
 patch at 1-2 m is 0.2-0.4 m wide), so the context of a point is the mean ``P(k | xi)`` of the
 known cells within ``radius`` cells of it (``ado.context_radius``), unknown only if none is.
 
-* :func:`record_context_kernel`: the context of the newest history record, at its recorded
-  position (x, y), written into the record's ``xi`` slot; unknown ground (or a point outside the
-  map) writes NaN and sets the record's no-context flag, so the
-  record's windows update only the reactive column of the competence. One thread; it runs inside
-  the planner's graph after the history append (the record of the previous cycle, the map of
-  this one).
-* :func:`future_steps_kernel` (one thread per step) and :func:`future_clusters_kernel` (one
-  thread): ``P(k | xi_future)`` along the planner's nominal trajectory
-  (sample 0 of the rollout: the warm-started plan), the H predicted positions weighted by
-  ``lam^j`` (j = 0..H-1, the discount of the replay error e, so the near future counts most, as
-  in the errors the competence was learned from), normalised; the weight of unknown cells goes
-  into a last entry (index K), for which the orchestrator uses the reactive competence. Output
-  (K + 1,), summing to 1.
+One launch per planner cycle, :func:`context_kernel` (a block of :data:`CONTEXT_BLOCK` threads,
+inside the planner's graph after the nominal update), does both:
+
+* the context of the newest history record, at its recorded position (x, y), written into the
+  record's ``xi`` slot; unknown ground (or a point outside the map) writes NaN and sets the
+  record's no-context flag, so the record's windows update only the reactive column of the
+  competence (the record of the previous cycle, appended in this cycle's graph; the map of this
+  cycle);
+* ``P(k | xi_future)`` along the planner's nominal trajectory (the warm-started plan's rollout),
+  the H predicted positions weighted by ``lam^j`` (j = 0..H-1, the discount of the replay error e,
+  so the near future counts most, as in the errors the competence was learned from), normalised;
+  the weight of unknown cells goes into a last entry (index K), for which the orchestrator uses
+  the reactive competence. Output (K + 1,), summing to 1. The threads share the steps out and one
+  block reduction of a (K + 2)-vector (K weighted sums, the unknown weight, the total weight)
+  combines them.
 """
+
+import functools
 
 import warp as wp
 
@@ -73,84 +77,66 @@ def context_into(
     return n
 
 
-@wp.kernel
-def record_context_kernel(
-    # Params:
-    radius: int,
-    # In:
-    meta: wp.array(dtype=MapMeta),
-    features: wp.array3d(dtype=wp.float32),
-    responsibilities: wp.array3d(dtype=wp.float32),
-    ring: wp.array(dtype=wp.int32),
-    state: wp.array2d(dtype=wp.float32),
-    # Out:
-    xi_out: wp.array2d(dtype=wp.float32),
-    flag_out: wp.array(dtype=wp.int32),
-):
-    """xi of the newest record (ring slot head - 1) = mean P(k | xi) of the known cells within
-    ``radius`` cells of its (x, y); NaN and the no-context flag where none is known."""
-    if ring[1] == 0:
-        return
-    cap = state.shape[0]
-    slot = (ring[0] - 1 + cap) % cap
-    n = context_into(meta[0], features, responsibilities, state[slot, X], state[slot, Y], radius, xi_out, slot)
-    if n > 0.0:
-        flag_out[slot] = flag_out[slot] & ~FLAG_NO_XI
-    else:
-        for k in range(xi_out.shape[1]):
-            xi_out[slot, k] = wp.nan
-        flag_out[slot] = flag_out[slot] | FLAG_NO_XI
+CONTEXT_BLOCK = 32
+"""Threads of :func:`context_kernel`'s block (CUDA; the CPU runs a block as one thread): one warp,
+a thread per step at H <= 32, the record's context in the last thread (idle at H < 32)."""
 
 
-@wp.kernel
-def future_steps_kernel(
-    # Params:
-    radius: int,
-    # In:
-    meta: wp.array(dtype=MapMeta),
-    features: wp.array3d(dtype=wp.float32),
-    responsibilities: wp.array3d(dtype=wp.float32),
-    states: wp.array3d(dtype=wp.float32),
-    # Out:
-    step_out: wp.array2d(dtype=wp.float32),
-):
-    """One thread per nominal step j: step_out[j, k] = mean P(k | xi) of the known cells within
-    ``radius`` cells of the step's position, step_out[j, K] = 1 if any cell there is known, else 0."""
-    j = wp.tid()
-    k_n = step_out.shape[1] - 1
-    n = context_into(meta[0], features, responsibilities, states[0, j, X], states[0, j, Y], radius, step_out, j)
-    if n > 0.0:
-        step_out[j, k_n] = 1.0
-    else:
-        for k in range(k_n + 1):
-            step_out[j, k] = 0.0
+@functools.cache
+def context_kernel(k: int):
+    """The per-cycle terrain-context kernel for K = ``k`` clusters (module docstring).
 
+    Launch: ``wp.launch_tiled(dim=1, block_dim=CONTEXT_BLOCK)``. ``record`` / ``future`` (0 or 1)
+    switch the two parts; ``steps`` (H, K) is scratch, each thread rereads only its own rows.
+    """
+    acc = wp.types.vector(length=k + 2, dtype=wp.float32)
 
-@wp.kernel
-def future_clusters_kernel(
-    # Params:
-    lam: float,
-    # In:
-    step: wp.array2d(dtype=wp.float32),
-    # Out:
-    p_out: wp.array(dtype=wp.float32),
-):
-    """p_out[k] = sum_j lam^j step[j, k] [known] / sum_j lam^j (k < K); p_out[K] = the weight
-    share of the steps with no known cell (module docstring). One thread."""
-    k_n = p_out.shape[0] - 1
-    for k in range(k_n + 1):
-        p_out[k] = 0.0
-    w = float(1.0)
-    total = float(0.0)
-    unknown = float(0.0)
-    for j in range(step.shape[0]):
-        if step[j, k_n] > 0.5:
-            for k in range(k_n):
-                p_out[k] = p_out[k] + w * step[j, k]
-        else:
-            unknown += w
-        total += w
-        w *= lam
-    for k in range(k_n):
-        p_out[k] = p_out[k] / total
-    p_out[k_n] = unknown / total
+    @wp.kernel(module="unique", enable_backward=False)
+    def context_kernel(
+        # Params:
+        radius: int,
+        lam: float,
+        record: int,
+        future: int,
+        # In:
+        meta: wp.array(dtype=MapMeta),
+        features: wp.array3d(dtype=wp.float32),
+        responsibilities: wp.array3d(dtype=wp.float32),
+        ring: wp.array(dtype=wp.int32),
+        hist_state: wp.array2d(dtype=wp.float32),
+        states: wp.array3d(dtype=wp.float32),
+        # Out:
+        xi_out: wp.array2d(dtype=wp.float32),
+        flag_out: wp.array(dtype=wp.int32),
+        steps: wp.array2d(dtype=wp.float32),
+        p_out: wp.array(dtype=wp.float32),
+    ):
+        _block, lane = wp.tid()
+        nb = wp.block_dim()
+        m = meta[0]
+        if record != 0 and lane == nb - 1 and ring[1] > 0:
+            cap = hist_state.shape[0]
+            slot = (ring[0] - 1 + cap) % cap
+            n = context_into(m, features, responsibilities, hist_state[slot, X], hist_state[slot, Y], radius, xi_out, slot)
+            if n > 0.0:
+                flag_out[slot] = flag_out[slot] & ~FLAG_NO_XI
+            else:
+                for c in range(wp.static(k)):
+                    xi_out[slot, c] = wp.nan
+                flag_out[slot] = flag_out[slot] | FLAG_NO_XI
+        if future != 0:
+            part = acc()
+            for j in range(lane, states.shape[1], nb):
+                w = wp.pow(lam, float(j))
+                if context_into(m, features, responsibilities, states[0, j, X], states[0, j, Y], radius, steps, j) > 0.0:
+                    for c in range(wp.static(k)):
+                        part[c] = part[c] + w * steps[j, c]
+                else:
+                    part[wp.static(k)] = part[wp.static(k)] + w
+                part[wp.static(k + 1)] = part[wp.static(k + 1)] + w
+            total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+            if lane == 0:
+                for c in range(wp.static(k + 1)):
+                    p_out[c] = total[c] / total[wp.static(k + 1)]
+
+    return context_kernel

@@ -3,7 +3,6 @@ per-cluster update and the Eq. 3 selection of ProactiveADO, the stack's colour-f
 closed loop with ``--ado proactive``."""
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -54,7 +53,7 @@ def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(
 
     planner = P()
     planner.states = wp.array(states, dtype=wp.float32, device=device)
-    ctx.future(planner)
+    ctx.update(planner)
     wp.synchronize_device(t.device)
     # weights 1, 0.5, 0.25, 0.125 (sum 1.875): p0 = (1 + 0.125) / 1.875 = 0.6, p1 = p2 = 0.25 / 1.875,
     # unknown = 0.25 / 1.875
@@ -64,7 +63,7 @@ def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(
     # a nominal entirely off the map (or on unseen ground) is all unknown: the reactive score
     states[0, :, X] = 1e4
     planner.states.assign(states)
-    ctx.future(planner)
+    ctx.update(planner)
     wp.synchronize_device(t.device)
     np.testing.assert_allclose(ctx.p_future, [0.0, 0.0, 0.0, 1.0], atol=1e-7)
 
@@ -96,8 +95,8 @@ def test_the_clusters_ahead_are_read_along_the_reference_models_rollout_of_the_n
     planner.states = wp.array(active, dtype=wp.float32, device=device)
     ref = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0, reference=Along())
     own = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)
-    ref.future(planner)
-    own.future(planner)
+    ref.update(planner)
+    own.update(planner)
     wp.synchronize_device(t.device)
     # reference: cells A, B, C with weights 1, 0.5, 0.25 (sum 1.75); active: A three times
     np.testing.assert_allclose(ref.p_future, [1.0 / 1.75, 0.5 / 1.75, 0.25 / 1.75, 0.0], rtol=1e-6)
@@ -113,11 +112,11 @@ def test_the_newest_record_gets_the_context_of_its_cell(device):
     s = np.zeros(NX)
     s[X], s[Y] = _cell_xy(t, *cell)
     h.append(0.0, s, [0.0, 0.0], 0, 1.0)
-    ctx.record()
+    ctx.update()
     s2 = s.copy()
     s2[X] += 5.0 * t.resolution  # unseen ground
     h.append(0.02, s2, [0.0, 0.0], 0, 1.0)
-    ctx.record()
+    ctx.update()
     wp.synchronize_device(t.device)
     xi, flags = h.xi.numpy(), h.flag.numpy()
     np.testing.assert_allclose(xi[0], [0.2, 0.3, 0.5], rtol=1e-6)
@@ -139,9 +138,67 @@ def test_context_is_the_mean_over_the_seen_cells_within_the_radius(device):
     s = np.zeros(NX)
     s[X], s[Y] = _cell_xy(t, *centre)
     h.append(0.0, s, [0.0, 0.0], 0, 1.0)
-    ctx.record()
+    ctx.update()
     wp.synchronize_device(t.device)
     np.testing.assert_allclose(h.xi.numpy()[0], [0.5, 0.5, 0.0], rtol=1e-6)  # (1, 0, 0) and (0, 1, 0) averaged
+
+
+def _disc_context(known, resp, iy, ix, r):
+    """NumPy float64 reference of one point's context: the mean P(k | xi) of the known cells
+    within r cells of (iy, ix), or None."""
+    acc, n = np.zeros(resp.shape[0]), 0
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            y, x = iy + dy, ix + dx
+            if dx * dx + dy * dy <= r * r and 0 <= y < known.shape[0] and 0 <= x < known.shape[1] and known[y, x]:
+                acc += resp[:, y, x]
+                n += 1
+    return acc / n if n else None
+
+
+@pytest.mark.usefixtures("wide_cpu_blocks")
+def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(device):
+    """The per-cycle launch (the stack's post-cycle hook) at the block width it runs with on CUDA,
+    with more steps than threads (each thread takes several): the newest record's context and
+    P(k | xi_future) against a float64 reference over a random semantic patch."""
+    rng = np.random.default_rng(7)
+    t = _map(device)
+    h_steps, r = 45, 1
+    cells = [(100 + dy, 110 + dx) for dy in range(6) for dx in range(40) if rng.random() < 0.6]
+    probs = rng.dirichlet(np.ones(K), len(cells))
+    _set_semantics(t, cells, probs)
+    known = np.isfinite(t.features.numpy()[0])
+    resp = t.responsibilities.numpy().astype(np.float64)
+    path = [(102 + (j % 3), 108 + j) for j in range(h_steps)]  # runs off the patch's end: unknown steps
+    states = np.zeros((3, h_steps, NX), np.float32)
+    for j, cell in enumerate(path):
+        states[0, j, X], states[0, j, Y] = _cell_xy(t, *cell)
+    h = History(8, xi_dim=K, device=device)
+    ctx = TerrainContext(t, h, lam=0.93, radius=r * t.resolution)
+    s = np.zeros(NX)
+    s[X], s[Y] = _cell_xy(t, 103, 120)
+    h.append(0.0, s, [0.0, 0.0], 0, 1.0)
+
+    class P:
+        pass
+
+    planner = P()
+    planner.states = wp.array(states, dtype=wp.float32, device=device)
+    ctx.update(planner)
+    wp.synchronize_device(t.device)
+    want_p, unknown, total = np.zeros(K), 0.0, 0.0
+    for j, (iy, ix) in enumerate(path):
+        w = 0.93 ** j
+        c = _disc_context(known, resp, iy, ix, r)
+        if c is None:
+            unknown += w
+        else:
+            want_p += w * c
+        total += w
+    assert 0.0 < unknown < total  # both kinds of step in the reference
+    np.testing.assert_allclose(ctx.p_future, np.append(want_p, unknown) / total, rtol=2e-6, atol=1e-7)
+    np.testing.assert_allclose(h.xi.numpy()[0], _disc_context(known, resp, 103, 120, r), rtol=2e-6)
+    assert h.flag.numpy()[0] & FLAG_NO_XI == 0
 
 
 def test_context_needs_the_history_of_the_maps_cluster_count(device):
