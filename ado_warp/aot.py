@@ -20,7 +20,9 @@ Design (from Warp 1.19's ``Module.load`` / ``compile_aot_module`` / ``load_aot_m
   (module, block size) pair is taken with the block size a CUDA launch resolves to (256 when a
   launch gives none). The control stack's terrain-map update, its history append, which runs
   inside the planner's graph, and the competence kernel of the orchestrator's replays are added
-  as whole modules (:data:`STACK_MODULES`, ``stack=True``). Modules without compilable kernels (``kernels.layout``, ``kernels.nn``:
+  as whole modules (:data:`STACK_MODULES`, ``stack=True``); proactive ADO's (``clusters`` = the
+  semantic calibration's K) add the semantic map's module and the terrain-context kernel for that
+  K at its block size (:data:`SEMANTIC_MODULES`). Modules without compilable kernels (``kernels.layout``, ``kernels.nn``:
   functions and factories only) never appear, as no launch names them.
 * **Where artifacts go.** ``build`` writes ``OUT/<id>/<id>.sm<arch>.cubin`` (or ``.ptx`` where
   NVRTC cannot emit a cubin for the arch) plus ``OUT/<id>/<id>.meta``, ``<id>`` =
@@ -65,8 +67,11 @@ CUDA_DEFAULT_BLOCK = 256
 STACK_MODULES = ("ado_warp.kernels.terrain", "ado_warp.history", "ado_warp.kernels.competence")
 """Warp modules of the control stack launched around the planner, all at the default block size:
 the terrain map's update (predict, depth points, recentring), the history append (inside the
-planner's graph) and the replay error of the orchestrator. (``--ado proactive`` adds
-``kernels.semantics`` and ``kernels.proactive``, which are not prebuilt.)"""
+planner's graph) and the replay error of the orchestrator."""
+SEMANTIC_MODULES = ("ado_warp.kernels.semantics",)
+"""Warp modules of proactive ADO's semantic map (PCA, mixture, projection; default block size). The
+terrain-context kernel of the planner's graph is a factory per cluster count
+(:func:`ado_warp.kernels.proactive.context_kernel`), added for the ``clusters`` given."""
 
 
 @dataclass
@@ -140,7 +145,8 @@ def _record_launches(found: dict, model: str):
         wp.launch, wp.launch_tiled = real
 
 
-def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None = None, stack: bool = True) -> list[PlannerModule]:
+def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None = None, stack: bool = True,
+                    clusters: int | None = None) -> list[PlannerModule]:
     """The Warp modules (with block sizes) that a CUDA planner launches for each model.
 
     Builds the models as on CUDA (``impl`` = the model's ``AUTO_IMPL["cuda"]``; the arrays stay on
@@ -153,6 +159,8 @@ def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None
         models: registry names of the models.
         weights: ``{name: weights file or arrays}`` for the learned models (default: the shipped ones).
         stack: add :data:`STACK_MODULES`.
+        clusters: with ``stack``, also proactive ADO's modules for a semantic calibration of this
+            many clusters (:data:`SEMANTIC_MODULES` and the terrain-context kernel); None: none.
 
     Returns:
         One :class:`PlannerModule` per (module, block size), in first-launch order.
@@ -171,6 +179,8 @@ def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None
     unknown = [m for m in models if m not in REGISTRY]
     if unknown:
         raise ValueError(f"models: unknown {unknown}; known models are {sorted(REGISTRY)}")
+    if clusters is not None and (isinstance(clusters, bool) or not isinstance(clusters, int) or clusters < 1):
+        raise ValueError(f"clusters = {clusters!r}: expected the semantic calibration's cluster count (an integer >= 1)")
     weights = weights or {}
     found: dict = {}
     planner = None
@@ -193,10 +203,15 @@ def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None
     if stack:
         import importlib
 
-        for mod in STACK_MODULES:
+        for mod in STACK_MODULES + (SEMANTIC_MODULES if clusters is not None else ()):
             m = wp.get_module(importlib.import_module(mod).__name__)
             if not any(p.module is m and p.block_dim == CUDA_DEFAULT_BLOCK for p in out):
                 out.append(PlannerModule(m, CUDA_DEFAULT_BLOCK, ["stack"], sorted(m.kernels)))
+        if clusters is not None:
+            from ado_warp.kernels import proactive
+
+            k = proactive.context_kernel(clusters)
+            out.append(PlannerModule(k.module, proactive.CONTEXT_BLOCK, ["stack"], [k.key]))
     return out
 
 
@@ -217,7 +232,7 @@ def _artifact_files(folder: Path, ident: str, arch: int) -> list[Path]:
 
 
 def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None = None, stack: bool = True,
-          progress=None) -> dict:
+          clusters: int | None = None, progress=None) -> dict:
     """Compile every planner module (:func:`planner_modules`) for each CUDA arch into ``out_dir``.
 
     Works without a GPU (Warp's NVRTC). Writes the kernel-cache layout described in the module
@@ -226,12 +241,12 @@ def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict 
     Args:
         archs: CUDA architectures (e.g. ``[87, 90]`` or ``["sm_87"]``).
         out_dir: output folder (created).
-        cfg, models, weights, stack: as :func:`planner_modules`.
+        cfg, models, weights, stack, clusters: as :func:`planner_modules`.
         progress: ``progress(entry)`` called after each module with its manifest entry (or None).
 
     Returns:
         The manifest: ``{"manifest_version", "warp", "cuda_toolkit", "archs", "provenance", "config": {samples,
-        horizon}, "total_s", "modules": [{name, block_dim, hash, identifier, models, kernels,
+        horizon, models, stack, clusters}, "total_s", "modules": [{name, block_dim, hash, identifier, models, kernels,
         artifacts: {arch: [file names]}, bytes, compile_s}]}``; compile_s [s], bytes: every file of the
         module's folder (binaries, meta, the generated CUDA source).
 
@@ -250,7 +265,7 @@ def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict 
     out.mkdir(parents=True, exist_ok=True)
     wp.init()
     t_all = time.perf_counter()
-    mods = planner_modules(cfg, models, weights=weights, stack=stack)
+    mods = planner_modules(cfg, models, weights=weights, stack=stack, clusters=clusters)
     entries = []
     for pm in mods:
         ident = pm.identifier()
@@ -279,7 +294,8 @@ def build(archs, out_dir, cfg=None, models=("m1", "m2", "m3"), *, weights: dict 
         "warp": wp.__version__,
         "cuda_toolkit": _toolkit(),
         "archs": archs,
-        "config": {"samples": cfg.mppi.samples, "horizon": cfg.mppi.horizon, "models": list(models), "stack": stack},
+        "config": {"samples": cfg.mppi.samples, "horizon": cfg.mppi.horizon, "models": list(models), "stack": stack,
+                   "clusters": clusters},
         "provenance": run_provenance(),
         "total_s": round(time.perf_counter() - t_all, 3),
         "modules": entries,
@@ -366,7 +382,7 @@ def match_manifest(out_dir, mods: list[PlannerModule], arch: int) -> tuple[list[
 
 
 def use_prebuilt(out_dir, device=None, cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None = None,
-                 stack: bool = True) -> PrebuiltReport:
+                 stack: bool = True, clusters: int | None = None) -> PrebuiltReport:
     """Load the prebuilt modules of ``out_dir`` (:func:`build`) for a CUDA device; never raises on a mismatch.
 
     Call before the planner (or anything else) first launches on ``device``. Every planner module
@@ -379,7 +395,8 @@ def use_prebuilt(out_dir, device=None, cfg=None, models=("m1", "m2", "m3"), *, w
     Args:
         out_dir: a folder written by :func:`build`.
         device: a CUDA Warp device (default: Warp's default device).
-        cfg, models, weights, stack: as :func:`planner_modules` (the planner about to be built).
+        cfg, models, weights, stack, clusters: as :func:`planner_modules` (the planner and stack
+            about to be built; ``clusters`` for proactive ADO).
 
     Returns:
         A :class:`PrebuiltReport`.
@@ -390,7 +407,8 @@ def use_prebuilt(out_dir, device=None, cfg=None, models=("m1", "m2", "m3"), *, w
     dev = wp.get_device(device)
     if not dev.is_cuda:
         raise ValueError(f"device = {dev}: prebuilt kernels are CUDA binaries; use a CUDA device or JIT on the CPU")
-    todo, rep = match_manifest(out_dir, planner_modules(cfg, models, weights=weights, stack=stack), dev.arch)
+    todo, rep = match_manifest(out_dir, planner_modules(cfg, models, weights=weights, stack=stack, clusters=clusters),
+                               dev.arch)
     for pm, folder in todo:
         try:
             with pm._with_block():

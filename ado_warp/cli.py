@@ -208,16 +208,20 @@ def _build_kernels(args) -> int:
     unknown = [m for m in models if m not in REGISTRY]
     if unknown or not models:
         raise ConfigError(f"--models {args.models!r}: known models are {sorted(REGISTRY)}")
+    from ado_warp.semantics import SemanticCalibration
+    from ado_warp.sim import DEFAULT_SEMANTICS
+
+    clusters = SemanticCalibration.load(args.semantics or DEFAULT_SEMANTICS).n_clusters  # bad file: named, exit 2
     out = Path(args.out)
     print(f"compiling the planner's Warp modules for {', '.join(f'sm_{a}' for a in sorted(set(archs)))} into {out} "
-          f"(K = {load_config(args.config).mppi.samples}, models {','.join(models)})")
+          f"(K = {load_config(args.config).mppi.samples}, models {','.join(models)}, {clusters} terrain clusters)")
 
     def progress(e):
         print(f"  {e['name']:<52} block {e['block_dim']:>3}  {e['compile_s']:6.2f} s  {e['bytes'] / 1024:7.1f} KiB  "
               f"({', '.join(e['models'])})", flush=True)
 
     try:
-        m = build(archs, out, load_config(args.config), models, progress=progress)
+        m = build(archs, out, load_config(args.config), models, clusters=clusters, progress=progress)
     except RuntimeError as e:  # a module that does not compile (or no NVRTC): not bad input
         print(f"ado-warp: build-kernels failed: {e}", file=sys.stderr)
         return 1
@@ -429,7 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
         "build-kernels", epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
         help="compile the planner's Warp modules ahead of time for CUDA architectures (no GPU needed)",
         description="Compile every Warp module the CUDA planner launches (M1, M2, M3 with the shipped weights, "
-                    "the MPPI cycle, the terrain map, the history and competence kernels) for each --arch with "
+                    "the MPPI cycle, the terrain map, the history and competence kernels, proactive ADO's semantic "
+                    "map and terrain context for the --semantics calibration) for each --arch with "
                     "NVRTC, into a folder laid out like Warp's kernel cache, plus manifest.json. Use it with "
                     "ado-warp sim --kernels DIR (or ADO_WARP_KERNELS=DIR) so the robot starts without JIT compiles.",
     )  # fmt: skip
@@ -438,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--out", default="kernels-aot", metavar="DIR", help="output folder (default kernels-aot)")
     k.add_argument("--models", default="m1,m2,m3", help="comma-separated models (default m1,m2,m3)")
     k.add_argument("--config", default=None, metavar="FILE.toml", help="settings file (mppi.samples, horizon)")
+    k.add_argument("--semantics", default=None, metavar="FILE",
+                   help="semantic calibration whose cluster count proactive ADO's kernels are built for "
+                        "(default: the shipped one, as ado-warp sim --ado proactive)")
     k.add_argument("--verbose", action="store_true", help="show Warp's module compile messages")
     k.set_defaults(func=_build_kernels)
     return p

@@ -254,16 +254,19 @@ def run_sim(
     world = World(course, cfg.vehicle, cfg.sim)
     world.reset()
     state = world.state()
+    cal = None
+    if ado == "proactive":
+        cal = SemanticCalibration.load(semantics if semantics is not None else DEFAULT_SEMANTICS)
     if kernels is not None:
         from ado_warp.aot import use_prebuilt
 
         if wp.get_device(device).is_cuda:
-            print(use_prebuilt(kernels, device, cfg, [model] if ado == "off" else list(REGISTRY)).summary())
+            print(use_prebuilt(kernels, device, cfg, [model] if ado == "off" else list(REGISTRY),
+                               clusters=cal.n_clusters if cal is not None else None).summary())
         else:
             print(f"note: prebuilt CUDA kernels {kernels} are not used on {device} (JIT-compiled CPU kernels)")
     smap = None
-    if ado == "proactive":
-        cal = SemanticCalibration.load(semantics if semantics is not None else DEFAULT_SEMANTICS)
+    if cal is not None:
         smap = SemanticMap(cal, encoder_for(cal, encoder), device=device, max_depth=cfg.sim.camera_max_range)
     n_clusters = smap.calibration.n_clusters if smap is not None else 1
     terrain = TerrainMap(cfg.map, cfg.vehicle, centre=state[:2], n_clusters=n_clusters, device=device)

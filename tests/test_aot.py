@@ -13,9 +13,13 @@ import warp as wp
 from ado_warp import aot
 from ado_warp.cli import main
 from ado_warp.kernels import bicycle, competence, mppi, nn, terrain
+from ado_warp.kernels import proactive, semantics
 from ado_warp.models import m2, m3
+from ado_warp.semantics import SemanticCalibration
+from ado_warp.sim import DEFAULT_SEMANTICS
 
 ARCH = 87  # Jetson Orin: the robot's GPU
+K_SHIPPED = SemanticCalibration.load(DEFAULT_SEMANTICS).n_clusters  # what build-kernels builds proactive ADO for
 
 
 def _nvrtc_or_skip():
@@ -75,15 +79,23 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
         "ado_warp.kernels.mppi", "ado_warp.kernels.bicycle", mppi.step_critics_kernel.module.name]
     with pytest.raises(ValueError, match="m9"):
         aot.planner_modules(models=("m9",))
+    # proactive ADO: the semantic map's module and the terrain-context kernel of that cluster count
+    got = {(p.module, p.block_dim) for p in aot.planner_modules(clusters=7)}
+    assert got == _expected() | {(wp.get_module(semantics.__name__), 256),
+                                 (proactive.context_kernel(7).module, proactive.CONTEXT_BLOCK)}
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="clusters"):
+            aot.planner_modules(clusters=bad)
 
 
 def test_build_writes_every_module_with_the_live_hash(built):
     out, manifest, stdout = built
     assert manifest["warp"] == wp.__version__ and manifest["archs"] == [ARCH]
-    assert manifest["config"] == {"samples": 2000, "horizon": 30, "models": ["m1", "m2", "m3"], "stack": True}
+    assert manifest["config"] == {"samples": 2000, "horizon": 30, "models": ["m1", "m2", "m3"], "stack": True,
+                                  "clusters": K_SHIPPED}
     assert set(manifest["provenance"]) >= {"ado_warp", "git_commit", "warp"}
     # hashes computed in this interpreter equal those of the build's: the artifacts are found by name
-    live = {(p.identifier(), p.block_dim): p.hash() for p in aot.planner_modules()}
+    live = {(p.identifier(), p.block_dim): p.hash() for p in aot.planner_modules(clusters=K_SHIPPED)}
     listed = {(m["identifier"], m["block_dim"]): m["hash"] for m in manifest["modules"]}
     assert listed == live
     for m in manifest["modules"]:
@@ -94,7 +106,7 @@ def test_build_writes_every_module_with_the_live_hash(built):
         assert m["bytes"] == sum(f.stat().st_size for f in folder.iterdir())
         assert m["compile_s"] > 0
         assert m["name"] in stdout
-    assert "14 modules" in stdout
+    assert "16 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
 
 
 def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):
@@ -155,6 +167,9 @@ def test_cli_exit_codes(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as info:  # --arch is required: argparse's usage error
         main(["build-kernels"])
     assert info.value.code == 2
+    assert main(["build-kernels", "--arch", "87", "--semantics", str(tmp_path / "none.npz"), "--out", str(tmp_path / "k")]) == 2
+    assert "none.npz" in capsys.readouterr().err
+    assert not (tmp_path / "k").exists()
     assert main(["sim", "--kernels", str(tmp_path / "none")]) == 2
     assert "--kernels" in capsys.readouterr().err
     monkeypatch.setenv(aot.ENV_VAR, str(tmp_path / "gone"))
@@ -179,18 +194,23 @@ _NO_COMPILE = textwrap.dedent(
     from ado_warp import aot
     from ado_warp.config import Config
     from ado_warp.models import make_model
+    from ado_warp.context import TerrainContext
+    from ado_warp.history import History
     from ado_warp.planner import MPPIPlanner
     from ado_warp.terrain import TerrainMap
 
-    rep = aot.use_prebuilt(sys.argv[1], "cuda:0")
-    names = {p.name for p in aot.planner_modules()}
+    k = int(sys.argv[2])
+    rep = aot.use_prebuilt(sys.argv[1], "cuda:0", clusters=k)
+    names = {p.name for p in aot.planner_modules(clusters=k)}
     cfg = Config()
-    tmap = TerrainMap(cfg.map, cfg.vehicle, centre=np.zeros(2), device="cuda:0")
+    tmap = TerrainMap(cfg.map, cfg.vehicle, centre=np.zeros(2), n_clusters=k, device="cuda:0")
     cmds = {}
     for name in ("m1", "m2", "m3"):
         planner = MPPIPlanner(cfg, make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device="cuda:0"), tmap)
         planner.set_path([[0.0, 0.0], [5.0, 0.0]])
         cmds[name] = planner.step(np.zeros(9)).command.tolist()
+    TerrainContext(tmap, History(8, xi_dim=k, device="cuda:0"), lam=0.9).update(planner)  # proactive's kernel
+    wp.synchronize()
     print(json.dumps({"loaded": rep.loaded, "missing": rep.missing, "compiled": sorted(set(compiled) & names),
                       "commands": cmds}))
     """
@@ -201,11 +221,11 @@ _NO_COMPILE = textwrap.dedent(
 def test_prebuilt_kernels_load_without_compiling(tmp_path):
     arch = wp.get_device("cuda:0").arch
     out = tmp_path / "kernels"
-    manifest = aot.build([arch], out)
+    manifest = aot.build([arch], out, clusters=K_SHIPPED)
     cache = tmp_path / "cache"
     cache.mkdir()
     env = dict(os.environ, WARP_CACHE_PATH=str(cache))
-    done = subprocess.run([sys.executable, "-c", _NO_COMPILE, str(out)], capture_output=True, text=True, env=env)
+    done = subprocess.run([sys.executable, "-c", _NO_COMPILE, str(out), str(K_SHIPPED)], capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     res = json.loads(done.stdout.strip().splitlines()[-1])
     assert not res["missing"] and len(res["loaded"]) == len(manifest["modules"])
