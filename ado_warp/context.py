@@ -63,9 +63,7 @@ class TerrainContext:
         self.device = terrain.device
         self.radius_cells = int(round(float(radius) / terrain.resolution))
         self._p = wp.zeros(k + 1, dtype=wp.float32, device=self.device)
-        self._steps = None  # the kernel's (H, K) scratch, at the first update
-        self._none = (wp.zeros((1, 1, NX), dtype=wp.float32, device=self.device),
-                      wp.zeros((1, k), dtype=wp.float32, device=self.device))
+        self._no_states = wp.zeros((1, 1, NX), dtype=wp.float32, device=self.device)  # no planner: not read
         self.reference = reference
         self._ref = None  # (the planner's nominal, its (1, H, NU) view, the rollout's states), at the first update(planner)
         self._pinned = self.device.is_cuda
@@ -77,17 +75,11 @@ class TerrainContext:
         """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
         along its nominal trajectory, in one launch (capturable; the stack's ``post_cycle`` hook)."""
         t, h = self.terrain, self.history
-        if planner is None:  # the future part off: placeholders, not read or written
-            states, steps = self._none
-        else:
-            states = self._future_states(planner)
-            if self._steps is None or self._steps.shape[0] != states.shape[1]:
-                self._steps = wp.zeros((states.shape[1], self.clusters), dtype=wp.float32, device=self.device)
-            steps = self._steps
+        states = self._future_states(planner) if planner is not None else self._no_states
         wp.launch_tiled(pk.context_kernel(self.clusters), dim=1,
                         inputs=[self.radius_cells, self.lam, 1, int(planner is not None),
                                 t.meta, t.features, t.responsibilities, h._ring, h.state, states],
-                        outputs=[h.xi, h.flag, steps, self._p], block_dim=pk.CONTEXT_BLOCK, device=self.device)
+                        outputs=[h.xi, h.flag, self._p], block_dim=pk.CONTEXT_BLOCK, device=self.device)
         if planner is not None and self._pinned:
             wp.copy(self._p_h, self._p)
 

@@ -37,46 +37,6 @@ FLAG_NO_XI = wp.constant(16)
 """The history's no-context flag (:data:`ado_warp.history.FLAG_NO_XI`)."""
 
 
-@wp.func
-def context_into(
-    meta: MapMeta,
-    features: wp.array3d(dtype=wp.float32),
-    responsibilities: wp.array3d(dtype=wp.float32),
-    x: float,
-    y: float,
-    radius: int,
-    out: wp.array2d(dtype=wp.float32),
-    row: int,
-) -> float:
-    """out[row, k] = mean P(k | xi) over the known cells within ``radius`` cells of world (x, y),
-    k < K (the responsibilities' layer count), in one pass over the disc; returns the number of
-    known cells (0: unknown ground, out[row] untouched)."""
-    k_n = responsibilities.shape[0]
-    c = cell_index(meta, x, y)
-    n = float(0.0)
-    if c[0] < 0:
-        return n
-    for k in range(k_n):
-        out[row, k] = 0.0
-    r2 = radius * radius
-    for dy in range(-radius, radius + 1):
-        iy = c[1] + dy
-        if iy < 0 or iy >= meta.ny:
-            continue
-        for dx in range(-radius, radius + 1):
-            ix = c[0] + dx
-            if ix < 0 or ix >= meta.nx or dx * dx + dy * dy > r2:
-                continue
-            if wp.isfinite(features[0, iy, ix]):
-                n += 1.0
-                for k in range(k_n):
-                    out[row, k] = out[row, k] + responsibilities[k, iy, ix]
-    if n > 0.0:
-        for k in range(k_n):
-            out[row, k] = out[row, k] / n
-    return n
-
-
 CONTEXT_BLOCK = 32
 """Threads of :func:`context_kernel`'s block (CUDA; the CPU runs a block as one thread): one warp,
 a thread per step at H <= 32, the record's context in the last thread (idle at H < 32)."""
@@ -87,9 +47,40 @@ def context_kernel(k: int):
     """The per-cycle terrain-context kernel for K = ``k`` clusters (module docstring).
 
     Launch: ``wp.launch_tiled(dim=1, block_dim=CONTEXT_BLOCK)``. ``record`` / ``future`` (0 or 1)
-    switch the two parts; ``steps`` (H, K) is scratch, each thread rereads only its own rows.
+    switch the two parts. Each point's context is summed in registers (a (K + 1)-vector: the
+    responsibilities' sums and the known-cell count), so the kernel needs no scratch memory.
     """
-    acc = wp.types.vector(length=k + 2, dtype=wp.float32)
+    disc_t = wp.types.vector(length=k + 1, dtype=wp.float32)
+    acc_t = wp.types.vector(length=k + 2, dtype=wp.float32)
+
+    @wp.func(name=f"disc_context_{k}", module="unique")
+    def disc_context(
+        meta: MapMeta,
+        features: wp.array3d(dtype=wp.float32),
+        responsibilities: wp.array3d(dtype=wp.float32),
+        x: float,
+        y: float,
+        radius: int,
+    ):
+        """[sum of P(k | xi) over the known cells within ``radius`` cells of world (x, y) (k < K),
+        their number] in one pass over the disc; all zero off the map."""
+        s = disc_t()
+        c = cell_index(meta, x, y)
+        if c[0] >= 0:
+            r2 = radius * radius
+            for dy in range(-radius, radius + 1):
+                iy = c[1] + dy
+                if iy < 0 or iy >= meta.ny:
+                    continue
+                for dx in range(-radius, radius + 1):
+                    ix = c[0] + dx
+                    if ix < 0 or ix >= meta.nx or dx * dx + dy * dy > r2:
+                        continue
+                    if wp.isfinite(features[0, iy, ix]):
+                        s[wp.static(k)] = s[wp.static(k)] + 1.0
+                        for q in range(wp.static(k)):
+                            s[q] = s[q] + responsibilities[q, iy, ix]
+        return s
 
     @wp.kernel(module="unique", enable_backward=False)
     def context_kernel(
@@ -108,7 +99,6 @@ def context_kernel(k: int):
         # Out:
         xi_out: wp.array2d(dtype=wp.float32),
         flag_out: wp.array(dtype=wp.int32),
-        steps: wp.array2d(dtype=wp.float32),
         p_out: wp.array(dtype=wp.float32),
     ):
         _block, lane = wp.tid()
@@ -117,26 +107,31 @@ def context_kernel(k: int):
         if record != 0 and lane == nb - 1 and ring[1] > 0:
             cap = hist_state.shape[0]
             slot = (ring[0] - 1 + cap) % cap
-            n = context_into(m, features, responsibilities, hist_state[slot, X], hist_state[slot, Y], radius, xi_out, slot)
+            s = disc_context(m, features, responsibilities, hist_state[slot, X], hist_state[slot, Y], radius)
+            n = s[wp.static(k)]
             if n > 0.0:
+                for q in range(wp.static(k)):
+                    xi_out[slot, q] = s[q] / n
                 flag_out[slot] = flag_out[slot] & ~FLAG_NO_XI
             else:
-                for c in range(wp.static(k)):
-                    xi_out[slot, c] = wp.nan
+                for q in range(wp.static(k)):
+                    xi_out[slot, q] = wp.nan
                 flag_out[slot] = flag_out[slot] | FLAG_NO_XI
-        if future != 0:
-            part = acc()
+        if future != 0:  # every thread of the block (the reduction), as ``future`` is the block's
+            part = acc_t()  # K weighted sums, the unknown weight, the total weight
             for j in range(lane, states.shape[1], nb):
                 w = wp.pow(lam, float(j))
-                if context_into(m, features, responsibilities, states[0, j, X], states[0, j, Y], radius, steps, j) > 0.0:
-                    for c in range(wp.static(k)):
-                        part[c] = part[c] + w * steps[j, c]
+                s = disc_context(m, features, responsibilities, states[0, j, X], states[0, j, Y], radius)
+                n = s[wp.static(k)]
+                if n > 0.0:
+                    for q in range(wp.static(k)):
+                        part[q] = part[q] + w * (s[q] / n)
                 else:
                     part[wp.static(k)] = part[wp.static(k)] + w
                 part[wp.static(k + 1)] = part[wp.static(k + 1)] + w
             total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
             if lane == 0:
-                for c in range(wp.static(k + 1)):
-                    p_out[c] = total[c] / total[wp.static(k + 1)]
+                for q in range(wp.static(k + 1)):
+                    p_out[q] = total[q] / total[wp.static(k + 1)]
 
     return context_kernel
