@@ -208,8 +208,7 @@ def _build_kernels(args) -> int:
     unknown = [m for m in models if m not in REGISTRY]
     if unknown or not models:
         raise ConfigError(f"--models {args.models!r}: known models are {sorted(REGISTRY)}")
-    from ado_warp.semantics import SemanticCalibration
-    from ado_warp.sim import DEFAULT_SEMANTICS
+    from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration
 
     clusters = SemanticCalibration.load(args.semantics or DEFAULT_SEMANTICS).n_clusters  # bad file: named, exit 2
     out = Path(args.out)

@@ -19,10 +19,15 @@ import abc
 import json
 import math
 from dataclasses import dataclass
+from importlib.util import find_spec
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+DEFAULT_SEMANTICS = Path(find_spec("ado_warp.models").submodule_search_locations[0]) / "weights" / "semantics_opencv.npz"
+"""The shipped calibration (OpenCV encoder), made by ``ado-warp calibrate-semantics`` (located
+without importing the models)."""
 
 FORMAT = "ado-warp-semantic-calibration"
 """Value of the ``format`` field of a calibration file."""

@@ -39,13 +39,12 @@ from ado_warp.config import Config, ConfigError, config_to_dict, replace_in
 from ado_warp.course import Course
 from ado_warp.courses import global_route, load_course
 from ado_warp.mcap_log import RunLogger
-import ado_warp.models as _models
 from ado_warp.models import REGISTRY, make_model
 from ado_warp.orchestrator import LATENCY_PROFILES, MEASURED, Orchestrator
 from ado_warp.plot import plot_run
 from ado_warp.provenance import run_provenance
 from ado_warp.semantic_map import SemanticMap
-from ado_warp.semantics import SemanticCalibration, encoder_for
+from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration, encoder_for
 from ado_warp.stack import ControlStack, RGBFrame
 from ado_warp.state import NU, PITCH, ROLL, X, Y
 from ado_warp.terrain import TerrainMap
@@ -57,8 +56,6 @@ MAP_LOG_PERIOD = 1.0
 """Log the elevation map every this many seconds of sim time."""
 CAMERA_LOG_PERIOD = 1.0
 """Colour frames logged on ``/camera/rgb`` every this many seconds of sim time (``ado = "proactive"``)."""
-DEFAULT_SEMANTICS = Path(_models.__file__).resolve().parent / "weights" / "semantics_opencv.npz"
-"""The shipped semantic calibration (OpenCV encoder; ``ado-warp calibrate-semantics`` made it)."""
 ROUTE_LIFT = 0.05
 """Height of the logged global route above the true terrain [m], so Foxglove draws it on top."""
 ADO_MODES = ("off", "reactive", "proactive")

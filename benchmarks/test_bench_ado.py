@@ -38,8 +38,7 @@ from ado_warp.config import replace_in
 from ado_warp.models import make_model
 from ado_warp.orchestrator import Orchestrator
 from ado_warp.semantic_map import SemanticMap
-from ado_warp.semantics import SemanticCalibration, encoder_for
-from ado_warp.sim import DEFAULT_SEMANTICS
+from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration, encoder_for
 from ado_warp.stack import ControlStack
 from ado_warp.state import VX, X
 

@@ -20,8 +20,7 @@ from ado_warp.context import TerrainContext
 from ado_warp.history import History
 from ado_warp.orchestrator import Orchestrator
 from ado_warp.semantic_map import SemanticMap
-from ado_warp.semantics import SemanticCalibration, encoder_for
-from ado_warp.sim import DEFAULT_SEMANTICS
+from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration, encoder_for
 from ado_warp.state import NX, X
 from ado_warp.terrain import TerrainMap
 
@@ -76,7 +75,8 @@ def test_semantic_map_update_per_frame(benchmark, device, size):
 
 @pytest.mark.parametrize("mode", ["reactive", "proactive"])
 def test_selection_per_cycle(benchmark, device, mode):
-    """The per-cycle part: reactive selection, or the clusters along the nominal plus Eq. 3."""
+    """The per-cycle part: reactive selection, or the newest record's context and the clusters
+    along the nominal (one launch) plus Eq. 3."""
     cal = SemanticCalibration.load(DEFAULT_SEMANTICS)
     k = cal.n_clusters
     terrain = TerrainMap(MapConfig(), VehicleConfig(), centre=(0.0, 0.0), n_clusters=k, device=device)
@@ -84,6 +84,7 @@ def test_selection_per_cycle(benchmark, device, mode):
     xi[:, :, :] = 0.0  # every cell seen: the kernel reads every responsibility
     terrain.features.assign(xi)
     history = History(8, xi_dim=k, device=device)
+    history.append(0.0, np.zeros(NX), [0.0, 0.0], 0, 1.0)  # a record whose context the launch writes
     ctx = TerrainContext(terrain, history, lam=0.9)
     states = np.zeros((K_FULL, H_FULL, NX), np.float32)
     states[0, :, X] = np.linspace(0.0, 3.0, H_FULL)

@@ -15,8 +15,7 @@ from ado_warp.cli import main
 from ado_warp.kernels import bicycle, competence, mppi, nn, terrain
 from ado_warp.kernels import proactive, semantics
 from ado_warp.models import m2, m3
-from ado_warp.semantics import SemanticCalibration
-from ado_warp.sim import DEFAULT_SEMANTICS
+from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration
 
 ARCH = 87  # Jetson Orin: the robot's GPU
 K_SHIPPED = SemanticCalibration.load(DEFAULT_SEMANTICS).n_clusters  # what build-kernels builds proactive ADO for

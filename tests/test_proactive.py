@@ -173,18 +173,19 @@ def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(dev
     states = np.zeros((3, h_steps, NX), np.float32)
     for j, cell in enumerate(path):
         states[0, j, X], states[0, j, Y] = _cell_xy(t, *cell)
-    h = History(8, xi_dim=K, device=device)
+    h = History(2, xi_dim=K, device=device)  # four records: the head wraps round to 0, the newest is in slot 1
     ctx = TerrainContext(t, h, lam=0.93, radius=r * t.resolution)
-    s = np.zeros(NX)
-    s[X], s[Y] = _cell_xy(t, 103, 120)
-    h.append(0.0, s, [0.0, 0.0], 0, 1.0)
 
     class P:
         pass
 
     planner = P()
     planner.states = wp.array(states, dtype=wp.float32, device=device)
-    ctx.update(planner)
+    for i, cell in enumerate([(103, 120), (101, 135), (60, 60), (103, 120)]):  # seen, seen, unseen, seen ground
+        s = np.zeros(NX)
+        s[X], s[Y] = _cell_xy(t, *cell)
+        h.append(0.02 * i, s, [0.0, 0.0], 0, 1.0)
+        ctx.update(planner)
     wp.synchronize_device(t.device)
     want_p, unknown, total = np.zeros(K), 0.0, 0.0
     for j, (iy, ix) in enumerate(path):
@@ -197,8 +198,11 @@ def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(dev
         total += w
     assert 0.0 < unknown < total  # both kinds of step in the reference
     np.testing.assert_allclose(ctx.p_future, np.append(want_p, unknown) / total, rtol=2e-6, atol=1e-7)
-    np.testing.assert_allclose(h.xi.numpy()[0], _disc_context(known, resp, 103, 120, r), rtol=2e-6)
-    assert h.flag.numpy()[0] & FLAG_NO_XI == 0
+    xi, flags = h.xi.numpy(), h.flag.numpy()
+    assert not np.allclose(_disc_context(known, resp, 101, 135, r), _disc_context(known, resp, 103, 120, r))
+    np.testing.assert_allclose(xi[1], _disc_context(known, resp, 103, 120, r), rtol=2e-6)  # the fourth record
+    assert flags[1] & FLAG_NO_XI == 0
+    assert np.isnan(xi[0]).all() and flags[0] & FLAG_NO_XI  # the third: unseen ground
 
 
 def test_context_needs_the_history_of_the_maps_cluster_count(device):
