@@ -77,7 +77,7 @@ class TerrainContext:
         t, h = self.terrain, self.history
         states = self._future_states(planner) if planner is not None else self._no_states
         wp.launch_tiled(pk.context_kernel(self.clusters), dim=1,
-                        inputs=[self.radius_cells, self.lam, 1, int(planner is not None),
+                        inputs=[self.radius_cells, self.lam, int(planner is not None),
                                 t.meta, t.features, t.responsibilities, h._ring, h.state, states],
                         outputs=[h.xi, h.flag, self._p], block_dim=pk.CONTEXT_BLOCK, device=self.device)
         if planner is not None and self._pinned:

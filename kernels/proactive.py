@@ -46,9 +46,10 @@ a thread per step at H <= 32, the record's context in the last thread (idle at H
 def context_kernel(k: int):
     """The per-cycle terrain-context kernel for K = ``k`` clusters (module docstring).
 
-    Launch: ``wp.launch_tiled(dim=1, block_dim=CONTEXT_BLOCK)``. ``record`` / ``future`` (0 or 1)
-    switch the two parts. Each point's context is summed in registers (a (K + 1)-vector: the
-    responsibilities' sums and the known-cell count), so the kernel needs no scratch memory.
+    Launch: ``wp.launch_tiled(dim=1, block_dim=CONTEXT_BLOCK)``. ``future`` = 0 leaves out the
+    clusters ahead (``states`` and ``p_out`` are then not touched). Each point's context is summed
+    in registers (a (K + 1)-vector: the responsibilities' sums and the known-cell count), so the
+    kernel needs no scratch memory.
     """
     disc_t = wp.types.vector(length=k + 1, dtype=wp.float32)
     acc_t = wp.types.vector(length=k + 2, dtype=wp.float32)
@@ -87,7 +88,6 @@ def context_kernel(k: int):
         # Params:
         radius: int,
         lam: float,
-        record: int,
         future: int,
         # In:
         meta: wp.array(dtype=MapMeta),
@@ -104,7 +104,7 @@ def context_kernel(k: int):
         _block, lane = wp.tid()
         nb = wp.block_dim()
         m = meta[0]
-        if record != 0 and lane == nb - 1 and ring[1] > 0:
+        if lane == nb - 1 and ring[1] > 0:
             cap = hist_state.shape[0]
             slot = (ring[0] - 1 + cap) % cap
             s = disc_context(m, features, responsibilities, hist_state[slot, X], hist_state[slot, Y], radius)
