@@ -221,8 +221,7 @@ class ControlStack:
         pre, post = [self.history.launch_append], []
         self.context = None
         if semantics is not None:
-            self.context = TerrainContext(terrain, self.history, cfg.ado.future_discount, cfg.ado.context_radius,
-                                          reference=models[0])
+            self.context = TerrainContext(terrain, self.history, cfg.ado.future_discount, cfg.ado.context_radius)
             post.append(self.context.update)
         self.semantic_frames = 0
         self.semantic_failures = 0

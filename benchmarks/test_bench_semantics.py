@@ -5,26 +5,29 @@ Run: ``pytest benchmarks/test_bench_semantics.py --benchmark-json=bench.json``. 
 PCA, the mixture responsibilities and the projection onto the map (``SemanticMap.update``), for a
 frame of the default camera size (64 x 48 px, 8 px patches) and a realistic one (320 x 240 px), with
 the shipped calibration (K = 10). Per control cycle: the proactive part of the selection, i.e. the
-newest record's context and the clusters along the nominal (``TerrainContext.update``, one
-launch; inside the planner's graph on CUDA) plus reading it and scoring Eq. 3 on the host
+newest record's context and the clusters along the nominal's planar path (``TerrainContext.update``,
+one launch; inside the planner's graph on CUDA) plus reading it and scoring Eq. 3 on the host
 (``ProactiveADO._p_future`` +
 ``Orchestrator.select``), beside the reactive selection alone.
 """
+
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import warp as wp
 
-from ado_warp.config import AdoConfig, MapConfig, VehicleConfig
+from ado_warp.config import AdoConfig, Config, MapConfig, VehicleConfig
 from ado_warp.context import TerrainContext
 from ado_warp.history import History
+from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.orchestrator import Orchestrator
 from ado_warp.semantic_map import SemanticMap
 from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration, encoder_for
-from ado_warp.state import NX, X
+from ado_warp.state import NU, NX
 from ado_warp.terrain import TerrainMap
 
-from .conftest import H_FULL, K_FULL, device_info
+from .conftest import H_FULL, device_info
 
 SIZES = {"64x48": (48, 64), "320x240": (240, 320)}
 
@@ -86,14 +89,11 @@ def test_selection_per_cycle(benchmark, device, mode):
     history = History(8, xi_dim=k, device=device)
     history.append(0.0, np.zeros(NX), [0.0, 0.0], 0, 1.0)  # a record whose context the launch writes
     ctx = TerrainContext(terrain, history, lam=0.9)
-    states = np.zeros((K_FULL, H_FULL, NX), np.float32)
-    states[0, :, X] = np.linspace(0.0, 3.0, H_FULL)
-
-    class Planner:
-        pass
-
-    planner = Planner()
-    planner.states = wp.array(states, dtype=wp.float32, device=device)
+    cfg = Config()
+    nominal = np.zeros((H_FULL, NU), np.float32)
+    nominal[:, 0] = 3.0 / (H_FULL * cfg.mppi.dt)  # 3 m straight ahead, on seen ground
+    planner = SimpleNamespace(x0=wp.zeros(NX, dtype=wp.float32, device=device), cfg=cfg, geom=vehicle_geom(cfg.vehicle),
+                              nominal=wp.array(nominal, dtype=wp.float32, device=device))
     ado = AdoConfig(latency_profile="orin_nx")
     orch = Orchestrator(["m1", "m2", "m3"], ado, clusters=k + 1 if mode == "proactive" else 1)
     orch.E[:] = np.random.default_rng(0).uniform(0.05, 0.3, orch.E.shape)

@@ -25,6 +25,12 @@ def bicycle_rates(speed: float, steer: float, wheelbase: float) -> wp.vec3:
 
 
 @wp.func
+def commanded_rates(speed: float, steer: float, geom: VehicleGeom) -> wp.vec3:
+    """:func:`bicycle_rates` of a command (speed [m/s], steer [rad]), the steer clamped to the limit."""
+    return bicycle_rates(speed, wp.clamp(steer, -geom.max_steer, geom.max_steer), geom.wheelbase)
+
+
+@wp.func
 def integrate_planar(pose: wp.vec3, rates: wp.vec3, dt: float) -> wp.vec3:
     """Advance world (x, y, yaw) by body rates (vx, vy, wz) over dt, midpoint rule for the heading."""
     yaw_mid = pose[2] + 0.5 * rates[2] * dt
@@ -92,8 +98,7 @@ def m1_rollout_kernel(
     fallback = x0[j, Z] - geom.ride_height
     pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
     for t in range(t1):
-        steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-        rates = bicycle_rates(controls[k, t, SPEED], steer, geom.wheelbase)
+        rates = commanded_rates(controls[k, t, SPEED], controls[k, t, STEER], geom)
         pose = integrate_planar(pose, rates, dt)
         if t >= t0:
             fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)

@@ -15,21 +15,31 @@ inside the planner's graph after the nominal update), does both:
   record's no-context flag, so the record's windows update only the reactive column of the
   competence (the record of the previous cycle, appended in this cycle's graph; the map of this
   cycle);
-* ``P(k | xi_future)`` along the planner's nominal trajectory (the warm-started plan's rollout),
+* ``P(k | xi_future)`` along the planner's nominal trajectory: the planar bicycle's path of the
+  updated nominal controls from the cycle's start state (M1's x, y, yaw, which need no terrain),
   the H predicted positions weighted by ``lam^j`` (j = 0..H-1, the discount of the replay error e,
   so the near future counts most, as in the errors the competence was learned from), normalised;
   the weight of unknown cells goes into a last entry (index K), for which the orchestrator uses
-  the reactive competence. Output (K + 1,), summing to 1. The threads share the steps out and one
-  block reduction of a (K + 2)-vector (K weighted sums, the unknown weight, the total weight)
-  combines them.
+  the reactive competence. Output (K + 1,), summing to 1. The threads share the steps out in runs
+  (each integrates the cheap planar pose up to its run, as M1's rollout does) and one block
+  reduction of a (K + 2)-vector (K weighted sums, the unknown weight, the total weight) combines
+  them.
+
+Why one path for every model: the nominal controls are shared by every model, their predicted
+paths are not. Read along the active model's rollout, the terrain ahead changes with the choice it
+informs: near a boundary M3 and M1 place the same plan on different cells, so each can make the
+other look better, and the choice flips from cycle to cycle (seen in closed loop). The kinematic
+path makes ``P(k | xi_future)`` a function of the plan and the map only, and computing it here
+needs no rollout launch of its own.
 """
 
 import functools
 
 import warp as wp
 
-from ado_warp.kernels.layout import X, Y
-from ado_warp.kernels.terrain import MapMeta, cell_index
+from ado_warp.kernels.bicycle import commanded_rates, integrate_planar
+from ado_warp.kernels.layout import SPEED, STEER, X, Y, YAW, step_run
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, cell_index
 
 wp.set_module_options({"enable_backward": False})
 
@@ -39,7 +49,7 @@ FLAG_NO_XI = wp.constant(16)
 
 CONTEXT_BLOCK = 32
 """Threads of :func:`context_kernel`'s block (CUDA; the CPU runs a block as one thread): one warp,
-a thread per step at H <= 32, the record's context in the last thread (idle at H < 32)."""
+a thread per step at H <= 32, the record's context in the last thread (idle for the steps at H < 32)."""
 
 
 @functools.cache
@@ -47,7 +57,9 @@ def context_kernel(k: int):
     """The per-cycle terrain-context kernel for K = ``k`` clusters (module docstring).
 
     Launch: ``wp.launch_tiled(dim=1, block_dim=CONTEXT_BLOCK)``. ``future`` = 0 leaves out the
-    clusters ahead (``states`` and ``p_out`` are then not touched). Each point's context is summed
+    clusters ahead (``x0``, ``nominal`` and ``p_out`` are then not touched; ``nominal`` may be
+    empty). ``x0`` (NX,) is the cycle's start state, ``nominal`` (H, NU) the updated nominal
+    controls, ``geom`` and ``dt`` the planner's. Each point's context is summed
     in registers (a (K + 1)-vector: the responsibilities' sums and the known-cell count), so the
     kernel needs no scratch memory.
     """
@@ -89,13 +101,16 @@ def context_kernel(k: int):
         radius: int,
         lam: float,
         future: int,
+        geom: VehicleGeom,
+        dt: float,
         # In:
         meta: wp.array(dtype=MapMeta),
         features: wp.array3d(dtype=wp.float32),
         responsibilities: wp.array3d(dtype=wp.float32),
         ring: wp.array(dtype=wp.int32),
         hist_state: wp.array2d(dtype=wp.float32),
-        states: wp.array3d(dtype=wp.float32),
+        x0: wp.array(dtype=wp.float32),
+        nominal: wp.array2d(dtype=wp.float32),
         # Out:
         xi_out: wp.array2d(dtype=wp.float32),
         flag_out: wp.array(dtype=wp.int32),
@@ -119,16 +134,20 @@ def context_kernel(k: int):
                 flag_out[slot] = flag_out[slot] | FLAG_NO_XI
         if future != 0:  # every thread of the block (the reduction), as ``future`` is the block's
             part = acc_t()  # K weighted sums, the unknown weight, the total weight
-            for j in range(lane, states.shape[1], nb):
-                w = wp.pow(lam, float(j))
-                s = disc_context(m, features, responsibilities, states[0, j, X], states[0, j, Y], radius)
-                n = s[wp.static(k)]
-                if n > 0.0:
-                    for q in range(wp.static(k)):
-                        part[q] = part[q] + w * (s[q] / n)
-                else:
-                    part[wp.static(k)] = part[wp.static(k)] + w
-                part[wp.static(k + 1)] = part[wp.static(k + 1)] + w
+            run = step_run(nominal.shape[0], lane, nb)
+            pose = wp.vec3(x0[X], x0[Y], x0[YAW])
+            for j in range(run[1]):
+                pose = integrate_planar(pose, commanded_rates(nominal[j, SPEED], nominal[j, STEER], geom), dt)
+                if j >= run[0]:
+                    w = wp.pow(lam, float(j))
+                    s = disc_context(m, features, responsibilities, pose[0], pose[1], radius)
+                    n = s[wp.static(k)]
+                    if n > 0.0:
+                        for q in range(wp.static(k)):
+                            part[q] = part[q] + w * (s[q] / n)
+                    else:
+                        part[wp.static(k)] = part[wp.static(k)] + w
+                    part[wp.static(k + 1)] = part[wp.static(k + 1)] + w
             total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
             if lane == 0:
                 for q in range(wp.static(k + 1)):

@@ -9,6 +9,26 @@ from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
 
 
+def planar_path(x0, controls, veh, dt):
+    """float64 planar bicycle of M1 (axle-midpoint origin, kinematic slip, midpoint heading rule,
+    steer clamped): (K, H, 6) x, y, yaw, vx, vy, wz after each step of ``controls`` (K, H, NU)."""
+    K, H, _ = controls.shape
+    out = np.zeros((K, H, 6))
+    for k in range(K):
+        x, y, yaw = float(x0[X]), float(x0[Y]), float(x0[YAW])
+        for t in range(H):
+            v, d = (float(c) for c in controls[k, t])
+            d = np.clip(d, -veh.max_steer, veh.max_steer)
+            beta = np.arctan(0.5 * np.tan(d))
+            vx, vy, wz = v * np.cos(beta), v * np.sin(beta), v * np.cos(beta) * np.tan(d) / veh.wheelbase
+            ym = yaw + 0.5 * wz * dt
+            x += (np.cos(ym) * vx - np.sin(ym) * vy) * dt
+            y += (np.sin(ym) * vx + np.cos(ym) * vy) * dt
+            yaw += wz * dt
+            out[k, t] = [x, y, yaw, vx, vy, wz]
+    return out
+
+
 def random_controls(rng, k, h):
     """(K, H, NU) commands; steer beyond max_steer = 0.5 rad (clamped by the models) and reverse included."""
     return np.stack([rng.uniform(-0.8, 2.0, (k, h)), rng.uniform(-0.7, 0.7, (k, h))], -1).astype(np.float32)

@@ -12,6 +12,7 @@ from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.models import M1, make_model
 from ado_warp.state import NU, NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
+from rollout_helpers import planar_path
 
 VEH = VehicleConfig()
 DT = 0.15
@@ -23,17 +24,10 @@ def m1_reference(x0, controls, height_fn, veh=VEH, dt=DT):
     out = np.zeros((K, H, NX))
     L, W = veh.wheelbase, veh.track
     offs = np.array([(L / 2, W / 2), (L / 2, -W / 2), (-L / 2, W / 2), (-L / 2, -W / 2)])
+    planar = planar_path(x0, controls, veh, dt)
     for k in range(K):
-        x, y, yaw = x0[X], x0[Y], x0[YAW]
         for t in range(H):
-            v, d = controls[k, t]
-            d = np.clip(d, -veh.max_steer, veh.max_steer)
-            beta = np.arctan(0.5 * np.tan(d))
-            vx, vy, wz = v * np.cos(beta), v * np.sin(beta), v * np.cos(beta) * np.tan(d) / L
-            ym = yaw + 0.5 * wz * dt
-            x += (np.cos(ym) * vx - np.sin(ym) * vy) * dt
-            y += (np.sin(ym) * vx + np.cos(ym) * vy) * dt
-            yaw += wz * dt
+            x, y, yaw, vx, vy, wz = planar[k, t]
             c, s = np.cos(yaw), np.sin(yaw)
             P = np.array([[x + c * f - s * l, y + s * f + c * l] for f, l in offs])
             zc = np.array([height_fn(px, py) for px, py in P])

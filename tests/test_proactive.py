@@ -3,6 +3,7 @@ per-cluster update and the Eq. 3 selection of ProactiveADO, the stack's colour-f
 closed loop with ``--ado proactive``."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,10 +12,14 @@ import warp as wp
 from ado_warp.config import MapConfig, VehicleConfig
 from ado_warp.context import TerrainContext
 from ado_warp.history import FLAG_NO_XI, History
-from ado_warp.state import NX, X, Y
+from ado_warp.kernels.terrain import vehicle_geom
+from ado_warp.state import NX, X, Y, YAW
 from ado_warp.terrain import TerrainMap
+from rollout_helpers import planar_path
 
 K = 3
+VEH = VehicleConfig()
+DT = 0.15
 
 
 def _map(device, n_clusters=K):
@@ -37,23 +42,37 @@ def _cell_xy(t, iy, ix):
     return t.origin[0] + ix * t.resolution, t.origin[1] + iy * t.resolution
 
 
-def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(device):
-    t = _map(device)
-    # the nominal's 4 steps: cells A (known, P = [1, 0, 0]), B (known, [0, 0.5, 0.5]), C (unknown), A
-    a, b, c = (100, 120), (100, 121), (100, 122)
-    _set_semantics(t, [a, b], [[1.0, 0.0, 0.0], [0.0, 0.5, 0.5]])
-    states = np.zeros((2, 4, NX), np.float32)
-    for j, cell in enumerate([a, b, c, a]):
-        states[0, j, X], states[0, j, Y] = _cell_xy(t, *cell)
-    states[1] = 99.0  # other samples are not read
-    ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)  # each step its own cell
-
+def _planner(device, x0, controls):
+    """A stand-in for the planner as the terrain context reads it: the cycle's start state (NX,),
+    the nominal controls (H, NU), the vehicle geometry and the model step."""
     class P:
         pass
 
-    planner = P()
-    planner.states = wp.array(states, dtype=wp.float32, device=device)
-    ctx.update(planner)
+    p = P()
+    p.x0 = wp.array(np.asarray(x0, np.float32), dtype=wp.float32, device=device)
+    p.nominal = wp.array(np.asarray(controls, np.float32), dtype=wp.float32, device=device)
+    p.geom = vehicle_geom(VEH)
+    p.cfg = SimpleNamespace(mppi=SimpleNamespace(dt=DT))
+    return p
+
+
+def _straight(t, cell, steps, device):
+    """A planner whose nominal drives ``steps`` steps along +x, one cell a step, from the cell before
+    ``cell`` (iy, ix): step j at cell (iy, ix + j)."""
+    x0 = np.zeros(NX)
+    x0[X], x0[Y] = _cell_xy(t, cell[0], cell[1] - 1)
+    controls = np.zeros((steps, 2))
+    controls[:, 0] = t.resolution / DT
+    return _planner(device, x0, controls)
+
+
+def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(device):
+    t = _map(device)
+    # the nominal's 4 steps: cells A (known, P = [1, 0, 0]), B (known, [0, 0.5, 0.5]), C (unknown), D (as A)
+    a, b, d = (100, 120), (100, 121), (100, 123)
+    _set_semantics(t, [a, b, d], [[1.0, 0.0, 0.0], [0.0, 0.5, 0.5], [1.0, 0.0, 0.0]])
+    ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)  # each step its own cell
+    ctx.update(_straight(t, a, 4, device))
     wp.synchronize_device(t.device)
     # weights 1, 0.5, 0.25, 0.125 (sum 1.875): p0 = (1 + 0.125) / 1.875 = 0.6, p1 = p2 = 0.25 / 1.875,
     # unknown = 0.25 / 1.875
@@ -61,46 +80,27 @@ def test_future_clusters_weigh_the_nominal_by_lambda_and_keep_the_unknown_share(
     np.testing.assert_allclose(ctx.p_future, want, rtol=1e-6)
     assert ctx.p_future.sum() == pytest.approx(1.0, abs=1e-6)
     # a nominal entirely off the map (or on unseen ground) is all unknown: the reactive score
-    states[0, :, X] = 1e4
-    planner.states.assign(states)
-    ctx.update(planner)
+    far = _straight(t, a, 4, device)
+    far.x0.assign(np.array([1e4] + [0.0] * (NX - 1), np.float32))
+    ctx.update(far)
     wp.synchronize_device(t.device)
     np.testing.assert_allclose(ctx.p_future, [0.0, 0.0, 0.0, 1.0], atol=1e-7)
 
 
-def test_the_clusters_ahead_are_read_along_the_reference_models_rollout_of_the_nominal(device):
-    """With a reference model the clusters ahead come from its rollout of the planner's nominal
-    controls from x0, not from the active model's sample 0: whatever the active model's
-    rollout says, P(k | xi_future) is that of the reference path. Reference path by hand: a
-    dynamics that puts step j at the cell (100, 120 + j)."""
+def test_the_clusters_ahead_follow_the_nominal_controls_not_the_active_models_rollout(device):
+    """The clusters ahead come from the planar bicycle's path of the planner's nominal controls from
+    x0, whatever the active model's sample 0 says (a stand-in rollout with every step on cell A)."""
     t = _map(device)
     _set_semantics(t, [(100, 120), (100, 121), (100, 122)], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-
-    class Along:  # a stand-in dynamics model: step j at cell (100, 120 + j) for any controls
-        def rollout(self, x0, controls, terrain, out):
-            assert tuple(controls.shape) == (1, 3, 2) and tuple(out.shape) == (1, 3, NX)
-            s = np.zeros((1, 3, NX), np.float32)
-            for j in range(3):
-                s[0, j, X], s[0, j, Y] = _cell_xy(t, 100, 120 + j)
-            out.assign(s)
-
-    class P:
-        pass
-
-    planner = P()
-    planner.x0 = wp.zeros(NX, dtype=wp.float32, device=device)
-    planner.nominal = wp.zeros((3, 2), dtype=wp.float32, device=device)
+    planner = _straight(t, (100, 120), 3, device)  # A, B, C
     active = np.zeros((4, 3, NX), np.float32)
-    active[0, :, X], active[0, :, Y] = _cell_xy(t, 100, 120)  # the active model: all three steps on cell A
+    active[0, :, X], active[0, :, Y] = _cell_xy(t, 100, 120)
     planner.states = wp.array(active, dtype=wp.float32, device=device)
-    ref = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0, reference=Along())
-    own = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)
-    ref.update(planner)
-    own.update(planner)
+    ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.5, radius=0.0)
+    ctx.update(planner)
     wp.synchronize_device(t.device)
-    # reference: cells A, B, C with weights 1, 0.5, 0.25 (sum 1.75); active: A three times
-    np.testing.assert_allclose(ref.p_future, [1.0 / 1.75, 0.5 / 1.75, 0.25 / 1.75, 0.0], rtol=1e-6)
-    np.testing.assert_allclose(own.p_future, [1.0, 0.0, 0.0, 0.0], atol=1e-7)
+    # cells A, B, C with weights 1, 0.5, 0.25 (sum 1.75)
+    np.testing.assert_allclose(ctx.p_future, [1.0 / 1.75, 0.5 / 1.75, 0.25 / 1.75, 0.0], rtol=1e-6)
 
 
 def test_the_newest_record_gets_the_context_of_its_cell(device):
@@ -169,18 +169,20 @@ def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(dev
     _set_semantics(t, cells, probs)
     known = np.isfinite(t.features.numpy()[0])
     resp = t.responsibilities.numpy().astype(np.float64)
-    path = [(102 + (j % 3), 108 + j) for j in range(h_steps)]  # runs off the patch's end: unknown steps
-    states = np.zeros((3, h_steps, NX), np.float32)
-    for j, cell in enumerate(path):
-        states[0, j, X], states[0, j, Y] = _cell_xy(t, *cell)
+    # a nominal that weaves across the patch and runs off its end (unknown steps), steers past the
+    # limit included; its cells from the float64 planar bicycle, none of them near a cell edge
+    controls = np.stack([rng.uniform(0.8, 1.2, h_steps) * t.resolution / DT, rng.uniform(-0.7, 0.7, h_steps)], -1)
+    x0 = np.zeros(NX)
+    x0[X], x0[Y] = _cell_xy(t, 102, 108)
+    x0[YAW] = 0.05
+    xy = planar_path(x0, controls[None], VEH, DT)[0, :, :2]
+    g = (xy - np.asarray(t.origin[:2])) / t.resolution
+    assert np.abs(g - np.round(g)).max() < 0.5 - 1e-3  # nearest cells well defined in float32
+    path = [(int(iy), int(ix)) for ix, iy in np.round(g)]
+    assert len({iy for iy, _ in path}) > 1  # it weaves
+    planner = _planner(device, x0, controls)
     h = History(2, xi_dim=K, device=device)  # four records: the head wraps round to 0, the newest is in slot 1
     ctx = TerrainContext(t, h, lam=0.93, radius=r * t.resolution)
-
-    class P:
-        pass
-
-    planner = P()
-    planner.states = wp.array(states, dtype=wp.float32, device=device)
     for i, cell in enumerate([(103, 120), (101, 135), (60, 60), (103, 120)]):  # seen, seen, unseen, seen ground
         s = np.zeros(NX)
         s[X], s[Y] = _cell_xy(t, *cell)
