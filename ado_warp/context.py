@@ -14,8 +14,9 @@ needs no launch or synchronisation of its own (:meth:`TerrainContext.update`,
 * ``P(k | xi_future)`` along the new nominal trajectory (the planar bicycle's path of the updated
   nominal controls from the cycle's start state, the same for every model in control), the steps
   weighted by ``lam^j``, plus the share of unknown ground as a last entry, copied to pinned host
-  memory in the same graph; :attr:`TerrainContext.p_future` reads it after the cycle (the next
-  cycle's selection uses it).
+  memory in the same graph (the control stack has it written into its planner's read-back, which
+  brings it with the command: :meth:`TerrainContext.read_back_with`);
+  :attr:`TerrainContext.p_future` reads it after the cycle (the next cycle's selection uses it).
 
 Imports: numpy, warp, the proactive kernels and the state layout (the map and the history come in as objects).
 """
@@ -68,6 +69,24 @@ class TerrainContext:
         if self._pinned:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
             self._p_np = self._p_h.numpy()
+        self._reader = None  # the planner whose read-back brings P(k | xi_future) (read_back_with)
+
+    def read_back_with(self, planner) -> None:
+        """Write ``P(k | xi_future)`` into ``planner.extra_readout`` (K + 1 floats), so that the
+        planner's one read-back of the cycle brings it with the command (no copy of its own, one
+        graph node less); :attr:`p_future` then reads :meth:`planner.read_extra`. Call before the
+        planner's first cycle (its graphs capture the output array).
+
+        Raises:
+            ValueError: the planner's extra read-back is not K + 1 floats, or on another device.
+        """
+        out = planner.extra_readout
+        n = 0 if out is None else out.shape[0]
+        if n != self.clusters + 1:
+            raise ValueError(f"planner.extra_readout has {n} floats: the context needs K + 1 = {self.clusters + 1}")
+        if out.device != self.device:
+            raise ValueError(f"planner on {out.device}, map on {self.device}")
+        self._p, self._reader, self._pinned = out, planner, False
 
     def update(self, planner=None) -> None:
         """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
@@ -86,4 +105,6 @@ class TerrainContext:
     def p_future(self) -> np.ndarray:
         """``P(k | xi_future)`` (K,) and the unknown share, (K + 1,) float32, of the last planner
         cycle (read after it: on CUDA the pinned copy, no synchronisation)."""
+        if self._reader is not None:
+            return self._reader.read_extra()
         return self._p_np if self._pinned else self._p.numpy()

@@ -110,10 +110,13 @@ class MPPIPlanner:
         post_cycle: callables that enqueue device work after the nominal update, inside the graph
             and before the cycle's read-back (e.g. the terrain context along the new nominal);
             ``post_cycle(planner)`` gets the planner.
+        extra_readout: floats that such work may write into :attr:`extra_readout` (device; None
+            for 0) to have them come back with the command in the cycle's one read-back
+            (:meth:`read_extra`).
     """
 
     def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=(),
-                 post_cycle=()):
+                 post_cycle=(), extra_readout: int = 0):
         self.cfg = cfg
         mp = cfg.mppi
         self.device = wp.get_device(device if device is not None else terrain.device)
@@ -144,10 +147,14 @@ class MPPIPlanner:
         self._counted = wp.zeros(self.K, dtype=wp.int32, device=d)
         self.weights = wp.zeros(self.K, dtype=wp.float32, device=d)
         # the cycle's outputs for the host, contiguous so that one copy brings them back
-        self._readout = wp.zeros(NU + 4 + mk.N_CRITICS, dtype=wp.float32, device=d)
+        if int(extra_readout) < 0:
+            raise ValueError(f"extra_readout = {extra_readout}: need a count >= 0")
+        n_own = NU + 4 + mk.N_CRITICS
+        self._readout = wp.zeros(n_own + int(extra_readout), dtype=wp.float32, device=d)
         self.command = self._readout[:NU]
         self.stats = self._readout[NU : NU + 4]
-        self.critic_mean = self._readout[NU + 4 :]
+        self.critic_mean = self._readout[NU + 4 : n_own]
+        self.extra_readout = self._readout[n_own:] if extra_readout else None  # (Warp has no empty slice)
         self.temperature = wp.array([mp.temperature], dtype=wp.float32, device=d)
         self.seed = wp.array([mp.seed], dtype=wp.int32, device=d)
         self.path_length = wp.zeros(1, dtype=wp.float32, device=d)
@@ -161,7 +168,8 @@ class MPPIPlanner:
             self._input_np = self._input_h.numpy()
             self._readout_h = wp.zeros(self._readout.shape, dtype=wp.float32, device="cpu", pinned=True)
             r = self._readout_h.numpy()  # views of the pinned memory
-            self._host_np = {"command": r[:NU], "stats": r[NU : NU + 4], "critic_mean": r[NU + 4 :]}
+            self._host_np = {"command": r[:NU], "stats": r[NU : NU + 4], "critic_mean": r[NU + 4 : n_own],
+                             "extra_readout": r[n_own:]}
         else:
             self._input_np = self._input.numpy()  # on the CPU an array's numpy view is its memory
         self._path = None
@@ -303,8 +311,8 @@ class MPPIPlanner:
             self._launch_cycle(self.models[self.active])
 
     def _read(self, name: str) -> np.ndarray:
-        """The last cycle's ``command``, ``stats`` or ``critic_mean`` on the host (CUDA: the pinned
-        copy, after waiting for this stream's work only)."""
+        """The last cycle's ``command``, ``stats``, ``critic_mean`` or ``extra_readout`` on the host
+        (CUDA: the pinned copy, after waiting for this stream's work only)."""
         if not self._pinned:
             return getattr(self, name).numpy()
         if name == "command":
@@ -312,6 +320,14 @@ class MPPIPlanner:
         return self._host_np[name]
 
     # ------------------------------------------------------------- readouts (for logs; valid after step)
+    def read_extra(self) -> np.ndarray:
+        """The last cycle's :attr:`extra_readout` on the host, (extra_readout,) float32: on CUDA a view
+        of the pinned read-back, on the CPU of the array itself (valid once :meth:`step` has returned;
+        the next cycle overwrites it); empty without extra slots."""
+        if self.extra_readout is None:
+            return np.zeros(0, np.float32)
+        return self._read("extra_readout")
+
     def critic_costs(self) -> dict[str, float]:
         """Weighted mean cost of each critic in the last cycle."""
         return dict(zip(mk.CRITIC_NAMES, (float(v) for v in self._read("critic_mean"))))

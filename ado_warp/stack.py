@@ -225,7 +225,10 @@ class ControlStack:
             post.append(self.context.update)
         self.semantic_frames = 0
         self.semantic_failures = 0
-        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post)
+        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post,
+                                   extra_readout=k + 1 if semantics is not None else 0)
+        if self.context is not None:
+            self.context.read_back_with(self.planner)  # P(k | xi_future) comes back with the command
         for m in models[1:]:
             self.planner.add_model(m)
         self.planner.set_path(route)

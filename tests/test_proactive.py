@@ -2,6 +2,7 @@
 per-cluster update and the Eq. 3 selection of ProactiveADO, the stack's colour-frame checks and the
 closed loop with ``--ado proactive``."""
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -9,10 +10,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from ado_warp.config import MapConfig, VehicleConfig
+from ado_warp.config import Config, MapConfig, VehicleConfig
 from ado_warp.context import TerrainContext
 from ado_warp.history import FLAG_NO_XI, History
 from ado_warp.kernels.terrain import vehicle_geom
+from ado_warp.models import M1
+from ado_warp.planner import MPPIPlanner
 from ado_warp.state import NX, X, Y, YAW
 from ado_warp.terrain import TerrainMap
 from rollout_helpers import planar_path
@@ -205,6 +208,42 @@ def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(dev
     np.testing.assert_allclose(xi[1], _disc_context(known, resp, 103, 120, r), rtol=2e-6)  # the fourth record
     assert flags[1] & FLAG_NO_XI == 0
     assert np.isnan(xi[0]).all() and flags[0] & FLAG_NO_XI  # the third: unseen ground
+
+
+def test_the_clusters_ahead_come_back_with_the_planners_command(device):
+    """Written into the planner's extra read-back (the control stack's set-up), P(k | xi_future)
+    after a real planner cycle (its graph on CUDA) is the one the context's own output gives for
+    that cycle's start state and nominal; the planner's command and its other read-backs are
+    unchanged by the extra slots."""
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, mppi=dataclasses.replace(cfg.mppi, samples=32))
+    t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
+    t.fill_from(lambda x, y: 0.0 * x)
+    rng = np.random.default_rng(5)
+    cells = [(iy, ix) for iy in range(120, 136) for ix in range(128, 180) if rng.random() < 0.7]
+    _set_semantics(t, cells, rng.dirichlet(np.ones(K), len(cells)))
+    x0 = np.zeros(NX)
+    x0[X], x0[Y] = _cell_xy(t, 128, 128)
+    cmds, ps = [], []
+    for extra in (0, K + 1):
+        planner = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t, extra_readout=extra)
+        planner.set_path([[x0[X], x0[Y]], [x0[X] + 5.0, x0[Y]]])
+        ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.9, radius=0.1)
+        if extra:
+            ctx.read_back_with(planner)
+            planner.post_cycle = (ctx.update,)
+        cmds.append([planner.step(x0).command for _ in range(3)])
+        if extra:
+            got = ctx.p_future.copy()
+            own = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.9, radius=0.1)
+            own.update(planner)  # the same start state and nominal, its own output
+            wp.synchronize_device(t.device)
+            ps = (got, own.p_future)
+    np.testing.assert_array_equal(cmds[0], cmds[1])
+    assert 0.0 < ps[0][-1] < 1.0 and ps[0][:K].sum() > 0.1  # known and unknown ground ahead
+    np.testing.assert_array_equal(ps[0], ps[1])
+    with pytest.raises(ValueError, match="planner.extra_readout has 0 floats: the context needs K \\+ 1 = 4"):
+        ctx.read_back_with(MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t))
 
 
 def test_context_needs_the_history_of_the_maps_cluster_count(device):
