@@ -112,6 +112,52 @@ def height_bilinear(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, x: flo
 
 
 @wp.func
+def _partner_height(axle: wp.vec2, side: wp.vec2, diagonal: wp.vec2) -> float:
+    """Height of an unknown contact from its neighbours' lookups (height, known weight): its axle
+    partner's if known, else its side partner's, else the diagonal one's."""
+    if axle[1] > 0.0:
+        return axle[0]
+    if side[1] > 0.0:
+        return side[0]
+    return diagonal[0]
+
+
+@wp.func
+def contact_heights(fl: wp.vec2, fr: wp.vec2, rl: wp.vec2, rr: wp.vec2) -> wp.vec4:
+    """The four wheel contacts' heights (front-left, front-right, rear-left, rear-right) from their
+    lookups (height, known weight), an unknown contact (weight 0) placed on the ground the known
+    ones describe rather than at the lookup's fallback height.
+
+    With three known, the unknown one completes their parallelogram (the plane through them: no
+    twist); with one or two, it takes its axle partner's height if that is known, else its side
+    partner's, else the diagonal one's (no twist either); with none, all keep the fallback. A
+    fallback height under a known neighbour would read an occluded dip or the far side of a crest
+    as a hole below the other three wheels: a phantom twist and a phantom chassis strike.
+    """
+    nk = wp.where(fl[1] > 0.0, 1, 0) + wp.where(fr[1] > 0.0, 1, 0) + wp.where(rl[1] > 0.0, 1, 0) + wp.where(rr[1] > 0.0, 1, 0)
+    h = wp.vec4(fl[0], fr[0], rl[0], rr[0])
+    if nk == 3:
+        if fl[1] == 0.0:
+            h[0] = fr[0] + rl[0] - rr[0]
+        elif fr[1] == 0.0:
+            h[1] = fl[0] + rr[0] - rl[0]
+        elif rl[1] == 0.0:
+            h[2] = fl[0] + rr[0] - fr[0]
+        else:
+            h[3] = fr[0] + rl[0] - fl[0]
+    elif nk > 0 and nk < 3:
+        if fl[1] == 0.0:
+            h[0] = _partner_height(fr, rl, rr)
+        if fr[1] == 0.0:
+            h[1] = _partner_height(fl, rr, rl)
+        if rl[1] == 0.0:
+            h[2] = _partner_height(rr, fl, fr)
+        if rr[1] == 0.0:
+            h[3] = _partner_height(rl, fr, fl)
+    return h
+
+
+@wp.func
 def plane_fit(
     heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float, fallback: float
 ) -> vec5:
@@ -121,7 +167,8 @@ def plane_fit(
     layout the least-squares normal equations decouple, giving the exact solution
     ``c = mean(h)``, ``a = (h_fl + h_fr - h_rl - h_rr) / (2 wheelbase)`` (slope along the heading),
     ``b = (h_fl - h_fr + h_rl - h_rr) / (2 track)`` (slope to the left), and the residual
-    ``twist = (h_fl - h_fr - h_rl + h_rr) / 4`` at every contact (+-).
+    ``twist = (h_fl - h_fr - h_rl + h_rr) / 4`` at every contact (+-). Unknown contacts take the
+    heights :func:`contact_heights` gives them (``fallback`` only when all four are unknown).
 
     With body axes R = Rz(yaw) Ry(pitch) Rx(roll) and body z along the plane normal
     n ~ (-a, -b, 1): pitch = -atan(a), roll = atan(b cos(pitch)), and the body origin, ride_height
@@ -139,10 +186,11 @@ def plane_fit(
     fr = height_bilinear(heights, meta, x + cy * hl + sy * hw, y + sy * hl - cy * hw, fallback)
     rl = height_bilinear(heights, meta, x - cy * hl - sy * hw, y - sy * hl + cy * hw, fallback)
     rr = height_bilinear(heights, meta, x - cy * hl + sy * hw, y - sy * hl - cy * hw, fallback)
-    c = 0.25 * (fl[0] + fr[0] + rl[0] + rr[0])
-    a = (fl[0] + fr[0] - rl[0] - rr[0]) / (2.0 * geom.wheelbase)
-    b = (fl[0] - fr[0] + rl[0] - rr[0]) / (2.0 * geom.track)
-    twist = 0.25 * (fl[0] - fr[0] - rl[0] + rr[0])
+    h = contact_heights(fl, fr, rl, rr)
+    c = 0.25 * (h[0] + h[1] + h[2] + h[3])
+    a = (h[0] + h[1] - h[2] - h[3]) / (2.0 * geom.wheelbase)
+    b = (h[0] - h[1] + h[2] - h[3]) / (2.0 * geom.track)
+    twist = 0.25 * (h[0] - h[1] - h[2] + h[3])
     pitch = -wp.atan(a)
     roll = wp.atan(b * wp.cos(pitch))
     z = c + geom.ride_height * wp.sqrt(1.0 + a * a + b * b)

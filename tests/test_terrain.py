@@ -201,6 +201,50 @@ def test_plane_fit_twist_and_unknown(device):
     assert r[1, 4] == 0.0 and r[1, 0] == pytest.approx(0.2 + GEOM_CFG.ride_height)
 
 
+@pytest.mark.parametrize("unknown, want", [
+    # which contacts (fl, fr, rl, rr) lie on unseen cells -> the (z, roll, pitch, twist) they give
+    # on the plane h = 0.1 + 0.2 x + 0.1 y (x forward, y left; contacts at +-0.16, +-0.125)
+    ((), "plane"),
+    (("rr",), "plane"),  # three known: their plane, the ground's own
+    (("fl",), "plane"),
+    (("fl", "fr"), (0.1 - 0.032, math.atan(0.1), 0.0)),  # the rear pair's height and roll carried forward
+    (("fl", "rl"), (0.1 - 0.0125, 0.0, -math.atan(0.2))),  # the right pair's carried across
+    # each takes its axle partner's height: a = 2 (h_fr - h_rl) / (2 wheelbase), h_fr - h_rl = 0.064 - 0.025
+    (("fl", "rr"), (0.1, 0.0, -math.atan(0.039 / 0.32))),
+    (("fl", "fr", "rl"), (0.1 + 0.2 * -0.16 + 0.1 * -0.125, 0.0, 0.0)),  # the one known contact, level
+])
+def test_plane_fit_puts_unseen_contacts_on_the_seen_ground(device, unknown, want):
+    """An unseen contact is placed on the ground the seen ones describe, not at the fallback height
+    (which under a crest reads as a hole: a phantom twist): hand-computed planes, no twist."""
+    geom = tk.vehicle_geom(GEOM_CFG)
+    n, res, origin = 81, 0.01, (-0.4, -0.4)
+    xs = origin[0] + np.arange(n) * res
+    gx, gy = np.meshgrid(xs, xs)
+    h = (0.1 + 0.2 * gx + 0.1 * gy).astype(np.float32)
+    corners = {"fl": (0.16, 0.125), "fr": (0.16, -0.125), "rl": (-0.16, 0.125), "rr": (-0.16, -0.125)}
+    for name in unknown:
+        cx, cy = corners[name]
+        ix, iy = round((cx - origin[0]) / res), round((cy - origin[1]) / res)
+        h[iy - 3:iy + 4, ix - 3:ix + 4] = np.nan
+    out = wp.zeros(1, dtype=tk.vec5, device=device)
+    wp.launch(tk.plane_fit_kernel, dim=1,
+              inputs=[geom, wp.array(h, device=device), make_meta(origin, res, n, n, device),
+                      wp.array([wp.vec3(0, 0, 0)], dtype=wp.vec3, device=device), -1.0],  # fallback far below
+              outputs=[out], device=device)
+    z, roll, pitch, twist, known = out.numpy()[0]
+    if want == "plane":
+        pitch_w = -math.atan(0.2)
+        want = (0.1, math.atan(0.1 * math.cos(pitch_w)), pitch_w)
+        c_w = 0.1
+    else:
+        c_w = want[0]
+    a, b = -math.tan(want[2]), math.tan(want[1]) / math.cos(want[2])
+    assert z == pytest.approx(c_w + GEOM_CFG.ride_height * math.sqrt(1 + a * a + b * b), abs=1e-5)
+    assert (roll, pitch) == pytest.approx(want[1:], abs=1e-5)
+    assert twist == pytest.approx(0.0, abs=1e-6)
+    assert known == pytest.approx(1.0 - 0.25 * len(unknown))
+
+
 def test_map_cell_means_match_float64_and_ignore_point_order(device, rng):
     """Many returns per cell: each cell takes the float64 mean of its points (to the 1 um fixed
     point of the sums), bit for bit the same whatever order the points (and the atomic adds) come in."""

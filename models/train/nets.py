@@ -314,6 +314,24 @@ def height_bilinear(terrain: TorchTerrain, x: torch.Tensor, y: torch.Tensor, fal
     return height, torch.where(ok, wsum, torch.zeros_like(wsum))
 
 
+def contact_heights(fl, fr, rl, rr):
+    """The four contacts' heights from their (height, known weight) lookups, unknown ones placed on
+    the known ones' ground (as :func:`ado_warp.kernels.terrain.contact_heights`)."""
+    look = (fl, fr, rl, rr)
+    known = [w > 0.0 for _, w in look]
+    nk = sum(k.to(torch.int64) for k in known)
+    # each contact's axle partner, side partner and diagonal one (fl, fr, rl, rr = 0, 1, 2, 3)
+    order = {0: (1, 2, 3), 1: (0, 3, 2), 2: (3, 0, 1), 3: (2, 1, 0)}
+    out = []
+    for i, (h, _) in enumerate(look):
+        axle, side, diag = order[i]
+        plane = look[axle][0] + look[side][0] - look[diag][0]  # the known three's parallelogram
+        partner = torch.where(known[axle], look[axle][0], torch.where(known[side], look[side][0], look[diag][0]))
+        filled = torch.where(nk == 3, plane, torch.where(nk > 0, partner, h))
+        out.append(torch.where(known[i], h, filled))
+    return out
+
+
 def plane_fit(terrain: TorchTerrain, vehicle, x, y, yaw, fallback):
     """Wheel-contact plane fit (as :func:`ado_warp.kernels.terrain.plane_fit`).
 
@@ -326,10 +344,11 @@ def plane_fit(terrain: TorchTerrain, vehicle, x, y, yaw, fallback):
     fr = height_bilinear(terrain, x + cy * hl + sy * hw, y + sy * hl - cy * hw, fallback)
     rl = height_bilinear(terrain, x - cy * hl - sy * hw, y - sy * hl + cy * hw, fallback)
     rr = height_bilinear(terrain, x - cy * hl + sy * hw, y - sy * hl - cy * hw, fallback)
-    c = 0.25 * (fl[0] + fr[0] + rl[0] + rr[0])
-    a = (fl[0] + fr[0] - rl[0] - rr[0]) / (2.0 * vehicle.wheelbase)
-    b = (fl[0] - fr[0] + rl[0] - rr[0]) / (2.0 * vehicle.track)
-    twist = 0.25 * (fl[0] - fr[0] - rl[0] + rr[0])
+    h_fl, h_fr, h_rl, h_rr = contact_heights(fl, fr, rl, rr)
+    c = 0.25 * (h_fl + h_fr + h_rl + h_rr)
+    a = (h_fl + h_fr - h_rl - h_rr) / (2.0 * vehicle.wheelbase)
+    b = (h_fl - h_fr + h_rl - h_rr) / (2.0 * vehicle.track)
+    twist = 0.25 * (h_fl - h_fr - h_rl + h_rr)
     pitch = -torch.atan(a)
     roll = torch.atan(b * torch.cos(pitch))
     z = c + vehicle.ride_height * torch.sqrt(1.0 + a * a + b * b)
