@@ -140,7 +140,7 @@ def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
     """Reactive and proactive ADO stacks side by side in one process, their cycles interleaved
     (each round: one cycle of each, the order alternating, 20 ms of wall time after the last round):
     the per-cycle cost of the proactive score as the difference of the two planners' medians
-    (the context kernel and its copy to the host in the graph) plus that of their selections,
+    (the context kernel in the graph; its output comes back in the planner's read-back) plus that of their selections,
     free of the drift between separate benchmark runs. ``extra_info``: both planners' and both
     selections' medians, the difference and its share of the reactive (M1) cycle."""
     if device == "cpu":
