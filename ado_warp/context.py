@@ -66,6 +66,7 @@ class TerrainContext:
         self._no_plan = (VehicleGeom(), 0.0, wp.zeros(NX, dtype=wp.float32, device=self.device),
                          wp.zeros((0, NU), dtype=wp.float32, device=self.device))
         self._pinned = self.device.is_cuda
+        self._p_h = self._p_np = None
         if self._pinned:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
             self._p_np = self._p_h.numpy()
@@ -87,6 +88,7 @@ class TerrainContext:
         if out.device != self.device:
             raise ValueError(f"planner on {out.device}, map on {self.device}")
         self._p, self._reader, self._pinned = out, planner, False
+        self._p_h = self._p_np = None  # the own pinned copy is not used any more
 
     def update(self, planner=None) -> None:
         """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
