@@ -177,7 +177,8 @@ class AdoConfig:
     """
 
     alpha: float = _f(1.0, 0.0, 1e6, "1/(m+rad)", "weight of the error E in J (accuracy)")
-    beta: float = _f(1.0, 0.0, 1e6, "1/(m+rad)^2", "weight of the variance V in J (uncertainty)")
+    beta: float = _f(3.0, 0.0, 1e6, "1/(m+rad)^2", "weight of the variance V in J (uncertainty; 3 from the "
+                     "sweep of four drives recorded after the unseen-contact fix, README)")
     gamma: float = _f(0.01, 0.0, 1e6, "1/ms", "weight of the inference time C in J (efficiency)")
     eta: float = _f(0.05, 1e-6, 1.0, "", "learning rate of the E and V moving averages (Eqs. 1-2)")
     latency_eta: float = _f(0.1, 1e-6, 1.0, "", "learning rate of the inference-time average C "

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-import warp as wp
 
 from ado_warp.ado import ReactiveADO
 from ado_warp.cli import main
@@ -185,8 +184,18 @@ def test_reactive_on_the_transition_course(tmp_path, gamma):
     comp = Orchestrator.load(tmp_path / "competence.json", ["m1", "m2", "m3"], cfg.ado)
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["ado"] == "reactive" and s["switches"] == res.switches and s["cycles_per_model"] == res.cycles_per_model
-    # the file holds the competence after the last cycle's replays, the log what its selection saw
-    np.testing.assert_allclose(comp.E[:, 0], [log[-1]["E"][n] for n in ["m1", "m2", "m3"]], rtol=0.05)
+    # the file holds the competence after the last cycle's replays, the log what its selection saw:
+    # every logged window is in the file's evidence, and the windows of the last record moved E by
+    # at most their EMA weight, 1 - (1 - eta)^n of the way towards errors in [0, 1) m+rad
+    names = ["m1", "m2", "m3"]
+    replayed = [sum(rec["replayed"].get(n, 0) for rec in log) for n in names]
+    np.testing.assert_array_equal(comp.evidence[:, 0], replayed)
+    last_n = np.array([log[-1]["replayed"].get(n, 0) for n in names])
+    keep = (1.0 - cfg.ado.eta) ** last_n
+    e_log = np.array([log[-1]["E"][n] for n in names])
+    assert np.all(comp.E[:, 0] >= keep * e_log - 1e-12)
+    assert np.all(comp.E[:, 0] <= keep * e_log + (1.0 - keep) + 1e-12)
+    np.testing.assert_allclose(comp.E[last_n == 0, 0], e_log[last_n == 0], rtol=1e-12)
 
 
 def test_cli_reactive_loads_a_competence_file_and_refuses_bad_options(tmp_path, capsys):
