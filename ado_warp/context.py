@@ -65,9 +65,8 @@ class TerrainContext:
         # without a planner the clusters ahead are left out and these are not read
         self._no_plan = (VehicleGeom(), 0.0, wp.zeros(NX, dtype=wp.float32, device=self.device),
                          wp.zeros((0, NU), dtype=wp.float32, device=self.device))
-        self._pinned = self.device.is_cuda
-        self._p_h = self._p_np = None
-        if self._pinned:
+        self._p_h = self._p_np = None  # on CUDA: a pinned host copy of _p (until read_back_with)
+        if self.device.is_cuda:
             self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
             self._p_np = self._p_h.numpy()
         self._reader = None  # the planner whose read-back brings P(k | xi_future) (read_back_with)
@@ -87,7 +86,7 @@ class TerrainContext:
             raise ValueError(f"planner.extra_readout has {n} floats: the context needs K + 1 = {self.clusters + 1}")
         if out.device != self.device:
             raise ValueError(f"planner on {out.device}, map on {self.device}")
-        self._p, self._reader, self._pinned = out, planner, False
+        self._p, self._reader = out, planner
         self._p_h = self._p_np = None  # the own pinned copy is not used any more
 
     def update(self, planner=None) -> None:
@@ -100,7 +99,7 @@ class TerrainContext:
                         inputs=[self.radius_cells, self.lam, int(planner is not None), plan[0], float(plan[1]),
                                 t.meta, t.features, t.responsibilities, h._ring, h.state, plan[2], plan[3]],
                         outputs=[h.xi, h.flag, self._p], block_dim=pk.CONTEXT_BLOCK, device=self.device)
-        if planner is not None and self._pinned:
+        if planner is not None and self._p_h is not None:
             wp.copy(self._p_h, self._p)
 
     @property
@@ -109,4 +108,4 @@ class TerrainContext:
         cycle (read after it: on CUDA the pinned copy, no synchronisation)."""
         if self._reader is not None:
             return self._reader.read_extra()
-        return self._p_np if self._pinned else self._p.numpy()
+        return self._p_np if self._p_np is not None else self._p.numpy()
