@@ -163,13 +163,13 @@ def test_reactive_on_the_transition_course(tmp_path, gamma):
                       ado={"latency_profile": "orin_nx", "gamma": gamma, "switch_margin": 0.0})
     res = run_sim(cfg, device="cpu", out_dir=tmp_path, progress=False, ado="reactive")
     log = _ado_log(tmp_path / "run.mcap")
+    names = ["m1", "m2", "m3"]
     assert len(log) == res.cycles and sum(res.cycles_per_model.values()) == res.cycles
     if gamma > 0:
         # J differences of errors (~0.1 m+rad) are dwarfed by 1000 x (12.5 - 2.7) ms
         assert res.cycles_per_model == {"m1": res.cycles, "m2": 0, "m3": 0} and res.switches == 0
     else:
         a, b = cfg.ado.alpha, cfg.ado.beta
-        names = ["m1", "m2", "m3"]
         learned = 0
         for rec in log:
             # gamma = 0: J = alpha E + beta V (NumPy reference from the logged E, V); argmin, ties to lower C
@@ -181,13 +181,12 @@ def test_reactive_on_the_transition_course(tmp_path, gamma):
         assert learned > 0  # windows of 4.5 s fit after 4.5 s: the competence was learned
     assert res.windows_active > 0 and 0.0 < res.mean_e < 1.0 and res.var_e >= 0.0
     assert res.effective_inference_ms >= 2.70
-    comp = Orchestrator.load(tmp_path / "competence.json", ["m1", "m2", "m3"], cfg.ado)
+    comp = Orchestrator.load(tmp_path / "competence.json", names, cfg.ado)
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["ado"] == "reactive" and s["switches"] == res.switches and s["cycles_per_model"] == res.cycles_per_model
     # the file holds the competence after the last cycle's replays, the log what its selection saw:
     # every logged window is in the file's evidence, and the windows of the last record moved E by
     # at most their EMA weight, 1 - (1 - eta)^n of the way towards errors in [0, 1) m+rad
-    names = ["m1", "m2", "m3"]
     replayed = [sum(rec["replayed"].get(n, 0) for rec in log) for n in names]
     np.testing.assert_array_equal(comp.evidence[:, 0], replayed)
     last_n = np.array([log[-1]["replayed"].get(n, 0) for n in names])
