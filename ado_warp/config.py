@@ -199,8 +199,9 @@ class AdoConfig:
     future_discount: float = _f(0.9, 1e-3, 1.0, "", "proactive: weight lambda^j of the nominal's step j in "
                                 "P(k | xi_future) (0.9 = the discount of the replay error e; 1 = every step alike)")
     cluster_prior: float = _f(20.0, 0.0, 1e6, "windows", "proactive: a cluster's E and V are shrunk towards the "
-                              "all-terrain competence with this many windows' weight (20 = 1 / eta, the EMA's "
-                              "memory; 0 = the paper's Eq. 3 as written)")
+                              "model's competence over every cluster of the run (and that towards the all-terrain "
+                              "column) with this many windows' weight (20 = 1 / eta, the EMA's memory; 0 = the "
+                              "paper's Eq. 3 as written)")
     cluster_eta: float = _f(0.002, 0.0, 1.0, "", "proactive: learning rate of the terrain clusters' E and V "
                             "(the competence map): their weighted running mean until 1 / cluster_eta windows' "
                             "weight, then an EMA at this rate (0.002: the last ~10 s of a cluster's windows at "

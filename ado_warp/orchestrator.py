@@ -315,23 +315,33 @@ class Orchestrator:
     def cluster_competence(self) -> tuple[np.ndarray, np.ndarray]:
         """E and V per model and cluster as the score uses them, (M, K) each.
 
-        With ``ado.cluster_prior`` = n0 > 0 and more than one cluster, the last column is the
-        competence over all terrain, and each other cluster's E and V are shrunk towards it by
-        their evidence w (the summed responsibilities of their windows)::
+        With ``ado.cluster_prior`` = n0 > 0 and more than one cluster, each terrain cluster's E and
+        V are shrunk by their evidence w (the summed responsibilities of their windows) towards the
+        model's competence over the run, the evidence-weighted pool of every cluster (the law of
+        total variance for V), itself shrunk by n0 towards the last column (all terrain, the
+        reactive competence) while the run has little evidence::
 
-            E~_ik = (w_ik E_ik + n0 E_i,all) / (w_ik + n0)      (V alike)
+            E_i,run = (sum_k w_ik E_ik + n0 E_i,all) / (sum_k w_ik + n0)
+            V_i,run = (sum_k w_ik (V_ik + (E_ik - E_i,run)^2) + n0 (V_i,all + (E_i,all - E_i,run)^2)) / (sum_k w_ik + n0)
+            E~_ik = (w_ik E_ik + n0 E_i,run) / (w_ik + n0)      (V alike)
 
-        A cluster never driven on scores as the reactive competence instead of its initial E (an
-        optimism that would send the robot onto new terrain with the cheapest model); with
-        evidence well above n0 it is its own EMA, as in the paper's Eq. 3.
+        A cluster never driven on scores as the model's competence over the terrain seen so far
+        instead of its initial E (an optimism that would send the robot onto new terrain with the
+        cheapest model) or the last column's (the last ~20 windows, by construction of another
+        terrain at a transition); with evidence well above n0 it is its own EMA, as in the paper's
+        Eq. 3.
         """
         n0 = self.cfg.cluster_prior
         if n0 <= 0.0 or self.clusters == 1:
             return self.E, self.V
         w = self.evidence[:, :-1]
+        Ec, Vc, Ea, Va = self.E[:, :-1], self.V[:, :-1], self.E[:, -1:], self.V[:, -1:]
+        total = w.sum(axis=1, keepdims=True) + n0
+        Er = ((w * Ec).sum(axis=1, keepdims=True) + n0 * Ea) / total
+        Vr = ((w * (Vc + (Ec - Er) ** 2)).sum(axis=1, keepdims=True) + n0 * (Va + (Ea - Er) ** 2)) / total
         E, V = self.E.copy(), self.V.copy()
-        E[:, :-1] = (w * self.E[:, :-1] + n0 * self.E[:, -1:]) / (w + n0)
-        V[:, :-1] = (w * self.V[:, :-1] + n0 * self.V[:, -1:]) / (w + n0)
+        E[:, :-1] = (w * Ec + n0 * Er) / (w + n0)
+        V[:, :-1] = (w * Vc + n0 * Vr) / (w + n0)
         return E, V
 
     def begin_cycle(self) -> None:

@@ -369,19 +369,27 @@ def test_cli_proactive_bad_inputs_exit_2(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_unseen_clusters_score_as_the_all_terrain_competence():
-    """cluster_prior n0 = 20: cluster 0 with evidence 60 keeps 3/4 of its own E, cluster 1 with none
-    scores as the all-terrain column. E (m1) [0.1, 0.0, 0.3]: E~0 = (60 * 0.1 + 20 * 0.3) / 80 = 0.15,
-    E~1 = 0.3."""
+def test_thin_clusters_shrink_towards_the_run_competence():
+    """cluster_prior n0 = 20, by hand: E (m1) [0.1, 0.0 | 0.3], V [0.01, 0.0 | 0.02], evidence
+    [60, 0 | 60]. The run's competence E_run = (60 * 0.1 + 20 * 0.3) / 80 = 0.15, V_run = (60 *
+    (0.01 + 0.05^2) + 20 * (0.02 + 0.15^2)) / 80 = 0.02; cluster 0 keeps 3/4 of its own: E~0 = (60 *
+    0.1 + 20 * 0.15) / 80 = 0.1125, V~0 = (0.6 + 0.4) / 80 = 0.0125; cluster 1, never driven on,
+    scores as the run: 0.15, 0.02. With no cluster evidence at all the run is the all-terrain column."""
     from ado_warp.config import AdoConfig
     from ado_warp.orchestrator import Orchestrator
 
     o = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=20.0, beta=0.0, gamma=0.0), clusters=3)
     o.E[:] = [[0.1, 0.0, 0.3]]
+    o.V[:] = [[0.01, 0.0, 0.02]]
     o.evidence[:] = [[60.0, 0.0, 60.0]]
-    E, _ = o.cluster_competence()
-    np.testing.assert_allclose(E, [[0.15, 0.3, 0.3]], rtol=1e-12)
-    np.testing.assert_allclose(o.scores([0.5, 0.5, 0.0]), [0.5 * 0.15 + 0.5 * 0.3], rtol=1e-12)
+    E, V = o.cluster_competence()
+    np.testing.assert_allclose(E, [[0.1125, 0.15, 0.3]], rtol=1e-12)
+    np.testing.assert_allclose(V, [[0.0125, 0.02, 0.02]], rtol=1e-12)
+    np.testing.assert_allclose(o.scores([0.5, 0.5, 0.0]), [0.5 * 0.1125 + 0.5 * 0.15], rtol=1e-12)
+    o.evidence[:] = [[0.0, 0.0, 60.0]]
+    E, V = o.cluster_competence()
+    np.testing.assert_allclose(E, [[0.3, 0.3, 0.3]], rtol=1e-12)
+    np.testing.assert_allclose(V, [[0.02, 0.02, 0.02]], rtol=1e-12)
     p = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=0.0, beta=0.0, gamma=0.0), clusters=3)
-    p.E[:] = o.E
+    p.E[:] = [[0.1, 0.0, 0.3]]
     np.testing.assert_allclose(p.scores([0.5, 0.5, 0.0]), [0.05], rtol=1e-12)  # the paper's form: E as learned
