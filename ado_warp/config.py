@@ -200,7 +200,8 @@ class AdoConfig:
                                 "P(k | xi_future) (0.9 = the discount of the replay error e; 1 = every step alike)")
     cluster_prior: float = _f(20.0, 0.0, 1e6, "windows", "proactive: a cluster's E and V are shrunk towards the "
                               "model's competence over every cluster of the run (and that towards the all-terrain "
-                              "column) with this many windows' weight (20 = 1 / eta, the EMA's memory; 0 = the "
+                              "column; the all-terrain column itself in the cluster's share of its recent windows) "
+                              "with this many windows' weight (20 = 1 / eta, the EMA's memory; 0 = the "
                               "paper's Eq. 3 as written)")
     cluster_eta: float = _f(0.002, 0.0, 1.0, "", "proactive: learning rate of the terrain clusters' E and V "
                             "(the competence map): their weighted running mean until 1 / cluster_eta windows' "

@@ -132,6 +132,9 @@ class Orchestrator:
         V: variance EMA [(m + rad)^2], (M, K) float64.
         evidence: summed responsibilities of the windows that updated each (model, cluster),
             (M, K) float64 (the window count for K = 1).
+        recent: each cluster's share of the all-terrain column's windows, (M, K) float64: the EMA
+            at that column's rate of P(k | xi) (the last column's entry is its own, 1 - (1 - eta)^n);
+            not saved with the competence (a run's last ~20 windows say nothing of the next run).
         C: inference time used in J [ms] (profile or measured), (M,) float64 (NaN = unknown).
         measured_ms: EMA of this device's timings [ms], (M,) float64 (NaN before the first).
         latency_counts: timings recorded per model, (M,) int64.
@@ -172,6 +175,7 @@ class Orchestrator:
         self.E = np.full((m, k), float(self.cfg.initial_error))
         self.V = np.full((m, k), float(self.cfg.initial_variance))
         self.evidence = np.zeros((m, k))
+        self.recent = np.zeros((m, k))
         self.skipped = np.zeros(m, np.int64)
         self._weights = _check_weights(self.cfg.alpha, self.cfg.beta, self.cfg.gamma)
         c0 = [LATENCY_PROFILES[prof][n] for n in models] if prof != MEASURED else [math.nan] * m
@@ -245,7 +249,8 @@ class Orchestrator:
         # NumPy's per-call overhead); g = eta P(k | xi) clipped to [0, 1] keeps E a convex combination
         eta, map_eta = self.cfg.eta, self.cfg.cluster_eta
         for c in range(k):
-            mean, var, ev = float(self.E[i, c]), float(self.V[i, c]), float(self.evidence[i, c])
+            mean, var, ev, rec = (float(self.E[i, c]), float(self.V[i, c]), float(self.evidence[i, c]),
+                                  float(self.recent[i, c]))
             terrain = map_eta > 0.0 and c < k - 1  # a terrain cluster of the competence map (not all terrain)
             for ew, pw in zip(e_ok, p_ok):
                 if terrain:  # the weighted running mean until 1 / map_eta windows' weight, then an EMA
@@ -256,7 +261,9 @@ class Orchestrator:
                 d = ew - mean
                 var = (1.0 - g) * var + g * d * d  # Eq. 2 with E after Eq. 1
                 ev += pw[c]
-            self.E[i, c], self.V[i, c], self.evidence[i, c] = mean, var, ev
+                g_all = min(eta * pw[k - 1], 1.0)  # the all-terrain column's rate
+                rec += g_all * (pw[c] - rec)
+            self.E[i, c], self.V[i, c], self.evidence[i, c], self.recent[i, c] = mean, var, ev, rec
         return n_ok
 
     def record_latency(self, model: str, ms: float) -> None:
@@ -316,32 +323,40 @@ class Orchestrator:
         """E and V per model and cluster as the score uses them, (M, K) each.
 
         With ``ado.cluster_prior`` = n0 > 0 and more than one cluster, each terrain cluster's E and
-        V are shrunk by their evidence w (the summed responsibilities of their windows) towards the
-        model's competence over the run, the evidence-weighted pool of every cluster (the law of
-        total variance for V), itself shrunk by n0 towards the last column (all terrain, the
-        reactive competence) while the run has little evidence::
+        V are shrunk by their evidence w (the summed responsibilities of their windows) towards a
+        target T_ik that mixes two estimates of a terrain the model knows little of: the
+        all-terrain column (the reactive competence: the last ~20 windows), in the share r_ik of
+        those windows that started on cluster k (:attr:`recent`), and for the rest the model's
+        competence over the run, the evidence-weighted pool of every cluster (the law of total
+        variance for V), itself shrunk by n0 towards the all-terrain column while the run has
+        little evidence::
 
             E_i,run = (sum_k w_ik E_ik + n0 E_i,all) / (sum_k w_ik + n0)
             V_i,run = (sum_k w_ik (V_ik + (E_ik - E_i,run)^2) + n0 (V_i,all + (E_i,all - E_i,run)^2)) / (sum_k w_ik + n0)
-            E~_ik = (w_ik E_ik + n0 E_i,run) / (w_ik + n0)      (V alike)
+            T_ik = r_ik E_i,all + (1 - r_ik) E_i,run
+            T^V_ik = r_ik V_i,all + (1 - r_ik) V_i,run + r_ik (1 - r_ik) (E_i,all - E_i,run)^2
+            E~_ik = (w_ik E_ik + n0 T_ik) / (w_ik + n0)      (V alike with T^V)
 
         A cluster never driven on scores as the model's competence over the terrain seen so far
         instead of its initial E (an optimism that would send the robot onto new terrain with the
         cheapest model) or the last column's (the last ~20 windows, by construction of another
-        terrain at a transition); with evidence well above n0 it is its own EMA, as in the paper's
-        Eq. 3.
+        terrain at a transition); the cluster the robot has just driven onto scores as the last
+        column does, so that proactive selection reacts to new terrain no later than the reactive
+        score; with evidence well above n0 a cluster is its own EMA, as in the paper's Eq. 3.
         """
         n0 = self.cfg.cluster_prior
         if n0 <= 0.0 or self.clusters == 1:
             return self.E, self.V
-        w = self.evidence[:, :-1]
+        w, r = self.evidence[:, :-1], self.recent[:, :-1]
         Ec, Vc, Ea, Va = self.E[:, :-1], self.V[:, :-1], self.E[:, -1:], self.V[:, -1:]
         total = w.sum(axis=1, keepdims=True) + n0
         Er = ((w * Ec).sum(axis=1, keepdims=True) + n0 * Ea) / total
         Vr = ((w * (Vc + (Ec - Er) ** 2)).sum(axis=1, keepdims=True) + n0 * (Va + (Ea - Er) ** 2)) / total
+        Et = r * Ea + (1.0 - r) * Er
+        Vt = r * Va + (1.0 - r) * Vr + r * (1.0 - r) * (Ea - Er) ** 2
         E, V = self.E.copy(), self.V.copy()
-        E[:, :-1] = (w * Ec + n0 * Er) / (w + n0)
-        V[:, :-1] = (w * Vc + n0 * Vr) / (w + n0)
+        E[:, :-1] = (w * Ec + n0 * Et) / (w + n0)
+        V[:, :-1] = (w * Vc + n0 * Vt) / (w + n0)
         return E, V
 
     def begin_cycle(self) -> None:

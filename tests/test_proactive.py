@@ -393,3 +393,28 @@ def test_thin_clusters_shrink_towards_the_run_competence():
     p = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=0.0, beta=0.0, gamma=0.0), clusters=3)
     p.E[:] = [[0.1, 0.0, 0.3]]
     np.testing.assert_allclose(p.scores([0.5, 0.5, 0.0]), [0.05], rtol=1e-12)  # the paper's form: E as learned
+
+
+def test_the_cluster_under_the_robot_shrinks_towards_the_all_terrain_column():
+    """Half the all-terrain column's recent windows started on cluster 1 (r = 0.5), which has no
+    evidence of its own: its target mixes that column and the run's competence, by hand (numbers of
+    the test above): T = 0.5 * 0.3 + 0.5 * 0.15 = 0.225, T^V = 0.5 * 0.02 + 0.5 * 0.02 + 0.25 *
+    0.15^2 = 0.025625. The share r is the all-terrain column's EMA of P(k | xi), eta = 0.1: windows
+    with P = [1, 0] then [0, 1] give r = [0.09, 0.1], the column's own 1 - 0.9^2 = 0.19; a window
+    on unseen ground (P = [0, 0]) then decays the clusters' shares by 0.9."""
+    from ado_warp.config import AdoConfig
+    from ado_warp.orchestrator import Orchestrator
+
+    o = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=20.0, beta=0.0, gamma=0.0), clusters=3)
+    o.E[:] = [[0.1, 0.0, 0.3]]
+    o.V[:] = [[0.01, 0.0, 0.02]]
+    o.evidence[:] = [[60.0, 0.0, 60.0]]
+    o.recent[:] = [[0.0, 0.5, 1.0]]
+    E, V = o.cluster_competence()
+    np.testing.assert_allclose(E, [[0.1125, 0.225, 0.3]], rtol=1e-12)
+    np.testing.assert_allclose(V, [[0.0125, 0.025625, 0.02]], rtol=1e-12)
+    q = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", eta=0.1), clusters=3)
+    assert q.update("m1", [0.2, 0.4], [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]) == 2
+    np.testing.assert_allclose(q.recent, [[0.09, 0.1, 0.19]], rtol=1e-12)
+    q.update("m1", [0.3], [[0.0, 0.0, 1.0]])  # a window on unseen ground: the clusters' shares decay
+    np.testing.assert_allclose(q.recent, [[0.081, 0.09, 0.271]], rtol=1e-12)
