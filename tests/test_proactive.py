@@ -369,6 +369,18 @@ def test_cli_proactive_bad_inputs_exit_2(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+def _thin_cluster_table():
+    """m1 with E [0.1, 0.0 | 0.3], V [0.01, 0.0 | 0.02], evidence [60, 0 | 60], n0 = 20."""
+    from ado_warp.config import AdoConfig
+    from ado_warp.orchestrator import Orchestrator
+
+    o = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=20.0, beta=0.0, gamma=0.0), clusters=3)
+    o.E[:] = [[0.1, 0.0, 0.3]]
+    o.V[:] = [[0.01, 0.0, 0.02]]
+    o.evidence[:] = [[60.0, 0.0, 60.0]]
+    return o
+
+
 def test_thin_clusters_shrink_towards_the_run_competence():
     """cluster_prior n0 = 20, by hand: E (m1) [0.1, 0.0 | 0.3], V [0.01, 0.0 | 0.02], evidence
     [60, 0 | 60]. The run's competence E_run = (60 * 0.1 + 20 * 0.3) / 80 = 0.15, V_run = (60 *
@@ -378,10 +390,7 @@ def test_thin_clusters_shrink_towards_the_run_competence():
     from ado_warp.config import AdoConfig
     from ado_warp.orchestrator import Orchestrator
 
-    o = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=20.0, beta=0.0, gamma=0.0), clusters=3)
-    o.E[:] = [[0.1, 0.0, 0.3]]
-    o.V[:] = [[0.01, 0.0, 0.02]]
-    o.evidence[:] = [[60.0, 0.0, 60.0]]
+    o = _thin_cluster_table()
     E, V = o.cluster_competence()
     np.testing.assert_allclose(E, [[0.1125, 0.15, 0.3]], rtol=1e-12)
     np.testing.assert_allclose(V, [[0.0125, 0.02, 0.02]], rtol=1e-12)
@@ -405,10 +414,7 @@ def test_the_cluster_under_the_robot_shrinks_towards_the_all_terrain_column():
     from ado_warp.config import AdoConfig
     from ado_warp.orchestrator import Orchestrator
 
-    o = Orchestrator(["m1"], AdoConfig(latency_profile="orin_nx", cluster_prior=20.0, beta=0.0, gamma=0.0), clusters=3)
-    o.E[:] = [[0.1, 0.0, 0.3]]
-    o.V[:] = [[0.01, 0.0, 0.02]]
-    o.evidence[:] = [[60.0, 0.0, 60.0]]
+    o = _thin_cluster_table()
     o.recent[:] = [[0.0, 0.5, 1.0]]
     E, V = o.cluster_competence()
     np.testing.assert_allclose(E, [[0.1125, 0.225, 0.3]], rtol=1e-12)
