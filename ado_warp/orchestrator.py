@@ -340,9 +340,10 @@ class Orchestrator:
         A cluster never driven on scores as the model's competence over the terrain seen so far
         instead of its initial E (an optimism that would send the robot onto new terrain with the
         cheapest model) or the last column's (the last ~20 windows, by construction of another
-        terrain at a transition); the cluster the robot has just driven onto scores as the last
-        column does, so that proactive selection reacts to new terrain no later than the reactive
-        score; with evidence well above n0 a cluster is its own EMA, as in the paper's Eq. 3.
+        terrain at a transition); the cluster the robot has just driven onto tends to the last
+        column, so new terrain is not scored as the terrain seen before until the cluster's own
+        evidence outweighs n0; with evidence well above n0 a cluster is its own EMA, as in the
+        paper's Eq. 3.
         """
         n0 = self.cfg.cluster_prior
         if n0 <= 0.0 or self.clusters == 1:
