@@ -111,6 +111,16 @@ def _host(a) -> np.ndarray:
     return a.numpy() if isinstance(a, wp.array) else np.asarray(a)
 
 
+def _mixture(weights: np.ndarray, means: np.ndarray, variances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance (law of total variance) of a mixture whose components lie along the last
+    axis (means and variances broadcast against the weights); the weights need not sum to 1.
+    Returns both with that axis kept (size 1)."""
+    total = weights.sum(axis=-1, keepdims=True)
+    mean = (weights * means).sum(axis=-1, keepdims=True) / total
+    var = (weights * (variances + (means - mean) ** 2)).sum(axis=-1, keepdims=True) / total
+    return mean, var
+
+
 def _check_weights(alpha: float, beta: float, gamma: float) -> tuple[float, float, float]:
     out = []
     for name, v in (("alpha", alpha), ("beta", beta), ("gamma", gamma)):
@@ -248,11 +258,12 @@ class Orchestrator:
         # Eqs. 1-2 window by window in Python floats (a few windows of an M x K table: faster than
         # NumPy's per-call overhead); g = eta P(k | xi) clipped to [0, 1] keeps E a convex combination
         eta, map_eta = self.cfg.eta, self.cfg.cluster_eta
+        g_all = [min(eta * pw[k - 1], 1.0) for pw in p_ok]  # the all-terrain column's rate per window
         for c in range(k):
             mean, var, ev, rec = (float(self.E[i, c]), float(self.V[i, c]), float(self.evidence[i, c]),
                                   float(self.recent[i, c]))
             terrain = map_eta > 0.0 and c < k - 1  # a terrain cluster of the competence map (not all terrain)
-            for ew, pw in zip(e_ok, p_ok):
+            for ew, pw, ga in zip(e_ok, p_ok, g_all):
                 if terrain:  # the weighted running mean until 1 / map_eta windows' weight, then an EMA
                     g = min(pw[c] * max(map_eta, 1.0 / (ev + pw[c])), 1.0) if ev + pw[c] > 0.0 else 0.0
                 else:
@@ -261,8 +272,7 @@ class Orchestrator:
                 d = ew - mean
                 var = (1.0 - g) * var + g * d * d  # Eq. 2 with E after Eq. 1
                 ev += pw[c]
-                g_all = min(eta * pw[k - 1], 1.0)  # the all-terrain column's rate
-                rec += g_all * (pw[c] - rec)
+                rec += ga * (pw[c] - rec)
             self.E[i, c], self.V[i, c], self.evidence[i, c], self.recent[i, c] = mean, var, ev, rec
         return n_ok
 
@@ -350,11 +360,11 @@ class Orchestrator:
             return self.E, self.V
         w, r = self.evidence[:, :-1], self.recent[:, :-1]
         Ec, Vc, Ea, Va = self.E[:, :-1], self.V[:, :-1], self.E[:, -1:], self.V[:, -1:]
-        total = w.sum(axis=1, keepdims=True) + n0
-        Er = ((w * Ec).sum(axis=1, keepdims=True) + n0 * Ea) / total
-        Vr = ((w * (Vc + (Ec - Er) ** 2)).sum(axis=1, keepdims=True) + n0 * (Va + (Ea - Er) ** 2)) / total
-        Et = r * Ea + (1.0 - r) * Er
-        Vt = r * Va + (1.0 - r) * Vr + r * (1.0 - r) * (Ea - Er) ** 2
+        # the run: every cluster by its evidence, the all-terrain (last) column by n0
+        Er, Vr = _mixture(np.concatenate([w, np.full_like(Ea, n0)], axis=1), self.E, self.V)
+        # the target: the all-terrain column in the share r, the run in the rest
+        Et, Vt = _mixture(np.stack([r, 1.0 - r], axis=-1), np.stack([Ea, Er], axis=-1), np.stack([Va, Vr], axis=-1))
+        Et, Vt = Et[..., 0], Vt[..., 0]
         E, V = self.E.copy(), self.V.copy()
         E[:, :-1] = (w * Ec + n0 * Et) / (w + n0)
         V[:, :-1] = (w * Vc + n0 * Vt) / (w + n0)
