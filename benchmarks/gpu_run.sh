@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# One GPU machine's measurements in one go, each stage under its own time limit, so that a short
+# slot on a lent machine still returns the most important results first.
+#
+#   bash benchmarks/gpu_run.sh OUT [LIMIT_S]      (from the repository root, ado-warp installed)
+#
+# Stages, in order: the whole test suite (pytest -n 16, CUDA cases included), the ADO overhead
+# benchmark (proactive part's share of the M1 cycle), the semantic pipeline per frame and per cycle,
+# each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations),
+# the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra). Each writes
+# OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
+# seconds. Run plain `pytest` against an installed package (importlib import mode), not the source
+# tree, when the tree is not installed editable.
+set -u
+OUT=${1:?usage: gpu_run.sh OUT [LIMIT_S]}
+LIMIT=${2:-600}
+mkdir -p "$OUT"
+T0=$(date +%s)
+left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
+stage() {  # stage NAME SECONDS CMD...: at most SECONDS, and never past LIMIT
+  local n=$1 s=$2 l a; shift 2
+  l=$(( $(left) - 5 )); [ "$s" -lt "$l" ] || s=$l
+  if [ "$s" -le 5 ]; then echo "$n skipped: no time left" | tee -a "$OUT/log.txt"; return; fi
+  a=$(date +%s)
+  timeout "$s" "$@" > "$OUT/$n.txt" 2>&1
+  echo "$n rc=$? in $(( $(date +%s) - a )) s" | tee -a "$OUT/log.txt"
+}
+bench() {  # bench NAME SECONDS FILE [pytest args]: a benchmark stage with its JSON
+  local n=$1 s=$2; shift 2
+  stage "$n" "$s" pytest -p no:cacheprovider "$@" --benchmark-json "$OUT/$n.json"
+}
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
+stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
+tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30
+bench ado 60 benchmarks/test_bench_ado.py -k cuda
+bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
+stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
+stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-block --impl m3=fused --device cuda:0 --out "$OUT/profile"
+bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k cuda
+bench pytorch_mppi 60 benchmarks/test_bench_pytorch_mppi.py -k cuda
+shopt -s nullglob
+python3 benchmarks/summarise.py "$OUT"/*.json | tee "$OUT/summary.txt"
+cat "$OUT/log.txt"
