@@ -6,14 +6,13 @@ import sys
 import numpy as np
 import pytest
 
-from ado_warp.config import MapConfig, VehicleConfig, make_config
+from ado_warp.config import VehicleConfig, make_config
 from ado_warp.models import M1, M2, REGISTRY
 from ado_warp.models import m2 as m2mod
 from ado_warp.models.m2 import IMPLS, m2_arch, random_m2_arrays
 from ado_warp.models.weights import WeightsError, load_weights, save_weights
 from ado_warp.planner import MPPIPlanner
 from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
-from ado_warp.terrain import TerrainMap
 from rollout_helpers import (
     ATOL_H30,
     H30,

@@ -9,7 +9,7 @@ from ado_warp.models import m3 as m3mod
 from ado_warp.models.m2 import m2_arch
 from ado_warp.models.m3 import IMPLS, PATCH, m3_arch, macs_per_step, random_m3_arrays
 from ado_warp.models.weights import WeightsError, load_weights, save_weights
-from ado_warp.state import NX, PITCH, ROLL, VX, VY, WZ, X, Y, YAW, Z
+from ado_warp.state import NX, X, Y, YAW, Z
 from ado_warp.terrain import TerrainMap
 from rollout_helpers import (
     ATOL_H30,

@@ -1,6 +1,5 @@
 """The latency scaling sweep (ado_warp.scaling, scripts/scaling.py) on the CPU, at tiny sizes."""
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -15,6 +14,7 @@ from ado_warp import scaling
 from ado_warp.config import ConfigError
 from ado_warp.plot import MODEL_BGR
 from ado_warp.provenance import device_info
+from script_loader import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 KS, HS, K_FIXED, H_FIXED = (8, 16), (5, 10), 16, 5
@@ -128,10 +128,7 @@ def test_bad_arguments_are_refused_before_any_timing():
 
 
 def _cli():
-    spec = importlib.util.spec_from_file_location("scaling_cli", ROOT / "scripts" / "scaling.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/scaling.py")
 
 
 def test_the_cli_writes_the_table_json_and_plot(tmp_path):

@@ -18,7 +18,6 @@ from ado_warp.semantic_map import SemanticMap
 from ado_warp.semantics import (
     FORMAT,
     CalibrationError,
-    Encoder,
     OpenCVEncoder,
     SemanticCalibration,
     TorchEncoder,

@@ -4,7 +4,6 @@ Short CPU soaks with small K: every fault kind is forced by a fixed schedule, th
 checked against the schedule, and a stack broken on purpose must be counted as failing.
 """
 
-import importlib.util
 import json
 import re
 import subprocess
@@ -21,6 +20,7 @@ from ado_warp.soak import EXPECTED_ERRORS, FAULT_KINDS, SoakReport, error_names_
 from ado_warp.stack import ControlStack
 from ado_warp.state import NX, STATE_NAMES, X
 from ado_warp.terrain import TerrainMap
+from script_loader import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 K = 16
@@ -112,9 +112,7 @@ def test_a_stack_that_returns_nan_commands_or_crashes_is_counted_as_failing(monk
     assert {"cycle": 24, "fault": "", "type": "IndexError", "message": "deep in a kernel"} in rep.unexpected["examples"]
     assert "FAILED (7 failures)" in rep.table()
     # and the CLI's exit code says so
-    spec = importlib.util.spec_from_file_location("soak_cli", ROOT / "scripts" / "soak.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
+    cli = load_script("scripts/soak.py")
     out = tmp_path / "cli"
     assert cli.main(["--cycles", "30", "--samples", str(K), "--device", "cpu", "--no-progress", "--out", str(out)]) == 1
     assert not SoakReport.from_json((out / "soak-m1.json").read_text()).ok

@@ -1,6 +1,5 @@
 """Start-up timing (ado_warp.startup, scripts/startup.py): each start a new process with its own kernel cache."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -8,15 +7,13 @@ from pathlib import Path
 import pytest
 
 from ado_warp import startup
+from script_loader import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cli():
-    spec = importlib.util.spec_from_file_location("startup_cli", ROOT / "scripts" / "startup.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/startup.py")
 
 
 def test_cold_compiles_into_its_empty_cache_and_warm_reuses_it(tmp_path):

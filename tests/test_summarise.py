@@ -1,18 +1,13 @@
 """benchmarks/summarise.py: one line per benchmark with its median, mean and extra_info; unreadable
 files reported, not raised."""
 
-import importlib.util
 import json
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from script_loader import load_script
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("summarise", ROOT / "benchmarks" / "summarise.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/summarise.py")
 
 
 def test_a_line_per_benchmark_in_microseconds_with_extra_info(tmp_path, capsys):

@@ -20,6 +20,7 @@ from ado_warp.sweep import (
     sweep,
     write_outputs,
 )
+from script_loader import load_script
 
 ARGMIN = AdoConfig(switch_margin=0.0)
 """The paper's rule (no hysteresis), which the hand-computed selections follow."""
@@ -201,16 +202,11 @@ def test_replay_errors_of_a_recorded_drive_are_finite(tiny_run, tmp_path):
 def test_sweep_script_runs_on_a_recorded_drive(tmp_path, capsys):
     """The README's command, small: a 6 s drive of the default course (16 samples, one 4.5 s window
     fits), then scripts/sweep_ado.py over m1 alone on a one-point grid writes its three outputs."""
-    import importlib.util
-    from pathlib import Path
-
     from ado_warp.cli import main
 
     run = tmp_path / "drive"
     assert main(["sim", "--samples", "16", "--max-time", "6", "--device", "cpu", "--no-progress", "--out", str(run)]) in (0, 1)
-    spec = importlib.util.spec_from_file_location("sweep_ado", Path(__file__).parents[1] / "scripts" / "sweep_ado.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scripts/sweep_ado.py")
     out = tmp_path / "sweep"
     rc = script.main(["--run", str(run / "run.mcap"), "--models", "m1", "--stride", "25", "--alpha", "1", "--beta", "0",
                       "--gamma", "0.01", "--out", str(out)])

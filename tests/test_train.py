@@ -1,6 +1,5 @@
 """Training of M2 and M3: the small mode end to end, exported weights on the Warp path, loss goes down."""
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from ado_warp.models.train.nets import TorchTerrain, m3_patch  # noqa: E402
 from ado_warp.models.train.train import TerrainBank, rollout_loss, rotation_error  # noqa: E402
 from ado_warp.models.weights import load_weights  # noqa: E402
 from ado_warp.state import NX, PITCH, ROLL, X, Y, YAW, Z  # noqa: E402
+from script_loader import load_script  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 VEH = VehicleConfig()
@@ -29,10 +29,7 @@ TORCH_TOL = 1e-5
 
 
 def _train_script():
-    spec = importlib.util.spec_from_file_location("train_models_script", REPO / "scripts" / "train_models.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/train_models.py")
 
 
 @pytest.fixture(scope="module")
