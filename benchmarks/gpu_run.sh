@@ -25,13 +25,13 @@ stage() {  # stage NAME SECONDS CMD...: at most SECONDS, and never past LIMIT
   timeout "$s" "$@" > "$OUT/$n.txt" 2>&1
   echo "$n rc=$? in $(( $(date +%s) - a )) s" | tee -a "$OUT/log.txt"
 }
-bench() {  # bench NAME SECONDS FILE [pytest args]: a benchmark stage with its JSON
+bench() {  # bench NAME SECONDS PYTEST_ARGS...: a benchmark stage, its JSON in OUT/NAME.json
   local n=$1 s=$2; shift 2
   stage "$n" "$s" pytest -p no:cacheprovider "$@" --benchmark-json "$OUT/$n.json"
 }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
 stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
-tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30
+[ -f "$OUT/tests.txt" ] && { tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30; }
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
 bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"

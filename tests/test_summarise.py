@@ -6,16 +6,12 @@ import json
 from script_loader import load_script
 
 
-def _load():
-    return load_script("benchmarks/summarise.py")
-
-
 def test_a_line_per_benchmark_in_microseconds_with_extra_info(tmp_path, capsys):
     f = tmp_path / "b.json"
     f.write_text(json.dumps({"datetime": "2026-12-17T00:00:00", "benchmarks": [
         {"fullname": "benchmarks/test_x.py::test_cycle[cuda:0]", "stats": {"median": 2.5e-4, "mean": 3.0e-4, "rounds": 7},
          "extra_info": {"share_of_m1_cycle": 0.031}}]}))
-    assert _load().main([str(f), str(tmp_path / "missing.json")]) == 0
+    assert load_script("benchmarks/summarise.py").main([str(f), str(tmp_path / "missing.json")]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0] == f"# {f}: 2026-12-17T00:00:00"
     line = out[1]
