@@ -13,10 +13,11 @@ needs no launch or synchronisation of its own (:meth:`TerrainContext.update`,
   the graph, so reading it after the update gives what a read after the append would;
 * ``P(k | xi_future)`` along the new nominal trajectory (the planar bicycle's path of the updated
   nominal controls from the cycle's start state, the same for every model in control), the steps
-  weighted by ``lam^j``, plus the share of unknown ground as a last entry, copied to pinned host
-  memory in the same graph (the control stack has it written into its planner's read-back, which
-  brings it with the command: :meth:`TerrainContext.read_back_with`);
-  :attr:`TerrainContext.p_future` reads it after the cycle (the next cycle's selection uses it).
+  weighted by ``lam^j``, plus the share of unknown ground as a last entry, written into the
+  planner's extra read-back when it has K + 1 slots (the control stack's planner: it comes back
+  with the command, no copy of its own), else into the context's own array (on CUDA copied to
+  pinned host memory in the same graph); :attr:`TerrainContext.p_future` reads it after the cycle
+  (the next cycle's selection uses it).
 
 Imports: numpy, warp, the proactive kernels and the state layout (the map and the history come in as objects).
 """
@@ -65,42 +66,46 @@ class TerrainContext:
         # without a planner the clusters ahead are left out and these are not read
         self._no_plan = (VehicleGeom(), 0.0, wp.zeros(NX, dtype=wp.float32, device=self.device),
                          wp.zeros((0, NU), dtype=wp.float32, device=self.device))
-        self._p_h = self._p_np = None  # on CUDA: a pinned host copy of _p (until read_back_with)
-        if self.device.is_cuda:
-            self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True)
-            self._p_np = self._p_h.numpy()
-        self._reader = None  # the planner whose read-back brings P(k | xi_future) (read_back_with)
+        # on CUDA the own output is copied to pinned host memory in the same launch sequence (graph)
+        self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True) if self.device.is_cuda else None
+        self._p_np = self._p_h.numpy() if self._p_h is not None else None
+        self._reader = None  # the planner whose read-back brought the last P(k | xi_future), if any
 
-    def read_back_with(self, planner) -> None:
-        """Write ``P(k | xi_future)`` into ``planner.extra_readout`` (K + 1 floats), so that the
-        planner's one read-back of the cycle brings it with the command (no copy of its own, one
-        graph node less); :attr:`p_future` then reads :meth:`planner.read_extra`. Call before the
-        planner's first cycle (its graphs capture the output array).
-
-        Raises:
-            ValueError: the planner's extra read-back is not K + 1 floats, or on another device.
-        """
-        out = planner.extra_readout
-        n = 0 if out is None else out.shape[0]
-        if n != self.clusters + 1:
-            raise ValueError(f"planner.extra_readout has {n} floats: the context needs K + 1 = {self.clusters + 1}")
+    def _output(self, planner):
+        """The array P(k | xi_future) goes to: ``planner.extra_readout`` when it has one (it must be
+        K + 1 floats on the map's device), else the context's own."""
+        out = getattr(planner, "extra_readout", None)
+        if out is None:
+            return self._p
+        if out.shape[0] != self.clusters + 1:
+            raise ValueError(f"planner.extra_readout has {out.shape[0]} floats: the context needs K + 1 = {self.clusters + 1}")
         if out.device != self.device:
             raise ValueError(f"planner on {out.device}, map on {self.device}")
-        self._p, self._reader = out, planner
-        self._p_h = self._p_np = None  # the own pinned copy is not used any more
+        return out
 
     def update(self, planner=None) -> None:
         """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
         along its nominal trajectory (its ``x0``, ``nominal``, ``geom`` and ``cfg.mppi.dt``), in one
-        launch (capturable; the stack's ``post_cycle`` hook)."""
+        launch (capturable; the stack's ``post_cycle`` hook). A planner with an extra read-back
+        (``extra_readout``, K + 1 floats) gets ``P(k | xi_future)`` there: its cycle's one read-back
+        brings it with the command, and :attr:`p_future` reads :meth:`planner.read_extra`.
+
+        Raises:
+            ValueError: the planner's extra read-back is not K + 1 floats, or on another device.
+        """
         t, h = self.terrain, self.history
         plan = self._no_plan if planner is None else (planner.geom, planner.cfg.mppi.dt, planner.x0, planner.nominal)
+        out = self._output(planner)
         wp.launch_tiled(pk.context_kernel(self.clusters), dim=1,
                         inputs=[self.radius_cells, self.lam, int(planner is not None), plan[0], float(plan[1]),
                                 t.meta, t.features, t.responsibilities, h._ring, h.state, plan[2], plan[3]],
-                        outputs=[h.xi, h.flag, self._p], block_dim=pk.CONTEXT_BLOCK, device=self.device)
-        if planner is not None and self._p_h is not None:
-            wp.copy(self._p_h, self._p)
+                        outputs=[h.xi, h.flag, out], block_dim=pk.CONTEXT_BLOCK, device=self.device)
+        if out is self._p:
+            self._reader = None
+            if planner is not None and self._p_h is not None:
+                wp.copy(self._p_h, self._p)
+        else:
+            self._reader = planner
 
     @property
     def p_future(self) -> np.ndarray:

@@ -109,7 +109,8 @@ class MPPIPlanner:
             :meth:`ado_warp.history.History.launch_append`): capturable, no host synchronisation.
         post_cycle: callables that enqueue device work after the nominal update, inside the graph
             and before the cycle's read-back (e.g. the terrain context along the new nominal);
-            ``post_cycle(planner)`` gets the planner.
+            ``post_cycle(planner)`` gets the planner. Both are fixed here: every model's graph
+            captures them (read-only attributes).
         extra_readout: floats that such work may write into :attr:`extra_readout` (device; None
             for 0) to have them come back with the command in the cycle's one read-back
             (:meth:`read_extra`).
@@ -123,8 +124,7 @@ class MPPIPlanner:
         if abs(model.dt - mp.dt) > 1e-9:
             raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {mp.dt} s")
         self.terrain = terrain
-        self.pre_cycle = tuple(pre_cycle)
-        self.post_cycle = tuple(post_cycle)
+        self._hooks = (tuple(pre_cycle), tuple(post_cycle))  # (pre, post); captured into every graph
         self.models = {}
         self.graphs = {}
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph)
@@ -182,6 +182,16 @@ class MPPIPlanner:
         self.active = None
         self.add_model(model)
         self.active = model.name
+
+    @property
+    def pre_cycle(self) -> tuple:
+        """The callables enqueued at each cycle's start (fixed at construction: the graphs hold them)."""
+        return self._hooks[0]
+
+    @property
+    def post_cycle(self) -> tuple:
+        """The callables enqueued after each cycle's nominal update (fixed at construction)."""
+        return self._hooks[1]
 
     # ------------------------------------------------------------- setup
     def _sampling_params(self) -> mk.SamplingParams:
@@ -241,7 +251,8 @@ class MPPIPlanner:
         d = self.device
         if self._pinned:
             wp.copy(self._input, self._input_h)
-        for hook in self.pre_cycle:
+        pre, post = self._hooks
+        for hook in pre:
             hook()
         wp.launch(mk.sample_controls_kernel, dim=self.K, inputs=[self.sampling, self.seed, self.nominal], outputs=[self.controls], device=d)
         model.rollout(self.x0, self.controls, self.terrain, self.states)
@@ -263,7 +274,7 @@ class MPPIPlanner:
             block_dim=mk.REDUCE_BLOCK,
             device=d,
         )
-        for hook in self.post_cycle:
+        for hook in post:
             hook(self)
         if self._pinned:
             wp.copy(self._readout_h, self._readout)

@@ -315,13 +315,12 @@ def _timed_cycle(planner, x: np.ndarray, *, graph: bool, rec: _Recorder | None =
         planner._run(graph)
     else:
         model = planner.models[planner.active]
-        hooks = planner.pre_cycle, planner.post_cycle
-        planner.pre_cycle = tuple(_staged_hook(h, rec, "pre_cycle") for h in hooks[0])
-        planner.post_cycle = tuple(_staged_hook(h, rec, "post_cycle") for h in hooks[1])
+        hooks = planner._hooks  # wrapped for this uncaptured cycle only (the graphs keep the originals)
+        planner._hooks = tuple(tuple(_staged_hook(h, rec, stage) for h in hs) for hs, stage in zip(hooks, ("pre_cycle", "post_cycle")))
         try:
             planner._launch_cycle(_StagedModel(model, rec))
         finally:
-            planner.pre_cycle, planner.post_cycle = hooks
+            planner._hooks = hooks
     t3 = time.perf_counter()
     cmd = planner._read("command").astype(np.float64)
     t4 = time.perf_counter()

@@ -180,6 +180,8 @@ class ControlStack:
             to :meth:`step` is projected onto the map's semantic layers (``terrain`` must have its
             K cluster layers), every history record gets the context of its cell (``xi_dim`` = K)
             and :attr:`context` the clusters along each new nominal (:mod:`ado_warp.context`).
+        use_graph: capture each model's cycle into a graph when the planner is built (default: on
+            CUDA; True on the CPU replays Warp's CPU graphs, which tests use to run the captured path).
 
     Raises:
         ValueError: no model, or two models of one name.
@@ -198,6 +200,7 @@ class ControlStack:
         camera_rate_hz: float | None = None,
         history_capacity: int | None = None,
         semantics=None,
+        use_graph: bool | None = None,
     ):
         models = list(models.values()) if isinstance(models, Mapping) else list(models)
         if not models:
@@ -225,10 +228,8 @@ class ControlStack:
             post.append(self.context.update)
         self.semantic_frames = 0
         self.semantic_failures = 0
-        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post,
-                                   extra_readout=k + 1 if semantics is not None else 0)
-        if self.context is not None:
-            self.context.read_back_with(self.planner)  # P(k | xi_future) comes back with the command
+        self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post, use_graph=use_graph,
+                                   extra_readout=k + 1 if semantics is not None else 0)  # P(k | xi_future) back with the command
         for m in models[1:]:
             self.planner.add_model(m)
         self.planner.set_path(route)

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import warp as wp
 
 from ado_warp.ado import ReactiveADO
 from ado_warp.cli import main
@@ -275,9 +276,13 @@ class _Shifted:
 
     def rollout(self, x0, controls, terrain, out):
         self._m.rollout(x0, controls, terrain, out)
-        s = out.numpy()
-        s[..., X] += 3.0
-        out.assign(s)
+        wp.launch(_shift_x, dim=out.shape[:2], inputs=[out, 3.0], device=out.device)  # capturable (CUDA graph)
+
+
+@wp.kernel
+def _shift_x(out: wp.array3d(dtype=wp.float32), dx: float):
+    k, j = wp.tid()
+    out[k, j, X] = out[k, j, X] + dx
 
 
 def test_windows_are_credited_to_the_model_in_control_at_their_start():

@@ -210,11 +210,13 @@ def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(dev
     assert np.isnan(xi[0]).all() and flags[0] & FLAG_NO_XI  # the third: unseen ground
 
 
-def test_the_clusters_ahead_come_back_with_the_planners_command(device):
-    """Written into the planner's extra read-back (the control stack's set-up), P(k | xi_future)
-    after a real planner cycle (its graph on CUDA) is the one the context's own output gives for
-    that cycle's start state and nominal; the planner's command and its other read-backs are
-    unchanged by the extra slots."""
+@pytest.mark.parametrize("graph", [None, True], ids=["default", "graph"])
+def test_the_clusters_ahead_come_back_with_the_planners_command(device, graph):
+    """As the control stack sets it up (the context's update a ``post_cycle`` hook of a planner
+    with K + 1 extra read-back slots), P(k | xi_future) after real planner cycles (their graph,
+    captured when the planner is built: on CUDA by default, on the CPU with ``graph``) is the one
+    the context's own output gives for the last cycle's start state and nominal; the planner's
+    command is unchanged by the extra slots."""
     cfg = Config()
     cfg = dataclasses.replace(cfg, mppi=dataclasses.replace(cfg.mppi, samples=32))
     t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
@@ -226,24 +228,77 @@ def test_the_clusters_ahead_come_back_with_the_planners_command(device):
     x0[X], x0[Y] = _cell_xy(t, 128, 128)
     cmds, ps = [], []
     for extra in (0, K + 1):
-        planner = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t, extra_readout=extra)
-        planner.set_path([[x0[X], x0[Y]], [x0[X] + 5.0, x0[Y]]])
         ctx = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.9, radius=0.1)
-        if extra:
-            ctx.read_back_with(planner)
-            planner.post_cycle = (ctx.update,)
+        planner = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t, use_graph=graph,
+                              post_cycle=(ctx.update,) if extra else (), extra_readout=extra)
+        planner.set_path([[x0[X], x0[Y]], [x0[X] + 5.0, x0[Y]]])
         cmds.append([planner.step(x0).command for _ in range(3)])
         if extra:
             got = ctx.p_future.copy()
             own = TerrainContext(t, History(8, xi_dim=K, device=device), lam=0.9, radius=0.1)
-            own.update(planner)  # the same start state and nominal, its own output
+            # the same start state and nominal, into the context's own output
+            own.update(SimpleNamespace(x0=planner.x0, nominal=planner.nominal, geom=planner.geom, cfg=cfg))
             wp.synchronize_device(t.device)
             ps = (got, own.p_future)
     np.testing.assert_array_equal(cmds[0], cmds[1])
     assert 0.0 < ps[0][-1] < 1.0 and ps[0][:K].sum() > 0.1  # known and unknown ground ahead
     np.testing.assert_array_equal(ps[0], ps[1])
-    with pytest.raises(ValueError, match="planner.extra_readout has 0 floats: the context needs K \\+ 1 = 4"):
-        ctx.read_back_with(MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t))
+    with pytest.raises(ValueError, match="planner.extra_readout has 2 floats: the context needs K \\+ 1 = 4"):
+        bad = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t, post_cycle=(ctx.update,), extra_readout=2)
+        bad.set_path([[x0[X], x0[Y]], [x0[X] + 5.0, x0[Y]]])
+        bad.step(x0)  # (on CUDA the graph's capture at construction already runs the hook)
+    with pytest.raises(AttributeError):
+        planner.post_cycle = ()  # fixed at construction: every model's graph holds the hooks
+
+
+def test_a_proactive_stack_captures_its_context_into_every_models_graph():
+    """A proactive control stack on the CPU with its models' cycles captured into graphs (Warp's
+    CPU graphs: the path CUDA always takes) gives the commands and the clusters ahead
+    (``context.p_future``) of the same stack launching every cycle, for both models it switches
+    between; the clusters ahead are the context's own output for each cycle's start state and
+    nominal (seen ground ahead)."""
+    from ado_warp.config import make_config
+    from ado_warp.models import M2
+    from ado_warp.semantic_map import SemanticMap
+    from ado_warp.semantics import OpenCVEncoder, SemanticCalibration
+    from ado_warp.stack import ControlStack
+
+    cfg = make_config(mppi={"samples": 16})
+    rng = np.random.default_rng(3)
+    enc = OpenCVEncoder(patch=8)
+    cal = SemanticCalibration.fit(rng.normal(size=(200, enc.n_features)).astype(np.float32), enc, n_clusters=K)
+    t0 = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device="cpu")
+    cells = [(iy, ix) for iy in range(120, 136) for ix in range(128, 180) if rng.random() < 0.7]
+    probs = rng.dirichlet(np.ones(K), len(cells))
+
+    class Alternate:
+        def choose(self, t, state):
+            return ("m1", "m2")[int(round(t / cfg.mppi.dt)) % 2]
+
+    runs = {}
+    for graph in (False, True):
+        t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device="cpu")
+        _set_semantics(t, cells, probs)
+        stack = ControlStack(cfg, [M1(cfg.vehicle, dt=cfg.mppi.dt), M2(cfg.vehicle, dt=cfg.mppi.dt)], t,
+                             route=np.array([(0.0, 0.0), (5.0, 0.0)]), known_heights=lambda x, y: np.zeros_like(x),
+                             semantics=SemanticMap(cal, enc, device="cpu"), chooser=Alternate(), use_graph=graph)
+        assert stack.planner.use_graph is graph
+        x0 = np.zeros(NX)
+        x0[X], x0[Y] = _cell_xy(t0, 128, 128)
+        cmds, ps, own = [], [], []
+        for i in range(4):
+            cmds.append(stack.step(i * cfg.mppi.dt, x0).command)
+            ps.append(stack.context.p_future.copy())
+            ref = TerrainContext(t, History(8, xi_dim=K, device="cpu"), lam=cfg.ado.future_discount,
+                                 radius=cfg.ado.context_radius)
+            p = stack.planner
+            ref.update(SimpleNamespace(x0=p.x0, nominal=p.nominal, geom=p.geom, cfg=cfg))
+            own.append(ref.p_future.copy())
+        runs[graph] = (np.array(cmds), np.array(ps))
+        np.testing.assert_array_equal(runs[graph][1], np.array(own))
+        assert all(q[:K].sum() > 0.5 and q.sum() == pytest.approx(1.0, abs=1e-6) for q in ps)  # seen ground ahead
+    np.testing.assert_array_equal(runs[True][0], runs[False][0])
+    np.testing.assert_array_equal(runs[True][1], runs[False][1])
 
 
 def test_context_needs_the_history_of_the_maps_cluster_count(device):
