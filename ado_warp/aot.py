@@ -71,7 +71,7 @@ planner's graph) and the replay error of the orchestrator."""
 SEMANTIC_MODULES = ("ado_warp.kernels.semantics",)
 """Warp modules of proactive ADO's semantic map (PCA, mixture, projection; default block size). The
 terrain-context kernel of the planner's graph is a factory per cluster count
-(:func:`ado_warp.kernels.proactive.context_kernel`), added for the ``clusters`` given."""
+(:func:`ado_warp.kernels.proactive.context_kernels`), added for the ``clusters`` given."""
 
 
 @dataclass
@@ -210,8 +210,9 @@ def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None
         if clusters is not None:
             from ado_warp.kernels import proactive
 
-            k = proactive.context_kernel(clusters)
-            out.append(PlannerModule(k.module, proactive.CONTEXT_BLOCK, ["stack"], [k.key]))
+            kern = proactive.context_kernels(clusters)
+            for k, block in ((kern.sums, proactive.SUMS_BLOCK), (kern.combine, proactive.COMBINE_BLOCK)):
+                out.append(PlannerModule(k.module, block, ["stack"], [k.key]))
     return out
 
 

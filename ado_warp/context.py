@@ -1,10 +1,10 @@
 """The terrain context of proactive ADO on the device: what the semantic layers of the map say about
 the executed cycles and about the trajectory ahead (paper Sec. IV-B, Eq. 3).
 
-:class:`TerrainContext` owns one launch a cycle that the control stack hands to its planner as a
+:class:`TerrainContext` owns the cycle's launches that the control stack hands to its planner as a
 ``post_cycle`` hook, so it runs inside the planner's captured graph after the nominal update and
-needs no launch or synchronisation of its own (:meth:`TerrainContext.update`,
-:func:`ado_warp.kernels.proactive.context_kernel`):
+needs no launch or synchronisation of its own (:meth:`TerrainContext.update`, two launches:
+:func:`ado_warp.kernels.proactive.context_kernels`):
 
 * the newest history record's ``xi`` = ``P(k | xi)`` of the map cells around its position, or
   none (NaN and the no-context flag) where the semantic map has not seen the ground. The replay
@@ -70,6 +70,15 @@ class TerrainContext:
         self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True) if self.device.is_cuda else None
         self._p_np = self._p_h.numpy() if self._p_h is not None else None
         self._reader = None  # the planner whose read-back brought the last P(k | xi_future), if any
+        self._sums = {}  # horizon -> the scratch rows of the two launches (_scratch)
+
+    def _scratch(self, steps: int):
+        """The (1 + steps, K + 1) rows of per-point sums between the two launches, one array per
+        horizon, made at the first (uncaptured) launch: the planner's warm-up cycle before its capture."""
+        a = self._sums.get(steps)
+        if a is None:
+            a = self._sums[steps] = wp.zeros((1 + steps, self.clusters + 1), dtype=wp.float32, device=self.device)
+        return a
 
     def _output(self, planner):
         """The array P(k | xi_future) goes to: ``planner.extra_readout`` when it has one (it must be
@@ -85,8 +94,8 @@ class TerrainContext:
 
     def update(self, planner=None) -> None:
         """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
-        along its nominal trajectory (its ``x0``, ``nominal``, ``geom`` and ``cfg.mppi.dt``), in one
-        launch (capturable; the stack's ``post_cycle`` hook). A planner with an extra read-back
+        along its nominal trajectory (its ``x0``, ``nominal``, ``geom`` and ``cfg.mppi.dt``), in two
+        launches (capturable once the planner's horizon has been seen; the stack's ``post_cycle`` hook). A planner with an extra read-back
         (``extra_readout``, K + 1 floats) gets ``P(k | xi_future)`` there: its cycle's one read-back
         brings it with the command, and :attr:`p_future` reads :meth:`planner.read_extra`.
 
@@ -96,10 +105,15 @@ class TerrainContext:
         t, h = self.terrain, self.history
         plan = self._no_plan if planner is None else (planner.geom, planner.cfg.mppi.dt, planner.x0, planner.nominal)
         out = self._output(planner)
-        wp.launch_tiled(pk.context_kernel(self.clusters), dim=1,
-                        inputs=[self.radius_cells, self.lam, int(planner is not None), plan[0], float(plan[1]),
-                                t.meta, t.features, t.responsibilities, h._ring, h.state, plan[2], plan[3]],
-                        outputs=[h.xi, h.flag, out], block_dim=pk.CONTEXT_BLOCK, device=self.device)
+        future, steps = int(planner is not None), int(plan[3].shape[0])
+        sums = self._scratch(steps)
+        kern = pk.context_kernels(self.clusters)
+        wp.launch_tiled(kern.sums, dim=1 + steps,
+                        inputs=[self.radius_cells, future, plan[0], float(plan[1]), t.meta, t.features, t.responsibilities,
+                                h._ring, h.state, plan[2], plan[3]],
+                        outputs=[sums], block_dim=pk.SUMS_BLOCK, device=self.device)
+        wp.launch_tiled(kern.combine, dim=1, inputs=[self.lam, future, steps, h._ring, sums],
+                        outputs=[h.xi, h.flag, out], block_dim=pk.COMBINE_BLOCK, device=self.device)
         if out is self._p:
             self._reader = None
             if planner is not None and self._p_h is not None:

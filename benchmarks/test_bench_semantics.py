@@ -6,7 +6,7 @@ PCA, the mixture responsibilities and the projection onto the map (``SemanticMap
 frame of the default camera size (64 x 48 px, 8 px patches) and a realistic one (320 x 240 px), with
 the shipped calibration (K = 10). Per control cycle: the proactive part of the selection, i.e. the
 newest record's context and the clusters along the nominal's planar path (``TerrainContext.update``,
-one launch; inside the planner's graph on CUDA) plus reading it and scoring Eq. 3 on the host
+two launches; inside the planner's graph on CUDA) plus reading it and scoring Eq. 3 on the host
 (``ProactiveADO._p_future`` +
 ``Orchestrator.select``), beside the reactive selection alone.
 """
@@ -79,7 +79,7 @@ def test_semantic_map_update_per_frame(benchmark, device, size):
 @pytest.mark.parametrize("mode", ["reactive", "proactive"])
 def test_selection_per_cycle(benchmark, device, mode):
     """The per-cycle part: reactive selection, or the newest record's context and the clusters
-    along the nominal (one launch) plus Eq. 3."""
+    along the nominal (two launches) plus Eq. 3."""
     cal = SemanticCalibration.load(DEFAULT_SEMANTICS)
     k = cal.n_clusters
     terrain = TerrainMap(MapConfig(), VehicleConfig(), centre=(0.0, 0.0), n_clusters=k, device=device)

@@ -81,7 +81,8 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     # proactive ADO: the semantic map's module and the terrain-context kernel of that cluster count
     got = {(p.module, p.block_dim) for p in aot.planner_modules(clusters=7)}
     assert got == _expected() | {(wp.get_module(semantics.__name__), 256),
-                                 (proactive.context_kernel(7).module, proactive.CONTEXT_BLOCK)}
+                                 (proactive.context_kernels(7).sums.module, proactive.SUMS_BLOCK),
+                                 (proactive.context_kernels(7).combine.module, proactive.COMBINE_BLOCK)}
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="clusters"):
             aot.planner_modules(clusters=bad)
@@ -105,7 +106,7 @@ def test_build_writes_every_module_with_the_live_hash(built):
         assert m["bytes"] == sum(f.stat().st_size for f in folder.iterdir())
         assert m["compile_s"] > 0
         assert m["name"] in stdout
-    assert "16 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
+    assert "17 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
 
 
 def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):

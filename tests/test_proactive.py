@@ -160,13 +160,15 @@ def _disc_context(known, resp, iy, ix, r):
 
 
 @pytest.mark.usefixtures("wide_cpu_blocks")
-def test_one_launch_gives_the_record_context_and_the_clusters_ahead_as_numpy(device):
-    """The per-cycle launch (the stack's post-cycle hook) at the block width it runs with on CUDA,
-    with more steps than threads (each thread takes several): the newest record's context and
+@pytest.mark.parametrize("r", [1, 7])
+def test_the_launches_give_the_record_context_and_the_clusters_ahead_as_numpy(device, r):
+    """The per-cycle launches (the stack's post-cycle hook) at the block widths they run with on
+    CUDA, with more steps than the combining block's threads (each takes several) and, at r = 7,
+    more disc cells (225) than a point's block has threads: the newest record's context and
     P(k | xi_future) against a float64 reference over a random semantic patch."""
     rng = np.random.default_rng(7)
     t = _map(device)
-    h_steps, r = 45, 1
+    h_steps = 45 if r == 1 else 70  # past the patch's end by more than the disc's radius
     cells = [(100 + dy, 110 + dx) for dy in range(6) for dx in range(40) if rng.random() < 0.6]
     probs = rng.dirichlet(np.ones(K), len(cells))
     _set_semantics(t, cells, probs)
