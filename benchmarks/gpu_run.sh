@@ -35,7 +35,7 @@ stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
 bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
-stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-block --impl m3=fused --device cuda:0 --out "$OUT/profile"
+stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"
 bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k cuda
 bench pytorch_mppi 60 benchmarks/test_bench_pytorch_mppi.py -k cuda
 shopt -s nullglob

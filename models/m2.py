@@ -30,18 +30,21 @@ buffers, so a rollout can be captured in a CUDA graph:
 * ``"fused-block"``: one kernel too, but one block of threads per sample
   (:func:`m2_block_kernel`): each layer's units are shared out over the block's threads and
   handed to the next layer through shared-memory tiles, so K samples fill K blocks (the fused
-  kernels above put 32 samples in a block: 63 blocks at K = 2000 on a 132-SM H100). Not yet
-  timed on a GPU; ``auto`` does not pick it.
+  kernels above put 32 samples in a block: 63 blocks at K = 2000 on a 132-SM H100). ``auto``
+  picks it on CUDA.
 * ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
   each parallel over K x n_out threads; the generic layer-by-layer path.
 
 Measured (K = 2000, H = 30, dt = 0.15 s, graph replay, medians; BENCHMARKS.md): on an NVIDIA
 H100 on 2026-12-15 with Warp's own tile GEMM, fused-tile 0.71 ms, layers-tile 1.13 ms,
-fused-scalar 1.68 ms, layers-scalar 1.70 ms; each compiles in a few seconds. So CUDA uses
-fused-tile (2.4x the scalar kernel) and the CPU fused-scalar (a CPU block is one thread, so the
-tile variant has nothing to share; the fused kernel is twice as fast as the layered one without a
-graph: counterfactual replay). With cuBLASDx (:data:`ado_warp.kernels.nn.MATHDX_GEMM`) fused-tile
+fused-scalar 1.68 ms, layers-scalar 1.70 ms; each compiles in a few seconds. On an NVIDIA H200
+on 2026-12-21 (after the fourth session's planner changes), fused-block 0.543 ms, fused-tile
+0.815 ms, layers-tile 1.18 ms, fused-scalar 1.73 ms, layers-scalar 1.77 ms; the whole MPPI cycle
+0.72 ms with fused-block against 0.98 ms with fused-tile. So CUDA uses fused-block (3.2x the
+scalar kernel, 1.5x fused-tile) and the CPU fused-scalar (a CPU block is one thread, so the tile
+and block variants have nothing to share; the fused kernel is twice as fast as the layered one
+without a graph: counterfactual replay). With cuBLASDx (:data:`ado_warp.kernels.nn.MATHDX_GEMM`) fused-tile
 took 0.99 ms on an H200 after 130-160 s of LTO compile per kernel, so it stays off.
 """
 
@@ -78,7 +81,7 @@ TRAIN_SCRIPT = "scripts/train_models.py --models m2"
 """The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
 
 IMPLS = ("fused-scalar", "fused-tile", "fused-block", "layers-scalar", "layers-tile")
-AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-tile"}
+AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-block"}
 """``impl="auto"`` per device type (from the K = 2000, H = 30 timings in the module docstring)."""
 FUSED_BLOCK = 32
 """Samples (threads) per block of the fused tile kernel."""

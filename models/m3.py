@@ -68,10 +68,12 @@ TRAIN_SCRIPT = "scripts/train_models.py --models m3"
 IMPLS = ("scalar", "tile", "tile-dense", "fused")
 """Layer paths: all scalar, all tile, or tile for the dense layers and scalar for the convolutions
 (each one launch per layer and step), or the whole rollout in one launch (:func:`m3_fused_kernel`)."""
-AUTO_IMPL = {"cpu": "scalar", "cuda": "tile"}
-"""``impl="auto"`` per device type. K = 2000, H = 30 rollout on an NVIDIA H100 (2026-12-15, graph
-replay, Warp's own tile GEMM): tile 2.13 ms, tile-dense 3.98 ms, scalar 4.48 ms; on the CPU a block
-is one thread, so the scalar path."""
+AUTO_IMPL = {"cpu": "scalar", "cuda": "fused"}
+"""``impl="auto"`` per device type. K = 2000, H = 30 rollout, graph replay: on an NVIDIA H200
+(2026-12-21) fused 1.29 ms, tile 2.15 ms, tile-dense 4.01 ms, scalar 4.55 ms (the whole MPPI cycle
+1.40 ms with fused against 2.45 ms with tile); on an H100 (2026-12-15, before the fused kernel)
+tile 2.13 ms, tile-dense 3.98 ms, scalar 4.48 ms. On the CPU a block is one thread, so the scalar
+path."""
 
 
 def m3_arch(dt: float) -> dict:

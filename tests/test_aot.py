@@ -12,7 +12,7 @@ import warp as wp
 
 from ado_warp import aot
 from ado_warp.cli import main
-from ado_warp.kernels import bicycle, competence, mppi, nn, terrain
+from ado_warp.kernels import bicycle, competence, mppi, terrain
 from ado_warp.kernels import proactive, semantics
 from ado_warp.models import m2, m3
 from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration
@@ -43,16 +43,9 @@ def _expected():
     choices (AUTO_IMPL["cuda"], the factories, the block constants), not from the recorder."""
     want = {(mppi.sample_controls_kernel.module, 256), (bicycle.m1_rollout_kernel.module, bicycle.M1_BLOCK),
             (mppi.step_critics_kernel.module, mppi.CRITIC_BLOCK)}
-    assert m2.AUTO_IMPL["cuda"] == "fused-tile" and m3.AUTO_IMPL["cuda"] == "tile"
-    want.add((m2.m2_fused_kernel(m2.HIDDEN, m2.ACTIVATION, True).module, m2.FUSED_BLOCK))
-    want.add((m3.m3_inputs_kernel.module, 256))
-    for layer in m3.m3_arch(0.15)["layers"]:
-        if layer["type"] == "dense":
-            k = nn.dense_tile_kernel(layer["in"], layer["out"], layer["act"])
-        else:
-            c_in, (h, w) = layer["in"], layer["in_hw"]
-            k = nn.conv2d_tile_kernel(c_in, h, w, layer["out"], layer["kernel"], layer["stride"], layer["padding"], layer["act"])
-        want.add((k.module, nn.TILE_BLOCK))
+    assert m2.AUTO_IMPL["cuda"] == "fused-block" and m3.AUTO_IMPL["cuda"] == "fused"
+    want.add((m2.m2_block_kernel(m2.HIDDEN, m2.ACTIVATION).module, m2.BLOCK_THREADS))
+    want.add((m3.m3_fused_kernel().module, m3.FUSED_BLOCK))
     for mod in (terrain, competence):
         want.add((wp.get_module(mod.__name__), 256))
     want.add((wp.get_module("ado_warp.history"), 256))
@@ -63,17 +56,16 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     mods = aot.planner_modules()
     got = {(p.module, p.block_dim) for p in mods}
     assert got == _expected()
-    # 3 (mppi, its step critics, bicycle) + 1 (M2 fused) + 1 (M3 module) + 6 (M3: conv0, conv1, encoder.fc,
-    # 3 head layers) + 3 (stack)
-    assert len(mods) == 14
+    # 3 (mppi, its step critics, bicycle) + 1 (M2's block kernel) + 1 (M3's fused kernel) + 3 (stack)
+    assert len(mods) == 8
     by_name = {p.name: p for p in mods}
     assert by_name["ado_warp.kernels.mppi"].models == ["m1", "m2", "m3"]
     assert set(by_name["ado_warp.kernels.mppi"].kernels) == {
         "sample_controls_kernel", "path_critic_kernel", "softmax_weights_kernel", "update_nominal_kernel"}
     # modules of functions only (layout, the nn factories' own module) have nothing to compile: never listed
     assert "ado_warp.kernels.layout" not in by_name and "ado_warp.kernels.nn" not in by_name
-    # M2's layer-by-layer kernels (its own module) are not launched on CUDA, so not built
-    assert "ado_warp.models.m2" not in by_name
+    # M2's layer-by-layer kernels and M3's (their own modules) are not launched on CUDA, so not built
+    assert "ado_warp.models.m2" not in by_name and "ado_warp.models.m3" not in by_name
     assert [p.name for p in aot.planner_modules(models=("m1",), stack=False)] == [
         "ado_warp.kernels.mppi", "ado_warp.kernels.bicycle", mppi.step_critics_kernel.module.name]
     with pytest.raises(ValueError, match="m9"):
@@ -106,7 +98,7 @@ def test_build_writes_every_module_with_the_live_hash(built):
         assert m["bytes"] == sum(f.stat().st_size for f in folder.iterdir())
         assert m["compile_s"] > 0
         assert m["name"] in stdout
-    assert "17 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
+    assert "11 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
 
 
 def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):
@@ -130,14 +122,14 @@ def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):
     todo, rep = variant(lambda m: m.update(cuda_toolkit="12.6"))
     assert not todo and "CUDA toolkit 12.6" in rep.warnings[0]
 
-    def stale_m2(m):  # M2's fused kernel built from other source: another hash
-        e = next(e for e in m["modules"] if e["name"].startswith("m2_fused"))
+    def stale_m2(m):  # M2's block kernel built from other source: another hash
+        e = next(e for e in m["modules"] if e["name"].startswith("m2_block"))
         e["identifier"] = e["identifier"][:-7] + "0000000"
 
     todo, rep = variant(stale_m2)
     assert len(todo) == len(mods) - 1
     ((name, reason),) = rep.missing
-    assert name.startswith("m2_fused") and "module hash changed" in reason and name in rep.warnings[0]
+    assert name.startswith("m2_block") and "module hash changed" in reason and name in rep.warnings[0]
     todo, rep = aot.match_manifest(tmp_path / "nowhere", mods, ARCH)
     assert not todo and "no readable manifest" in rep.warnings[0]
 
