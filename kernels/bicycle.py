@@ -97,9 +97,13 @@ def m1_rollout_kernel(
     j = start_row(x0, k)
     fallback = x0[j, Z] - geom.ride_height
     pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
-    for t in range(t1):
+    for t in range(t0):  # the steps before the run: planar pose only
+        pose = integrate_planar(pose, commanded_rates(controls[k, t, SPEED], controls[k, t, STEER], geom), dt)
+    # the run in a loop of its own: its trip count is the same in every thread of the block, so
+    # the threads' plane fits (the map lookups) issue together; inside one loop over [0, t1) with
+    # an `if t >= t0`, thread j's fit ran in iteration j, one thread at a time (warp divergence)
+    for t in range(t0, t1):
         rates = commanded_rates(controls[k, t, SPEED], controls[k, t, STEER], geom)
         pose = integrate_planar(pose, rates, dt)
-        if t >= t0:
-            fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)
-            write_state(states_out, k, t, pose, fit[0], fit[1], fit[2], rates)
+        fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)
+        write_state(states_out, k, t, pose, fit[0], fit[1], fit[2], rates)
