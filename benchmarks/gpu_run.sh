@@ -2,18 +2,21 @@
 # One GPU machine's measurements in one go, each stage under its own time limit, so that a short
 # slot on a lent machine still returns the most important results first.
 #
-#   bash benchmarks/gpu_run.sh OUT [LIMIT_S]      (from the repository root, ado-warp installed)
+#   bash benchmarks/gpu_run.sh OUT [LIMIT_S [TAR]]      (from the repository root, ado-warp installed)
 #
 # Stages, in order: the whole test suite (pytest -n 16, CUDA cases included), the ADO overhead
 # benchmark (proactive part's share of the M1 cycle), the semantic pipeline per frame and per cycle,
 # each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations),
 # the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra). Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
-# seconds. Run plain `pytest` against an installed package (importlib import mode), not the source
-# tree, when the tree is not installed editable.
+# seconds. With TAR, the whole of OUT is also packed into that one file after every stage (for a
+# machine that hands back only a few files; a run cut off keeps the stages done). Run plain
+# `pytest` against an installed package (importlib import mode), not the source tree, when the
+# tree is not installed editable.
 set -u
-OUT=${1:?usage: gpu_run.sh OUT [LIMIT_S]}
+OUT=${1:?usage: gpu_run.sh OUT [LIMIT_S [TAR]]}
 LIMIT=${2:-600}
+TAR=${3:-}
 mkdir -p "$OUT"
 T0=$(date +%s)
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
@@ -24,7 +27,9 @@ stage() {  # stage NAME SECONDS CMD...: at most SECONDS, and never past LIMIT
   a=$(date +%s)
   timeout "$s" "$@" > "$OUT/$n.txt" 2>&1
   echo "$n rc=$? in $(( $(date +%s) - a )) s" | tee -a "$OUT/log.txt"
+  pack
 }
+pack() { [ -z "$TAR" ] || tar -czf "$TAR" -C "$(dirname "$OUT")" "$(basename "$OUT")"; }
 bench() {  # bench NAME SECONDS PYTEST_ARGS...: a benchmark stage, its JSON in OUT/NAME.json
   local n=$1 s=$2; shift 2
   stage "$n" "$s" pytest -p no:cacheprovider "$@" --benchmark-json "$OUT/$n.json"
@@ -41,3 +46,4 @@ bench pytorch_mppi 60 benchmarks/test_bench_pytorch_mppi.py -k cuda
 shopt -s nullglob
 python3 benchmarks/summarise.py "$OUT"/*.json | tee "$OUT/summary.txt"
 cat "$OUT/log.txt"
+pack
