@@ -103,7 +103,10 @@ class MPPIPlanner:
         model: a :class:`ado_warp.models.DynamicsModel` (its ``dt`` must equal ``cfg.mppi.dt``).
         terrain: a :class:`ado_warp.terrain.TerrainMap` on the same device.
         device: Warp device (default: the terrain map's).
-        use_graph: capture a CUDA graph per model (default: on CUDA devices).
+        use_graph: capture each model's cycle into a graph when it is registered (default: yes; a
+            CUDA graph on CUDA, on the CPU Warp's recorded CPU graph, replayed in C++), so every
+            device runs the captured cycle (and the CPU tests exercise what capture fixes:
+            the hooks, the arrays, no host read-back inside); False launches every cycle anew.
         pre_cycle: callables that enqueue device work at the start of every cycle, inside its
             captured graph (e.g. the control stack's history append,
             :meth:`ado_warp.history.History.launch_append`): capturable, no host synchronisation.
@@ -127,7 +130,7 @@ class MPPIPlanner:
         self._hooks = (tuple(pre_cycle), tuple(post_cycle))  # (pre, post); captured into every graph
         self.models = {}
         self.graphs = {}
-        self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph)
+        self.use_graph = True if use_graph is None else bool(use_graph)
         self.K, self.H = mp.samples, mp.horizon
         if self.K < 2:
             raise ValueError(f"mppi.samples = {self.K}: need at least 2 (the nominal and a stop)")

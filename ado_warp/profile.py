@@ -4,7 +4,7 @@
 :class:`CycleProfile`. Each round runs the cycle several ways:
 
 1. ``planner.step(state)`` itself: its ``latency`` is the whole cycle as the planner runs it (the
-   captured graph on CUDA, the direct launches where the planner has no graph).
+   captured graph, the direct launches where the planner has none).
 2. The same steps as :meth:`ado_warp.planner.MPPIPlanner.step`, with a host timer between them:
    state check and staging, path window and staging (the staged inputs are copied in by the
    cycle's first launch, inside the graph on CUDA), the launch (``wp.capture_launch`` of the
@@ -116,7 +116,7 @@ class CycleProfile:
         model: the planner's active model; ``impl`` its implementation ("kernel" for M1).
         device: Warp device ("cpu", "cuda:0") and ``device_name`` its name.
         samples: K; ``horizon``: H; ``repeats``: rounds timed; ``graph``: whether the planner runs a
-            captured CUDA graph; ``timing``: "cuda-activity" (kernel times on the device) or
+            captured graph (CUDA, or Warp's CPU graph); ``timing``: "cuda-activity" (kernel times on the device) or
             "host" (kernel times are host wall times of each launch); ``warp``: Warp's version.
         kernels: per kernel, in launch order of first appearance.
         transfers: CUDA only: copies and memsets of the uncaptured cycle, with device times.
@@ -419,7 +419,7 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
             timed = r >= warmup
             lat = planner.step(x).latency  # 1. the cycle as the planner runs it
             parts, _ = _timed_cycle(planner, x, graph=graph)  # 2. its host-side parts
-            if graph:  # 3. the graph on the device
+            if graph and cuda:  # 3. the graph on the device
                 wp.timing_begin(cuda_filter=wp.TIMING_GRAPH)
                 _timed_cycle(planner, x, graph=True)
                 res = wp.timing_end()
@@ -440,7 +440,7 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
             parts_s.append(parts)
             wall_s.append(sum(p4))
             host_launches.append(rec.launches)
-            if graph:
+            if graph and cuda:
                 graph_dev_s.append(g)
             if cuda:
                 dev_launches.append(rec5.launches)
@@ -466,7 +466,7 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
     host = {name: Timing.of(p[i] for p in parts_s) for i, name in enumerate(HOST_PARTS)}
     host["total"] = Timing.of(sum(p) for p in parts_s)
     cycle = {"step latency": Timing.of(step_s)}
-    if graph:
+    if graph and cuda:
         cycle["graph on device"] = Timing.of(graph_dev_s)
     cycle["uncaptured wall"] = Timing.of(wall_s)
     sums = [sum(t) for t in dev_times] if cuda else [sum(ln.host_s for ln in rep) for rep in host_launches]

@@ -1,7 +1,7 @@
 """How the MPPI cycle's latency scales with the samples K and the horizon H, per model.
 
-:func:`measure` times ``MPPIPlanner.step`` (state and path copy-in, the cycle: one captured CUDA
-graph on CUDA, direct launches on the CPU, and the command read-back; the planner's own
+:func:`measure` times ``MPPIPlanner.step`` (state and path copy-in, the cycle: one captured graph,
+a CUDA graph on CUDA, Warp's CPU graph on the CPU, and the command read-back; the planner's own
 ``CycleResult.latency``) on the cycle benchmarks' scene (:func:`ado_warp.profile.rough_scene`:
 rough random map, path (0, 0) -> (6, 0.5) m, the car at rest at the origin) at these points:
 
@@ -20,7 +20,7 @@ target speed, the resolution and every other setting stay the defaults, so the p
 would in a run with that horizon; the map's size changes only where lookups land in memory.
 
 Each point builds a fresh model and planner (timed: ``build_s`` = ``make_model`` +
-``MPPIPlanner``, which on CUDA captures the graph; ``first_step_s`` = the first cycle, which loads
+``MPPIPlanner``, which captures the graph; ``first_step_s`` = the first cycle, which loads
 any module not loaded yet), runs ``warmup`` untimed cycles, then ``repeats`` timed ones, all from the
 same state (the warm start advances as in a run). :func:`table` writes the rows as markdown and
 :func:`plot` draws two log-log panels (latency against K, against H) with OpenCV.
@@ -276,8 +276,8 @@ def table(rows: Sequence[Point], meta: dict | None = None) -> str:
     elif runs:
         lines += ["Timed and warm-up cycles differ between points (`repeats`, `warmup` in the JSON); from one state.", ""]
     lines += [
-        "Latency: `MPPIPlanner.step` wall time (state and path copy-in, the cycle, one captured CUDA graph where "
-        "graph = yes, and the command read-back). Build: `make_model` + `MPPIPlanner` (graph capture on CUDA); "
+        "Latency: `MPPIPlanner.step` wall time (state and path copy-in, the cycle, one captured graph where "
+        "graph = yes, and the command read-back). Build: `make_model` + `MPPIPlanner` (graph capture); "
         "first step: the first cycle (loads any module not loaded yet).",
         "",
         "Map: the default map.size (12.8 m) where half of it covers the rollouts' reach, mppi.target_speed * H * "

@@ -164,7 +164,7 @@ class ControlStack:
     Args:
         cfg: settings (``mppi``, ``vehicle``, ``map``; ``sim.camera_rate_hz`` is the depth-frame rate).
         models: the dynamics models (a sequence, or a mapping name -> model); all are registered
-            with one :class:`~ado_warp.planner.MPPIPlanner` (on CUDA each gets its captured graph).
+            with one :class:`~ado_warp.planner.MPPIPlanner` (each gets its captured graph).
         terrain: the planner's :class:`~ado_warp.terrain.TerrainMap` (robot-centric, on ``device``).
         route: global path (P, 2) [m] from the start to the goal.
         device: Warp device of the planner (default: the terrain map's).
@@ -180,8 +180,8 @@ class ControlStack:
             to :meth:`step` is projected onto the map's semantic layers (``terrain`` must have its
             K cluster layers), every history record gets the context of its cell (``xi_dim`` = K)
             and :attr:`context` the clusters along each new nominal (:mod:`ado_warp.context`).
-        use_graph: capture each model's cycle into a graph when the planner is built (default: on
-            CUDA; True on the CPU replays Warp's CPU graphs, which tests use to run the captured path).
+        use_graph: capture each model's cycle into a graph when the planner is built (default: yes,
+            on the CPU too: :class:`~ado_warp.planner.MPPIPlanner`); False launches every cycle.
 
     Raises:
         ValueError: no model, or two models of one name.

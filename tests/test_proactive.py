@@ -212,13 +212,13 @@ def test_the_launches_give_the_record_context_and_the_clusters_ahead_as_numpy(de
     assert np.isnan(xi[0]).all() and flags[0] & FLAG_NO_XI  # the third: unseen ground
 
 
-@pytest.mark.parametrize("graph", [None, True], ids=["default", "graph"])
+@pytest.mark.parametrize("graph", [True, False], ids=["graph", "launches"])
 def test_the_clusters_ahead_come_back_with_the_planners_command(device, graph):
     """As the control stack sets it up (the context's update a ``post_cycle`` hook of a planner
     with K + 1 extra read-back slots), P(k | xi_future) after real planner cycles (their graph,
-    captured when the planner is built: on CUDA by default, on the CPU with ``graph``) is the one
-    the context's own output gives for the last cycle's start state and nominal; the planner's
-    command is unchanged by the extra slots."""
+    captured when the planner is built, or launched every cycle) is the one the context's own
+    output gives for the last cycle's start state and nominal; the planner's command is unchanged
+    by the extra slots."""
     cfg = Config()
     cfg = dataclasses.replace(cfg, mppi=dataclasses.replace(cfg.mppi, samples=32))
     t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
@@ -255,9 +255,8 @@ def test_the_clusters_ahead_come_back_with_the_planners_command(device, graph):
 
 def test_a_proactive_stack_captures_its_context_into_every_models_graph():
     """A proactive control stack on the CPU with its models' cycles captured into graphs (Warp's
-    CPU graphs: the path CUDA always takes) gives the commands and the clusters ahead
-    (``context.p_future``) of the same stack launching every cycle, for both models it switches
-    between; the clusters ahead are the context's own output for each cycle's start state and
+    CPU graphs, the default) gives the commands and the clusters ahead (``context.p_future``) of
+    the same stack launching every cycle, for both models it switches between; the clusters ahead are the context's own output for each cycle's start state and
     nominal (seen ground ahead)."""
     from ado_warp.config import make_config
     from ado_warp.models import M2

@@ -73,7 +73,7 @@ def test_breakdown_lists_every_kernel_of_a_step_with_its_calls_per_cycle(name, r
     planner.step(x)  # modules loaded
     begin, stop = record_launches
     in_step = begin()
-    planner.step(x)
+    planner._run(graph=False)  # the cycle's launches (``step`` replays them as one graph)
     in_step = collections.Counter(in_step)
     in_rollout = begin()  # the model's kernels alone: the profile's "rollout" stage
     planner.models[name].rollout(planner.x0, planner.controls, terrain, planner.states)
@@ -106,7 +106,8 @@ def test_times_are_finite_and_the_kernels_fit_in_the_uncaptured_cycle():
     for t in times:
         for v in (t.mean_us, t.median_us):
             assert math.isfinite(v) and v >= 0.0
-    assert prof.timing == "host" and not prof.graph and prof.transfers == []
+    assert prof.timing == "host" and prof.graph and prof.transfers == []  # Warp's CPU graph; no device timing
+    assert "graph on device" not in prof.cycle
     assert list(prof.host) == [*HOST_PARTS, "total"]
     assert set(prof.cycle) == {"step latency", "uncaptured wall", "kernels sum"}
     # the per-repeat kernel sums are measured inside the uncaptured cycle's wall time, repeat by repeat

@@ -63,7 +63,7 @@ def test_rows_are_complete_and_finite(rows):
         assert r.mean_ms == pytest.approx(lat.mean()) and r.min_ms == pytest.approx(lat.min())
         assert r.min_ms <= r.median_ms <= r.p90_ms
         assert math.isfinite(r.build_s) and r.build_s >= 0 and math.isfinite(r.first_step_s) and r.first_step_s > 0
-        assert r.graph is False  # the CPU has no CUDA graph
+        assert r.graph is True  # the planner's captured cycle (Warp's CPU graph here)
         assert r.repeats == 2
         assert r.map_size / 2 >= 1.2 * r.horizon * 0.15 - 1e-9
     assert rows[0].impl == "kernel" and rows[-1].impl != "kernel"
@@ -76,7 +76,7 @@ def test_rows_are_complete_and_finite(rows):
 def test_table_lists_every_point(rows):
     md = scaling.table(rows, device_info("cpu"))
     for r in rows:
-        line = (f"| {r.model} | {r.impl} | {r.samples} | {r.horizon} | {', '.join(r.sweeps)} | {r.map_size:g} | no | "
+        line = (f"| {r.model} | {r.impl} | {r.samples} | {r.horizon} | {', '.join(r.sweeps)} | {r.map_size:g} | yes | "
                 f"{r.median_ms:.3f} | {r.p90_ms:.3f} |")  # fmt: skip
         assert line in md, line
     assert md.count("\n| m1 |") + md.count("\n| m2 |") == len(rows)

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import warp as wp
 
 from ado_warp.config import make_config
 from ado_warp.models.m1 import M1
@@ -39,16 +40,26 @@ def _bicycle(state: np.ndarray, command: np.ndarray, dt: float, wheelbase: float
     return s
 
 
+@wp.kernel
+def _count(counter: wp.array(dtype=wp.int32)):
+    counter[0] = counter[0] + 1
+
+
 class _Counting:
-    """A dynamics model under another name that counts its rollouts (it runs M1)."""
+    """A dynamics model under another name that counts its rollouts on the device (it runs M1;
+    the count is a launch of its own, so the planner's captured graph counts each replay)."""
 
     def __init__(self, name, vehicle, dt):
         self._m = M1(vehicle, dt=dt, device="cpu")
         self.name, self.dt, self.sequential = name, self._m.dt, self._m.sequential
-        self.rollouts = 0
+        self._counter = wp.zeros(1, dtype=wp.int32, device="cpu")
+
+    @property
+    def rollouts(self) -> int:
+        return int(self._counter.numpy()[0])
 
     def rollout(self, x0, controls, terrain, out):
-        self.rollouts += 1
+        wp.launch(_count, dim=1, outputs=[self._counter], device=out.device)
         self._m.rollout(x0, controls, terrain, out)
 
 
@@ -130,7 +141,7 @@ def test_the_chosen_model_is_the_one_that_runs():
         before = (a.rollouts, b.rollouts)
         out = stack.step(0.25 * c, s)
         ran.append(out.model)
-        # exactly the chosen model rolled out this cycle (on the CPU the planner launches it directly)
+        # exactly the chosen model rolled out this cycle (its graph replayed)
         assert (a.rollouts - before[0], b.rollouts - before[1]) == ((1, 0) if out.model == "a" else (0, 1))
     assert ran == ["a", "b", "a", "b"]
     assert [t for t, _ in chooser.asked] == [0.0, 0.25, 0.5, 0.75] and np.array_equal(chooser.asked[0][1], s)
