@@ -119,30 +119,29 @@ def sample_controls_kernel(
 
 
 @wp.func
-def nearest_on_path(path: wp.array(dtype=wp.vec3), first: int, last: int, p: wp.vec2) -> wp.vec3:
-    """Nearest point of the polyline segments [first, last) to p.
+def segment_candidate(path: wp.array(dtype=wp.vec3), i: int, p: wp.vec2) -> wp.vec3:
+    """The point of path segment [i, i + 1] nearest to p: (squared distance [m^2], arc length s [m],
+    i as a float). path[i] = (x [m], y [m], arc length s [m])."""
+    a = path[i]
+    b = path[i + 1]
+    ab = wp.vec2(b[0] - a[0], b[1] - a[1])
+    ap = wp.vec2(p[0] - a[0], p[1] - a[1])
+    ll = wp.dot(ab, ab)
+    u = float(0.0)
+    if ll > 1.0e-12:
+        u = wp.clamp(wp.dot(ap, ab) / ll, 0.0, 1.0)
+    d = ap - u * ab
+    return wp.vec3(wp.dot(d, d), a[2] + u * (b[2] - a[2]), float(i))
 
-    path[i] = (x [m], y [m], arc length s [m]). Returns (squared distance [m^2], s [m], segment).
-    """
-    best_d2 = float(1.0e30)
-    best_s = float(0.0)
-    best_i = int(first)
-    for i in range(first, last):
-        a = path[i]
-        b = path[i + 1]
-        ab = wp.vec2(b[0] - a[0], b[1] - a[1])
-        ap = wp.vec2(p[0] - a[0], p[1] - a[1])
-        ll = wp.dot(ab, ab)
-        u = float(0.0)
-        if ll > 1.0e-12:
-            u = wp.clamp(wp.dot(ap, ab) / ll, 0.0, 1.0)
-        d = ap - u * ab
-        d2 = wp.dot(d, d)
-        if d2 < best_d2:
-            best_d2 = d2
-            best_s = a[2] + u * (b[2] - a[2])
-            best_i = i
-    return wp.vec3(best_d2, best_s, float(best_i))
+
+@wp.func
+def nearer(a: wp.vec3, b: wp.vec3) -> wp.vec3:
+    """The nearer of two :func:`segment_candidate` results; between equal distances the lower
+    segment (the first minimum of a search in segment order); a NaN distance never wins.
+    Associative and commutative, so a block reduction with it gives the sequential search's pick."""
+    if b[0] < a[0] or (b[0] == a[0] and b[2] < a[2]):
+        return b
+    return a
 
 
 TRACK_SAMPLES = wp.constant(8)
@@ -220,7 +219,12 @@ def track_end_height(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, ax: f
     return wp.where(s[1] > 0.5, s[0], wp.nan)
 
 
-@wp.kernel
+PATH_BLOCK = 32
+"""Threads per sample of :func:`path_critic_kernel` on CUDA (one warp): each step's search window
+(2 PATH_SEARCH + 1 segments, the whole path window at the first step) is shared out over them."""
+
+
+@wp.kernel(module="unique", enable_backward=False)
 def path_critic_kernel(
     # Params:
     cp: CriticParams,
@@ -233,16 +237,20 @@ def path_critic_kernel(
     counted_out: wp.array(dtype=wp.int32),
     critic_out: wp.array2d(dtype=wp.float32),
 ):
-    """The path-following part of sample k's cost, one thread per sample (the only part of the critics
-    that is sequential over the horizon): each step's nearest path point is searched near the previous
-    step's (the path is monotone).
+    """The path-following part of sample k's cost, one block per sample (launch:
+    ``wp.launch_tiled(dim=K, block_dim=PATH_BLOCK)``; the only part of the critics that is
+    sequential over the horizon): each step's nearest path point is searched near the previous
+    step's (the path is monotone), the window's segments shared out over the block's threads and
+    the nearest picked by one block reduction (:func:`nearer`: the first minimum, as a search in
+    segment order picks it), so the result does not depend on the block size.
 
     Writes the remaining path length at every step (``remaining_out`` (K, H) [m]), the number of steps
     that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
     ``goal_radius`` of it are free), the path cost over those steps and the terminal progress cost
     (``critic_out[k, C_PATH]``, ``critic_out[k, C_PROGRESS]``). See :func:`step_critics_kernel`.
     """
-    k = wp.tid()
+    k, lane = wp.tid()
+    nb = wp.block_dim()
     horizon = states.shape[1]
     n_seg = path.shape[0] - 1
     total = path_length[0]
@@ -256,17 +264,23 @@ def path_critic_kernel(
         if t > 0:
             first = wp.max(seg - PATH_SEARCH, 0)
             last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-        near = nearest_on_path(path, first, last, wp.vec2(states[k, t, X], states[k, t, Y]))
+        p = wp.vec2(states[k, t, X], states[k, t, Y])
+        best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
+        for i in range(first + lane, last, nb):
+            best = nearer(best, segment_candidate(path, i, p))
+        near = wp.tile_extract(wp.tile_reduce(nearer, wp.tile(best, preserve_type=True)), 0)  # every thread
         seg = int(near[2])
         remaining = total - near[1]
-        remaining_out[k, t] = remaining
+        if lane == 0:
+            remaining_out[k, t] = remaining
         if t < counted:
             c_path += cp.w_path * near[0]
             if remaining <= cp.goal_radius:
                 counted = t + 1
-    counted_out[k] = counted
-    critic_out[k, C_PATH] = c_path
-    critic_out[k, C_PROGRESS] = cp.w_progress * remaining
+    if lane == 0:
+        counted_out[k] = counted
+        critic_out[k, C_PATH] = c_path
+        critic_out[k, C_PROGRESS] = cp.w_progress * remaining
 
 
 CRITIC_BLOCK = 32
@@ -417,12 +431,13 @@ def launch_critics(cp, geom, heights, meta, x0, path, path_length, controls, sta
     """Total cost of each sample (running costs over the horizon + terminal cost), per critic too.
 
     ``path`` holds a window of the global path (x, y, s), ``path_length[0]`` its total length [m];
-    ``remaining`` (K, H) float32 and ``counted`` (K,) int32 are scratch. Two launches:
-    :func:`path_critic_kernel` (sequential over the horizon, one thread per sample), then
-    :func:`step_critics_kernel` (one block per sample, the steps shared by its threads).
+    ``remaining`` (K, H) float32 and ``counted`` (K,) int32 are scratch. Two launches, each one
+    block per sample: :func:`path_critic_kernel` (sequential over the horizon, each step's search
+    shared by the block's threads), then :func:`step_critics_kernel` (the steps shared by its
+    threads). ``block_dim`` is the step critics' block (tests vary it).
     """
-    wp.launch(path_critic_kernel, dim=states.shape[0], inputs=[cp, path, path_length, states],
-              outputs=[remaining, counted, critic_out], device=device)
+    wp.launch_tiled(path_critic_kernel, dim=states.shape[0], inputs=[cp, path, path_length, states],
+                    outputs=[remaining, counted, critic_out], block_dim=PATH_BLOCK, device=device)
     wp.launch_tiled(step_critics_kernel, dim=states.shape[0],
                     inputs=[cp, geom, heights, meta, x0, controls, states, remaining, counted],
                     outputs=[cost_out, critic_out], block_dim=block_dim, device=device)

@@ -265,6 +265,87 @@ def test_critics_hand_computed(device):
     assert cost[0] == pytest.approx(sum(expect.values()), rel=1e-5)
 
 
+@wp.kernel(module="unique", enable_backward=False)
+def _sequential_path_critic_kernel(cp: mk.CriticParams, path: wp.array(dtype=wp.vec3), path_length: wp.array(dtype=wp.float32),
+                                   states: wp.array3d(dtype=wp.float32), remaining_out: wp.array2d(dtype=wp.float32),
+                                   counted_out: wp.array(dtype=wp.int32), critic_out: wp.array2d(dtype=wp.float32)):
+    """Reference: the path critic as one thread per sample searching each step's window in segment
+    order and keeping the first strictly nearer segment."""
+    k = wp.tid()
+    horizon = states.shape[1]
+    n_seg = path.shape[0] - 1
+    total = path_length[0]
+    c_path = float(0.0)
+    seg = int(0)
+    remaining = total
+    counted = horizon
+    for t in range(horizon):
+        first = int(0)
+        last = n_seg
+        if t > 0:
+            first = wp.max(seg - mk.PATH_SEARCH, 0)
+            last = wp.min(seg + mk.PATH_SEARCH + 1, n_seg)
+        p = wp.vec2(states[k, t, X], states[k, t, Y])
+        best_d2 = float(1.0e30)
+        best_s = float(0.0)
+        best_i = int(first)
+        for i in range(first, last):
+            c = mk.segment_candidate(path, i, p)
+            if c[0] < best_d2:
+                best_d2 = c[0]
+                best_s = c[1]
+                best_i = i
+        seg = best_i
+        remaining = total - best_s
+        remaining_out[k, t] = remaining
+        if t < counted:
+            c_path += cp.w_path * best_d2
+            if remaining <= cp.goal_radius:
+                counted = t + 1
+    counted_out[k] = counted
+    critic_out[k, mk.C_PATH] = c_path
+    critic_out[k, mk.C_PROGRESS] = cp.w_progress * remaining
+
+
+@pytest.mark.parametrize("block_dim", [mk.PATH_BLOCK, 5, 1])
+def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
+    """The path critic shares each step's search out over a block and reduces: at any block width
+    it picks the segment a search in segment order picks, ties included (a point nearest to a path
+    vertex is as near to both segments that meet there, and the lower one must win, or the next
+    step's window moves), so remaining length, counted steps and costs are bit for bit those of
+    one thread per sample. Random bent paths; rollouts that wander, reach the goal, stop exactly
+    at vertices, and one with NaN states."""
+    cfg, cp = critic_params()
+    reached = []
+    for trial in range(4):
+        pts = np.cumsum(rng.uniform(-1.0, 1.0, (6, 2)) + [1.5, 0.0], axis=0)
+        path = resample_path(np.vstack([[0.0, 0.0], pts]))[: rng.integers(10, 30)]
+        K, H = 67, int(rng.integers(20, 45))
+        # states: random walks along the path's points plus noise; some steps exactly on vertices
+        idx = np.clip(np.cumsum(rng.integers(-1, 6, (K, H)), axis=1), 0, len(path) - 1)  # jumps up to the window
+        states = np.zeros((K, H, NX))
+        states[..., X] = path[idx, 0] + rng.normal(0, 0.05, (K, H)) * (rng.random((K, H)) < 0.7)
+        states[..., Y] = path[idx, 1] + rng.normal(0, 0.05, (K, H)) * (rng.random((K, H)) < 0.7)
+        states[3, H // 2:, X] = np.nan
+        f32 = lambda a, **kw: wp.array(np.asarray(a, np.float32), device=device, **kw)  # noqa: E731
+        args = [cp, f32(path, dtype=wp.vec3), f32([path[-1, 2] + trial * 0.1]), f32(states)]
+        outs = []
+        for seq in (True, False):
+            o = [wp.zeros((K, H), dtype=wp.float32, device=device), wp.zeros(K, dtype=wp.int32, device=device),
+                 wp.zeros((K, mk.N_CRITICS), dtype=wp.float32, device=device)]
+            if seq:
+                wp.launch(_sequential_path_critic_kernel, dim=K, inputs=args, outputs=o, device=device)
+            else:
+                wp.launch_tiled(mk.path_critic_kernel, dim=K, inputs=args, outputs=o, block_dim=block_dim, device=device)
+            outs.append([a.numpy() for a in o])
+        for want, got in zip(*outs):
+            np.testing.assert_array_equal(got, want)
+        # NaN states: no segment is nearer than the search's start, the remaining length is the whole path's
+        np.testing.assert_array_equal(outs[0][0][3, H // 2:], np.float32(path[-1, 2] + trial * 0.1))
+        reached.append((outs[0][1] < H).any())
+    assert any(reached)  # some samples reached the goal (the absorbing end) too
+
+
 def test_critics_hard_limits_and_unknown(device):
     """Rollover past the limit, a rock under the front bumper, a rock under the chassis, unknown cells."""
     cfg, cp = critic_params(crash_cost=1000.0)
