@@ -7,7 +7,8 @@
 # Stages, in order: the whole test suite (pytest -n 16, CUDA cases included), the ADO overhead
 # benchmark (proactive part's share of the M1 cycle), the semantic pipeline per frame and per cycle,
 # each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations),
-# the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra). Each writes
+# the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra), then with time left
+# the scaling sweep, the start-up times and the 100,000-cycle soak per model. Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
 # seconds. With TAR, the whole of OUT is also packed into that one file after every stage (for a
 # machine that hands back only a few files; a run cut off keeps the stages done). Run plain
@@ -42,7 +43,10 @@ bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
 stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"
 bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k cuda
-bench pytorch_mppi 60 benchmarks/test_bench_pytorch_mppi.py -k cuda
+bench pytorch_mppi 120 benchmarks/test_bench_pytorch_mppi.py -k cuda
+stage scaling 300 python3 scripts/scaling.py --device cuda:0 --out "$OUT/scaling"
+stage startup 120 python3 scripts/startup.py --device cuda:0 --out "$OUT/startup"
+stage soak 600 python3 scripts/soak.py --model all --cycles 100000 --device cuda:0 --no-progress --out "$OUT/soak"
 shopt -s nullglob
 python3 benchmarks/summarise.py "$OUT"/*.json | tee "$OUT/summary.txt"
 cat "$OUT/log.txt"

@@ -382,4 +382,4 @@ def test_pytorch_mppi_cycle(benchmark, device, name):
     benchmark.extra_info.update(device_info(device), K=samples, H=H_FULL, model=name, impl=f"{PEER}-eager", peer=PEER,
                                 pytorch_mppi=PEER_VERSION, torch=torch.__version__,
                                 note="" if samples == K_FULL else f"CPU: K = {K_CPU}, not {K_FULL}")  # fmt: skip
-    benchmark.pedantic(cycle, rounds=5 if tdev == "cpu" else 30, warmup_rounds=1)
+    benchmark.pedantic(cycle, rounds=5 if tdev == "cpu" else 12, warmup_rounds=1)  # eager cycles of 0.1-1 s on CUDA
