@@ -93,15 +93,17 @@ def m1_rollout_kernel(
     run = step_run(horizon, lane, nb)
     t0 = run[0]
     t1 = run[1]
+    if t0 >= t1:
+        return  # a thread left over (no steps): no tile operation follows, so it may leave
     m = meta[0]
     j = start_row(x0, k)
     fallback = x0[j, Z] - geom.ride_height
     pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
     for t in range(t0):  # the steps before the run: planar pose only
         pose = integrate_planar(pose, commanded_rates(controls[k, t, SPEED], controls[k, t, STEER], geom), dt)
-    # the run in a loop of its own: its trip count is the same in every thread of the block, so
-    # the threads' plane fits (the map lookups) issue together; inside one loop over [0, t1) with
-    # an `if t >= t0`, thread j's fit ran in iteration j, one thread at a time (warp divergence)
+    # the run in a loop of its own: its trip count is the same in every thread with steps, so
+    # their plane fits (the map lookups) issue together; inside one loop over [0, t1) with an
+    # `if t >= t0`, thread j's fit ran in iteration j, one thread at a time (warp divergence)
     for t in range(t0, t1):
         rates = commanded_rates(controls[k, t, SPEED], controls[k, t, STEER], geom)
         pose = integrate_planar(pose, rates, dt)

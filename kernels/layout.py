@@ -29,7 +29,8 @@ def start_row(x0: wp.array2d(dtype=wp.float32), k: int) -> int:
 @wp.func
 def step_run(horizon: int, lane: int, nb: int) -> wp.vec2i:
     """The steps [first, end) of thread ``lane`` when a block of ``nb`` threads shares a horizon:
-    runs of ceil(horizon / nb) consecutive steps, in thread order (empty for the threads left over)."""
+    runs of ceil(horizon / nb) consecutive steps, in thread order; the threads left over get the
+    empty run [horizon, horizon), so neither bound ever passes the horizon."""
     chunk = (horizon + nb - 1) // nb
-    first = lane * chunk
+    first = wp.min(lane * chunk, horizon)
     return wp.vec2i(first, wp.min(first + chunk, horizon))

@@ -1,13 +1,32 @@
-"""Shared fixtures: every kernel test runs on ``cpu`` and on ``cuda:0`` when Warp sees a GPU."""
+"""Shared fixtures: every kernel test runs on ``cpu`` and on ``cuda:0`` when Warp sees a GPU.
+
+With ``ADO_WARP_TEST_BOUNDS=1`` in the environment (what ``tests/test_bounds.py`` sets for the
+pytest it starts) Warp compiles in debug mode (every array access bounds-checked), only CPU cases
+are run and only the tests that run CPU thread blocks at their CUDA width (``wide_cpu_blocks``).
+"""
+
+import os
 
 import numpy as np
 import pytest
 import warp as wp
 
+BOUNDS_ENV = "ADO_WARP_TEST_BOUNDS"
+BOUNDS_RUN = os.environ.get(BOUNDS_ENV) == "1"
+
 wp.config.log_level = wp.LOG_WARNING
+if BOUNDS_RUN:
+    wp.config.mode = "debug"
 wp.init()
 
-DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() and not BOUNDS_RUN else [])
+
+
+def pytest_collection_modifyitems(config, items):
+    if BOUNDS_RUN:
+        keep = [i for i in items if "wide_cpu_blocks" in getattr(i, "fixturenames", ())]
+        config.hook.pytest_deselected(items=[i for i in items if i not in keep])
+        items[:] = keep
 
 
 @pytest.fixture(params=DEVICES)
