@@ -15,14 +15,14 @@ Design (from Warp 1.19's ``Module.load`` / ``compile_aot_module`` / ``load_aot_m
   the implementation ``impl="auto"`` picks on CUDA (M2 fused-block, M3 fused, the shipped weights),
   a planner and a terrain map of the configuration (K = 2000, H = 30 by default), and runs one
   planning cycle with ``wp.launch`` / ``wp.launch_tiled`` replaced by recorders (nothing is
-  executed; the arrays live on the CPU). The per-configuration kernels (M2's fused kernel, M3's
-  conv and dense layers) come into existence exactly as the CUDA planner makes them, and each
+  executed; the arrays live on the CPU). The per-configuration kernels (M2's block kernel, M3's
+  fused kernel) come into existence exactly as the CUDA planner makes them, and each
   (module, block size) pair is taken with the block size a CUDA launch resolves to (256 when a
   launch gives none). The control stack's terrain-map update, its history append, which runs
   inside the planner's graph, and the competence kernel of the orchestrator's replays are added
   as whole modules (:data:`STACK_MODULES`, ``stack=True``); proactive ADO's (``clusters`` = the
-  semantic calibration's K) add the semantic map's module and the terrain-context kernel for that
-  K at its block size (:data:`SEMANTIC_MODULES`). Modules without compilable kernels (``kernels.layout``, ``kernels.nn``:
+  semantic calibration's K) add the semantic map's module and the two terrain-context kernels
+  for that K at their block sizes (:data:`SEMANTIC_MODULES`). Modules without compilable kernels (``kernels.layout``, ``kernels.nn``:
   functions and factories only) never appear, as no launch names them.
 * **Where artifacts go.** ``build`` writes ``OUT/<id>/<id>.sm<arch>.cubin`` (or ``.ptx`` where
   NVRTC cannot emit a cubin for the arch) plus ``OUT/<id>/<id>.meta``, ``<id>`` =

@@ -47,7 +47,10 @@ class TerrainContext:
 
     The clusters ahead are read along the planar bicycle's path of the planner's nominal controls
     (:mod:`ado_warp.kernels.proactive`: one path for every model, so the choice it informs does not
-    move the terrain ahead), computed in the same launch.
+    move the terrain ahead), computed in the same two launches.
+
+    A planner that has an extra read-back (``extra_readout``) gives it to this context: the control
+    stack builds its planner with K + 1 extra floats for it and nothing else writes there.
 
     Raises:
         ValueError: the history's xi_dim is not the map's cluster count, or a device mismatch.
@@ -114,12 +117,12 @@ class TerrainContext:
                         outputs=[sums], block_dim=pk.SUMS_BLOCK, device=self.device)
         wp.launch_tiled(kern.combine, dim=1, inputs=[self.lam, future, steps, h._ring, sums],
                         outputs=[h.xi, h.flag, out], block_dim=pk.COMBINE_BLOCK, device=self.device)
-        if out is self._p:
-            self._reader = None
-            if planner is not None and self._p_h is not None:
+        if out is not self._p:
+            self._reader = planner  # its graphs write there every cycle (set when they were captured)
+        elif planner is not None:
+            self._reader = None  # the clusters ahead are in the context's own array now
+            if self._p_h is not None:
                 wp.copy(self._p_h, self._p)
-        else:
-            self._reader = planner
 
     @property
     def p_future(self) -> np.ndarray:

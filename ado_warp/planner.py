@@ -207,7 +207,7 @@ class MPPIPlanner:
         return p
 
     def add_model(self, model) -> None:
-        """Register a model (and, on CUDA, compile and capture its cycle graph now)."""
+        """Register a model (and, with graphs, compile and capture its cycle graph now)."""
         if abs(model.dt - self.cfg.mppi.dt) > 1e-9:
             raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {self.cfg.mppi.dt} s")
         self.models[model.name] = model

@@ -10,8 +10,8 @@
 # the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra), then with time left
 # the scaling sweep, the start-up times and the 100,000-cycle soak per model. Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
-# seconds. With TAR, the whole of OUT is also packed into that one file after every stage (for a
-# machine that hands back only a few files; a run cut off keeps the stages done). Run plain
+# seconds. With TAR (a path outside OUT), the whole of OUT is also packed into that one file after
+# every stage (for a machine that hands back only a few files; a run cut off keeps the stages done). Run plain
 # `pytest` against an installed package (importlib import mode), not the source tree, when the
 # tree is not installed editable.
 set -u

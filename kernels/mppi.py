@@ -137,8 +137,10 @@ def segment_candidate(path: wp.array(dtype=wp.vec3), i: int, p: wp.vec2) -> wp.v
 @wp.func
 def nearer(a: wp.vec3, b: wp.vec3) -> wp.vec3:
     """The nearer of two :func:`segment_candidate` results; between equal distances the lower
-    segment (the first minimum of a search in segment order); a NaN distance never wins.
-    Associative and commutative, so a block reduction with it gives the sequential search's pick."""
+    segment (the first minimum of a search in segment order); a NaN candidate ``b`` never wins.
+    Associative and commutative over non-NaN distances, so a block reduction with it gives the
+    sequential search's pick; the partials it reduces never hold a NaN distance (each thread's
+    starts at 1e30 and only non-NaN candidates replace it)."""
     if b[0] < a[0] or (b[0] == a[0] and b[2] < a[2]):
         return b
     return a

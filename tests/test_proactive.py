@@ -246,9 +246,10 @@ def test_the_clusters_ahead_come_back_with_the_planners_command(device, graph):
     assert 0.0 < ps[0][-1] < 1.0 and ps[0][:K].sum() > 0.1  # known and unknown ground ahead
     np.testing.assert_array_equal(ps[0], ps[1])
     with pytest.raises(ValueError, match="planner.extra_readout has 2 floats: the context needs K \\+ 1 = 4"):
-        bad = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t, post_cycle=(ctx.update,), extra_readout=2)
+        bad = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), t, post_cycle=(ctx.update,), extra_readout=2,
+                          use_graph=graph)
         bad.set_path([[x0[X], x0[Y]], [x0[X] + 5.0, x0[Y]]])
-        bad.step(x0)  # (on CUDA the graph's capture at construction already runs the hook)
+        bad.step(x0)  # (with a graph, its capture at construction already runs the hook and raises)
     with pytest.raises(AttributeError):
         planner.post_cycle = ()  # fixed at construction: every model's graph holds the hooks
 
