@@ -95,27 +95,33 @@ def sample_controls_kernel(
     # Out:
     controls_out: wp.array3d(dtype=wp.float32),
 ):
-    """controls[k, t] = clip(nominal[t] + eps[k, t]) with AR(1)-smoothed Gaussian noise eps.
+    """controls[k, t, c] = clip(nominal[t, c] + eps[k, t, c]) with AR(1)-smoothed Gaussian noise eps.
 
+    Launch: ``dim=(K, NU)``, one thread per sample and control channel (speed, steering), each
+    with its own random stream: the channels' noise is independent, and each thread draws H
+    normals in a row instead of 2 H (the draws are a chain of dependent hashes and the sample
+    count fills only a fraction of a large GPU).
     Sample 0 is the nominal itself and sample 1 a full stop, so the update can always keep them.
     The noise of a cycle is drawn with the counter ``seed[0] + 1``, which :func:`update_nominal_kernel`
     stores at the end of the cycle: each cycle draws new noise, reproducibly (counter-based RNG).
     """
-    k = wp.tid()
-    rng = wp.rand_init(seed[0] + 1, k)
+    k, c = wp.tid()
+    rng = wp.rand_init(seed[0] + 1, 2 * k + c)
     a = params.smoothing
     b = wp.sqrt(1.0 - a * a)
-    eps = wp.vec2(wp.randn(rng) * params.sigma[0], wp.randn(rng) * params.sigma[1])
+    sigma = params.sigma[c]
+    lo = params.u_min[c]
+    hi = params.u_max[c]
+    eps = wp.randn(rng) * sigma
     for t in range(nominal.shape[0]):
         if t > 0:
-            eps = a * eps + b * wp.vec2(wp.randn(rng) * params.sigma[0], wp.randn(rng) * params.sigma[1])
-        u = wp.vec2(nominal[t, SPEED], nominal[t, STEER])
-        if k == 1:
-            u = wp.vec2(0.0, nominal[t, STEER])
+            eps = a * eps + b * (wp.randn(rng) * sigma)
+        u = nominal[t, c]
+        if k == 1 and c == SPEED:
+            u = 0.0
         elif k > 1:
             u = u + eps
-        controls_out[k, t, SPEED] = wp.clamp(u[0], params.u_min[0], params.u_max[0])
-        controls_out[k, t, STEER] = wp.clamp(u[1], params.u_min[1], params.u_max[1])
+        controls_out[k, t, c] = wp.clamp(u, lo, hi)
 
 
 @wp.func

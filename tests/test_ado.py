@@ -138,16 +138,17 @@ def test_compute_latency_holds_the_command_and_slows_the_cycle(monkeypatch, tmp_
 def test_ado_off_without_latency_drives_as_before(tmp_path):
     # the numbers of this run before the latency model and the orchestrator existed (commit ad57690),
     # but for the plane fit placing unseen wheel contacts on the seen ground instead of at the start's
-    # ground height (the rollouts over the cells the camera has not seen yet at the start differ)
+    # ground height (the rollouts over the cells the camera has not seen yet at the start differ) and
+    # for the sampler's noise streams, one per sample and control channel since the twelfth session
     cfg = make_config(mppi={"samples": 64}, sim={"max_time": 3.0, "latency": "off"})
     res = run_sim(cfg, course=flat_course(size=4.0), device="cpu", out_dir=tmp_path, progress=False)
-    assert res.outcome == "goal" and res.cycles == 143
-    assert res.traversal_time == pytest.approx(2.86, abs=1e-9)
-    assert res.path_length == pytest.approx(2.655567030048319, rel=1e-9)
-    assert res.max_abs_roll == pytest.approx(0.024815639178049572, rel=1e-9)
-    assert res.max_abs_pitch == pytest.approx(0.04440881389120571, rel=1e-9)
-    assert res.mean_abs_pitch == pytest.approx(0.010581748184418678, rel=1e-9)
-    assert res.ess_median == pytest.approx(3.1999988555908203, rel=1e-9)
+    assert res.outcome == "goal" and res.cycles == 134
+    assert res.traversal_time == pytest.approx(2.68, abs=1e-9)
+    assert res.path_length == pytest.approx(2.655975515731895, rel=1e-9)
+    assert res.max_abs_roll == pytest.approx(0.05759614664600977, rel=1e-9)
+    assert res.max_abs_pitch == pytest.approx(0.06971544984428413, rel=1e-9)
+    assert res.mean_abs_pitch == pytest.approx(0.011065642810847747, rel=1e-9)
+    assert res.ess_median == pytest.approx(3.2000008821487427, rel=1e-9)
     assert res.cycle_period_ms == pytest.approx(20.0)
 
 

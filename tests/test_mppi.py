@@ -574,7 +574,7 @@ def sample_controls(device, nominal, *, K=4000, sigma=(0.4, 0.25), smoothing=0.6
     p.u_max = wp.vec2(*u_max)
     H = len(nominal)
     out = wp.zeros((K, H, 2), dtype=wp.float32, device=device)
-    wp.launch(mk.sample_controls_kernel, dim=K, inputs=[p, wp.array([seed], dtype=wp.int32, device=device),
+    wp.launch(mk.sample_controls_kernel, dim=(K, 2), inputs=[p, wp.array([seed], dtype=wp.int32, device=device),
               wp.array(np.asarray(nominal, np.float32), device=device)], outputs=[out], device=device)
     return out.numpy().astype(np.float64)
 
