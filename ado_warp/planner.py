@@ -235,6 +235,10 @@ class MPPIPlanner:
         self._path = resample_path(path_xy)
         self._path_index = 0
         self.path_length.assign([self._path[-1, 2]])
+        # per cycle only a slice of these is read (the host part of the cycle counts: tens of us)
+        self._path_xy = np.ascontiguousarray(self._path[:, :2])  # the nearest-point search's points
+        pad = np.repeat(self._path[-1:], PATH_WINDOW - 1, axis=0)  # a window past the end holds the last point
+        self._path_rows = np.vstack([self._path, pad]).astype(np.float32).reshape(-1)  # (x, y, s) rows, flat
 
     def reset(self) -> None:
         """Forget the warm start (nominal = standstill), restart the noise sequence and the temperature."""
@@ -282,17 +286,15 @@ class MPPIPlanner:
         if self._pinned:
             wp.copy(self._readout_h, self._readout)
 
-    def _path_window(self, xy) -> np.ndarray:
-        """PATH_WINDOW points of the path from the one nearest to xy (never moving backwards)."""
-        p = self._path
+    def _path_start(self, xy) -> int:
+        """Index of the path point nearest to xy among the PATH_WINDOW from the last one (never
+        moving backwards; the first of equally near points); it becomes the window's start."""
         lo = self._path_index
-        hi = min(len(p), lo + PATH_WINDOW)
-        i = lo + int(np.argmin(np.sum((p[lo:hi, :2] - xy) ** 2, axis=1)))
+        d = self._path_xy[lo : lo + PATH_WINDOW] - xy
+        d *= d
+        i = lo + int((d[:, 0] + d[:, 1]).argmin())
         self._path_index = i
-        win = p[i : i + PATH_WINDOW]
-        if len(win) < PATH_WINDOW:
-            win = np.vstack([win, np.repeat(win[-1:], PATH_WINDOW - len(win), axis=0)])
-        return win
+        return i
 
     def step(self, state) -> CycleResult:
         """Run one MPPI cycle from ``state`` (NX,) and return the command to apply now."""
@@ -315,7 +317,8 @@ class MPPIPlanner:
         self._input_np[:NX] = x
 
     def _path_in(self, x: np.ndarray) -> None:
-        self._input_np[NX:] = self._path_window(x[:2]).reshape(-1)
+        i = self._path_start(x[:2])
+        self._input_np[NX:] = self._path_rows[3 * i : 3 * (i + PATH_WINDOW)]
 
     def _run(self, graph: bool | None = None) -> None:
         """The cycle: its captured graph (``graph`` None: when the planner uses graphs) or its launches."""

@@ -533,6 +533,39 @@ def test_planner_never_returns_nan_on_unknown_map(device):
         terrain.check_usable()
 
 
+def test_path_window_is_the_nearest_points_window_padded_with_the_goal(rng):
+    """Each cycle's path window (the staged input after the state) against a float64 reference:
+    the nearest of the PATH_WINDOW points from the last window's start (never backwards, the
+    first of equal distances), its PATH_WINDOW points, the last point repeated past the path's end,
+    as float32; the start carries over from cycle to cycle. Positions exactly on points (ties
+    between neighbours do not arise there, the distance is 0) and off the path, to past its end."""
+    from ado_warp.planner import PATH_WINDOW
+
+    cfg = make_config(mppi=dict(samples=2))
+    terrain = TerrainMap(cfg.map, cfg.vehicle, device="cpu")
+    planner = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu"), terrain, use_graph=False)
+    for trial in range(3):
+        route = np.cumsum(rng.uniform(-1.0, 1.0, (8, 2)) + [2.0, 0.5], axis=0)
+        planner.set_path(route)
+        path = resample_path(route)
+        start = 0
+        for c in range(60):
+            j = min(int(c * rng.uniform(0.5, 3.0)), len(path) - 1)
+            xy = path[j, :2] + (0.0 if c % 3 == 0 else rng.normal(0.0, 0.3, 2))
+            if c == 59:
+                xy = path[-1, :2] + [5.0, 5.0]  # far past the end
+            near = path[start : start + PATH_WINDOW, :2]
+            start += int(np.argmin(np.sum((near - xy) ** 2, axis=1)))
+            want = path[start : start + PATH_WINDOW]
+            want = np.vstack([want, np.repeat(path[-1:], PATH_WINDOW - len(want), axis=0)]).astype(np.float32)
+            x = np.zeros(NX)
+            x[X], x[Y] = xy
+            planner._path_in(x)
+            np.testing.assert_array_equal(planner._input_np[NX:].reshape(PATH_WINDOW, 3), want)
+            assert planner._path_index == start
+        assert start > len(path) - PATH_WINDOW  # the window ran into the padding
+
+
 def test_resample_path_errors():
     with pytest.raises(ValueError, match="path must be"):
         resample_path([[0, 0]])
