@@ -5,6 +5,8 @@ One cycle, every step a kernel (captured as one CUDA graph per model on GPU):
 update_nominal`` (which also advances the noise counter). The host reads back only the command.
 """
 
+from typing import Any
+
 import warp as wp
 
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, step_run
@@ -219,6 +221,17 @@ def block_sum(x: float) -> float:
 
 
 @wp.func
+def block_sums(x: Any):
+    """Sum of the vector ``x`` over the threads of the block, returned to every thread: one
+    reduction for every component, each summed in :func:`block_sum`'s order."""
+    return wp.tile_extract(wp.tile_sum(wp.tile(x, preserve_type=True)), 0)
+
+
+step_sums = wp.types.vector(length=5, dtype=wp.float32)
+"""The step critics' per-thread sums reduced together (speed, attitude, crash, unknown, control)."""
+
+
+@wp.func
 def track_end_height(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, ax: float, ay: float, bx: float, by: float,
                      fallback: float) -> float:
     """The height :func:`track_step` returns for the segment a -> b (its last sample, NaN where unknown),
@@ -415,11 +428,12 @@ def step_critics_kernel(
                 du = controls[k, t, SPEED] - controls[k, t - 1, SPEED]
                 ds = controls[k, t, STEER] - controls[k, t - 1, STEER]
                 c_control += cp.w_control * (du * du + ds * ds)
-    c_speed = block_sum(c_speed)
-    c_att = block_sum(c_att)
-    c_crash = block_sum(c_crash)
-    c_unknown = block_sum(c_unknown)
-    c_control = block_sum(c_control)
+    sums = block_sums(step_sums(c_speed, c_att, c_crash, c_unknown, c_control))  # one reduction
+    c_speed = sums[0]
+    c_att = sums[1]
+    c_crash = sums[2]
+    c_unknown = sums[3]
+    c_control = sums[4]
     if lane == 0:
         c_path = critic_out[k, C_PATH]
         c_progress = critic_out[k, C_PROGRESS]
@@ -505,14 +519,14 @@ def bisect_tree(lo: float, hi: float) -> bisect_mids:
 
 @wp.func
 def weight_sums(cost: wp.array(dtype=wp.float32), lane: int, nb: int, cmin: float, temperature: float) -> wp.vec2:
-    """(sum_k w_k, sum_k w_k^2) over the block, w_k = exp(-(c_k - min c) / lambda)."""
+    """(sum_k w_k, sum_k w_k^2) over the block, w_k = exp(-(c_k - min c) / lambda): one pass, one reduction."""
     s1 = float(0.0)
     s2 = float(0.0)
     for i in range(lane, cost.shape[0], nb):
         w = wp.exp(-(cost[i] - cmin) / temperature)
         s1 += w
         s2 += w * w
-    return wp.vec2(block_sum(s1), block_sum(s2))
+    return block_sums(wp.vec2(s1, s2))
 
 
 @wp.kernel
@@ -604,15 +618,21 @@ def softmax_weights_kernel(
 
 
 @wp.func
-def weighted_control(weights: wp.array(dtype=wp.float32), controls: wp.array3d(dtype=wp.float32), t: int, lane: int, nb: int) -> wp.vec2:
-    """sum_k w_k controls[k, t] over the block."""
-    v = float(0.0)
-    st = float(0.0)
+def weighted_controls(weights: wp.array(dtype=wp.float32), controls: wp.array3d(dtype=wp.float32), t0: int, t1: int,
+                      lane: int, nb: int) -> wp.vec4:
+    """(sum_k w_k controls[k, t0], sum_k w_k controls[k, t1]) over the block (speed, steer of each):
+    one pass over the samples, one reduction."""
+    v0 = float(0.0)
+    s0 = float(0.0)
+    v1 = float(0.0)
+    s1 = float(0.0)
     for k in range(lane, controls.shape[0], nb):
         w = weights[k]
-        v += w * controls[k, t, SPEED]
-        st += w * controls[k, t, STEER]
-    return wp.vec2(block_sum(v), block_sum(st))
+        v0 += w * controls[k, t0, SPEED]
+        s0 += w * controls[k, t0, STEER]
+        v1 += w * controls[k, t1, SPEED]
+        s1 += w * controls[k, t1, STEER]
+    return block_sums(wp.vec4(v0, s0, v1, s1))
 
 
 @wp.kernel
@@ -646,12 +666,14 @@ def update_nominal_kernel(
         i0 = wp.min(int(wp.floor(pos)), horizon - 1)
         f = wp.where(i0 == horizon - 1, 0.0, pos - wp.floor(pos))
         i1 = wp.min(i0 + 1, horizon - 1)
-        u0 = weighted_control(weights, controls, i0, lane, nb)
-        u1 = weighted_control(weights, controls, i1, lane, nb)
+        u01 = weighted_controls(weights, controls, i0, i1, lane, nb)
+        u0 = wp.vec2(u01[0], u01[1])
+        u1 = wp.vec2(u01[2], u01[3])
         if b == 0:
             first = u0
-            if i0 != 0:
-                first = weighted_control(weights, controls, 0, lane, nb)
+            if i0 != 0:  # (block-uniform: every thread reduces)
+                u00 = weighted_controls(weights, controls, 0, 0, lane, nb)
+                first = wp.vec2(u00[0], u00[1])
             if lane == 0:
                 command_out[SPEED] = first[0]
                 command_out[STEER] = first[1]

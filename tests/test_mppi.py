@@ -111,6 +111,37 @@ def _sequential_bisection_kernel(params: mk.WeightParams, cost: wp.array(dtype=w
         lam_out[0] = wp.exp(0.5 * (lo + hi))
 
 
+@wp.kernel(module="unique", enable_backward=False)
+def _block_sums_kernel(x: wp.array2d(dtype=wp.float32), vec_out: wp.array(dtype=wp.float32), each_out: wp.array(dtype=wp.float32)):
+    _block, lane = wp.tid()
+    nb = wp.block_dim()
+    acc = mk.step_sums()
+    for i in range(lane, x.shape[0], nb):  # each thread's partial sums, as the kernels make them
+        for c in range(5):
+            acc[c] = acc[c] + x[i, c]
+    v = mk.block_sums(acc)
+    e = mk.step_sums(mk.block_sum(acc[0]), mk.block_sum(acc[1]), mk.block_sum(acc[2]), mk.block_sum(acc[3]),
+                     mk.block_sum(acc[4]))
+    if lane == 0:
+        for c in range(5):
+            vec_out[c] = v[c]
+            each_out[c] = e[c]
+
+
+@pytest.mark.parametrize("block_dim", BLOCKS + [mk.CRITIC_BLOCK, 7])
+def test_one_vector_reduction_sums_each_component_as_the_scalar_one(device, rng, block_dim, wide_cpu_blocks):
+    """The cycle's kernels reduce several sums at once (``block_sums`` of a vector); each component
+    must come out bit for bit as its own ``block_sum`` gives it, or merging reductions would change
+    the commands. Values over 12 orders of magnitude, so the order of the additions shows."""
+    x = (rng.normal(size=(1000, 5)) * 10.0 ** rng.uniform(-6, 6, (1000, 5))).astype(np.float32)
+    got = [wp.zeros(5, dtype=wp.float32, device=device) for _ in range(2)]
+    wp.launch_tiled(_block_sums_kernel, dim=1, inputs=[wp.array(x, device=device)], outputs=got, block_dim=block_dim,
+                    device=device)
+    vec, each = (g.numpy() for g in got)
+    np.testing.assert_array_equal(vec, each)
+    assert not np.array_equal(each, x.sum(0, dtype=np.float32)) or block_dim == 1  # the order matters at these scales
+
+
 @pytest.mark.parametrize("block_dim", BLOCKS)
 def test_re_solved_temperature_is_the_sequential_bisections_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
     """The weights kernel decides three bisection steps per pass (the tree of midpoints below the
