@@ -175,7 +175,7 @@ class MPPIPlanner:
                              "extra_readout": r[n_own:]}
         else:
             self._input_np = self._input.numpy()  # on the CPU an array's numpy view is its memory
-        self._path = None
+        self._path = self._path_xy = self._path_rows = None  # set_path
         self._path_index = 0
         self.geom = vehicle_geom(cfg.vehicle)
         self.sampling = self._sampling_params()

@@ -586,8 +586,7 @@ def softmax_weights_kernel(
                     w = wp.exp(-(c - cmin) / lams[j])
                     part[2 * j] = part[2 * j] + w
                     part[2 * j + 1] = part[2 * j + 1] + w * w
-            # one reduction of all nodes' sums: each component summed in block_sum's order
-            sums_all = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+            sums_all = block_sums(part)  # one reduction of all nodes' sums
             node = int(0)
             for _level in range(BISECT_LEVELS):
                 if wp.log(sums_all[2 * node] * sums_all[2 * node] / sums_all[2 * node + 1]) < target:

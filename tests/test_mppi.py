@@ -659,6 +659,10 @@ def test_sampled_noise_has_the_configured_std_and_ar1_correlation(device):
             rho = np.mean([np.corrcoef(eps[:, t, c], eps[:, t + lag, c])[0, 1] for t in range(0, H - lag, 3)])
             assert rho == pytest.approx(a**lag, abs=0.05), (lag, c)
     assert abs(np.corrcoef(eps[:, 5, 0], eps[:, 5, 1])[0, 1]) < 0.05  # speed and steer noise independent
+    # and independent across samples (each sample and channel its own stream: no stream shared or shifted)
+    for c0, c1 in ((1, 0), (0, 1), (0, 0)):
+        assert abs(np.corrcoef(eps[:-1, 5, c0], eps[1:, 5, c1])[0, 1]) < 0.05, (c0, c1)
+    assert len(np.unique(eps[:, 0, :])) == eps[:, 0, :].size  # every first draw distinct
 
 
 def test_sampled_controls_nominal_stop_and_clipping(device):
