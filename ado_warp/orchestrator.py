@@ -188,6 +188,7 @@ class Orchestrator:
         self.recent = np.zeros((m, k))
         self.skipped = np.zeros(m, np.int64)
         self._weights = _check_weights(self.cfg.alpha, self.cfg.beta, self.cfg.gamma)
+        self._score_key, self._scores_mk = None, None  # _score_matrix's cache
         c0 = [LATENCY_PROFILES[prof][n] for n in models] if prof != MEASURED else [math.nan] * m
         self.C = np.array(c0, np.float64)
         self.measured_ms = np.full(m, math.nan)
@@ -325,9 +326,20 @@ class Orchestrator:
         if p_future is None and self.clusters == 1:  # the reactive score: 3 numbers, no NumPy temporaries
             return [alpha * e + beta * v + gamma * c
                     for e, v, c in zip(self.E[:, 0].tolist(), self.V[:, 0].tolist(), self.C.tolist())]
-        p = self._p(p_future)
-        E, V = self.cluster_competence()
-        return ((alpha * E + beta * V + gamma * self.C[:, None]) @ p).tolist()
+        return (self._score_matrix() @ self._p(p_future)).tolist()
+
+    def _score_matrix(self) -> np.ndarray:
+        """alpha E~ + beta V~ + gamma C per model and cluster, (M, K): recomputed only when E, V, the
+        evidence, the recent shares or C changed since the last call (the windows fold in a few
+        times a second, the selection runs every cycle)."""
+        key = (self.E.tobytes(), self.V.tobytes(), self.evidence.tobytes(), self.recent.tobytes(), self.C.tobytes(),
+               self._weights, self.cfg.cluster_prior)
+        if key != self._score_key:
+            alpha, beta, gamma = self._weights
+            E, V = self.cluster_competence()
+            self._scores_mk = alpha * E + beta * V + gamma * self.C[:, None]
+            self._score_key = key
+        return self._scores_mk
 
     def cluster_competence(self) -> tuple[np.ndarray, np.ndarray]:
         """E and V per model and cluster as the score uses them, (M, K) each.

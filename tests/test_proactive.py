@@ -461,6 +461,40 @@ def test_thin_clusters_shrink_towards_the_run_competence():
     np.testing.assert_allclose(p.scores([0.5, 0.5, 0.0]), [0.05], rtol=1e-12)  # the paper's form: E as learned
 
 
+def test_scores_follow_every_change_of_the_competence():
+    """The score matrix is kept between selections and rebuilt when E, V, the evidence, the recent
+    shares or C change, also in place: after each change the scores are those of a fresh
+    orchestrator with the same table, and the choice moves with them."""
+    from ado_warp.config import AdoConfig
+    from ado_warp.orchestrator import Orchestrator
+
+    cfg = AdoConfig(latency_profile="orin_nx", switch_margin=0.0)
+    o = Orchestrator(["m1", "m3"], cfg, clusters=3)
+    p = [0.2, 0.7, 0.1]
+
+    def fresh():
+        f = Orchestrator(["m1", "m3"], cfg, clusters=3)
+        for name in ("E", "V", "evidence", "recent", "C"):
+            getattr(f, name)[...] = getattr(o, name)
+        return f.scores(p)
+
+    o.E[:] = [[0.05, 0.40, 0.20], [0.04, 0.10, 0.08]]
+    o.evidence[:] = 50.0
+    assert o.select(p)[0] == "m3"
+    changes = [lambda: o.E.__setitem__((1, 1), 0.9), lambda: o.V.__setitem__((0, 1), 0.5),
+               lambda: o.evidence.__setitem__((1, 1), 0.0), lambda: o.recent.__setitem__((1, 1), 1.0),
+               lambda: o.C.__setitem__(0, 100.0)]
+    for change in changes:
+        before = o.scores(p)
+        change()
+        np.testing.assert_array_equal(o.scores(p), fresh())
+        assert not np.array_equal(o.scores(p), before)
+    o.V[:], o.C[:] = 0.0, 1.0
+    for e_m1, want in ((0.01, "m1"), (0.9, "m3"), (0.01, "m1")):  # the choice follows each in-place change
+        o.E[0, :] = e_m1
+        assert o.select(p)[0] == want == ["m1", "m3"][int(np.argmin(fresh()))]
+
+
 def test_the_cluster_under_the_robot_shrinks_towards_the_all_terrain_column():
     """Half the all-terrain column's recent windows started on cluster 1 (r = 0.5), which has no
     evidence of its own: its target mixes that column and the run's competence, by hand (numbers of
