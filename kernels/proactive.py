@@ -46,6 +46,7 @@ import warp as wp
 
 from ado_warp.kernels.bicycle import commanded_rates, integrate_planar
 from ado_warp.kernels.layout import SPEED, STEER, X, Y, YAW
+from ado_warp.kernels.mppi import block_sums
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, cell_index
 
 wp.set_module_options({"enable_backward": False})
@@ -146,7 +147,7 @@ def context_kernels(k: int) -> ContextKernels:
             for j in range(block):
                 pose = integrate_planar(pose, commanded_rates(nominal[j, SPEED], nominal[j, STEER], geom), dt)
             s = disc_part(m, features, responsibilities, pose[0], pose[1], radius, lane, nb)
-        total = wp.tile_extract(wp.tile_sum(wp.tile(s, preserve_type=True)), 0)  # every thread of the block
+        total = block_sums(s)  # every thread of the block
         if lane == 0:
             for q in range(wp.static(k + 1)):
                 sums[block, q] = total[q]
@@ -190,7 +191,7 @@ def context_kernels(k: int) -> ContextKernels:
                 else:
                     part[wp.static(k)] = part[wp.static(k)] + w
                 part[wp.static(k + 1)] = part[wp.static(k + 1)] + w
-            total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+            total = block_sums(part)
             if lane == 0:
                 for q in range(wp.static(k + 1)):
                     p_out[q] = total[q] / total[wp.static(k + 1)]
