@@ -98,9 +98,10 @@ class TerrainContext:
     def update(self, planner=None) -> None:
         """Enqueue the newest history record's context and, given a planner, ``P(k | xi_future)``
         along its nominal trajectory (its ``x0``, ``nominal``, ``geom`` and ``cfg.mppi.dt``), in two
-        launches (capturable once the planner's horizon has been seen; the stack's ``post_cycle`` hook). A planner with an extra read-back
-        (``extra_readout``, K + 1 floats) gets ``P(k | xi_future)`` there: its cycle's one read-back
-        brings it with the command, and :attr:`p_future` reads :meth:`planner.read_extra`.
+        launches (capturable once the planner's horizon has been seen; the stack's ``post_cycle``
+        hook). A planner with an extra read-back (``extra_readout``, K + 1 floats) gets
+        ``P(k | xi_future)`` there: its cycle's one read-back brings it with the command, and
+        :attr:`p_future` reads :meth:`planner.read_extra`.
 
         Raises:
             ValueError: the planner's extra read-back is not K + 1 floats, or on another device.

@@ -316,7 +316,8 @@ def _timed_cycle(planner, x: np.ndarray, *, graph: bool, rec: _Recorder | None =
     else:
         model = planner.models[planner.active]
         hooks = planner._hooks  # wrapped for this uncaptured cycle only (the graphs keep the originals)
-        planner._hooks = tuple(tuple(_staged_hook(h, rec, stage) for h in hs) for hs, stage in zip(hooks, ("pre_cycle", "post_cycle")))
+        planner._hooks = tuple(tuple(_staged_hook(h, rec, stage) for h in hs)
+                               for hs, stage in zip(hooks, ("pre_cycle", "post_cycle")))
         try:
             planner._launch_cycle(_StagedModel(model, rec))
         finally:
