@@ -11,7 +11,8 @@
 # the scaling sweep, the start-up times and the 100,000-cycle soak per model. Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
 # seconds. With TAR (a path outside OUT), the whole of OUT is also packed into that one file after
-# every stage (for a machine that hands back only a few files; a run cut off keeps the stages done). Run plain
+# every stage (for a machine that hands back only a few files; a run cut off keeps the stages done).
+# SKIP="name ..." in the environment leaves those stages out (a second call for the later stages). Run plain
 # `pytest` against an installed package (importlib import mode), not the source tree, when the
 # tree is not installed editable.
 set -u
@@ -23,6 +24,7 @@ T0=$(date +%s)
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 stage() {  # stage NAME SECONDS CMD...: at most SECONDS, and never past LIMIT
   local n=$1 s=$2 l a; shift 2
+  case " ${SKIP:-} " in *" $n "*) echo "$n skipped: SKIP" >> "$OUT/log.txt"; return;; esac
   l=$(( $(left) - 5 )); [ "$s" -lt "$l" ] || s=$l
   if [ "$s" -le 5 ]; then echo "$n skipped: no time left" | tee -a "$OUT/log.txt"; return; fi
   a=$(date +%s)
