@@ -150,6 +150,11 @@ class ReactiveADO:
         h = stack.history
         self.device = h.device
         w, n, dev = self.max_windows, self.n_steps, self.device
+        for name, m in models.items():
+            if str(m.device) != str(dev):
+                raise ValueError(f"replay_models: {name} is on device {m.device} but the stack is on {dev}")
+        if str(self.terrain.heights.device) != str(dev):
+            raise ValueError(f"replay_terrain is on device {self.terrain.heights.device} but the stack is on {dev}")
         self.scorers = {name: WindowScorer(models[name], w, n, cfg.ado.lam, device=dev) for name in names}
         self._windows = Windows(
             x0=wp.zeros((w, NX), dtype=wp.float32, device=dev),

@@ -124,8 +124,10 @@ class MPPIPlanner:
         self.cfg = cfg
         mp = cfg.mppi
         self.device = wp.get_device(device if device is not None else terrain.device)
-        if abs(model.dt - mp.dt) > 1e-9:
-            raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {mp.dt} s")
+        if str(terrain.device) != str(self.device):
+            raise ValueError(f"terrain: the map is on device {terrain.device} but device = {self.device}; "
+                             "a planner, its map and its models live on one device")
+        self._check_model(model)
         self.terrain = terrain
         self._hooks = (tuple(pre_cycle), tuple(post_cycle))  # (pre, post); captured into every graph
         self.models = {}
@@ -197,6 +199,14 @@ class MPPIPlanner:
         return self._hooks[1]
 
     # ------------------------------------------------------------- setup
+    def _check_model(self, model) -> None:
+        if abs(model.dt - self.cfg.mppi.dt) > 1e-9:
+            raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {self.cfg.mppi.dt} s")
+        if str(model.device) != str(self.device):
+            # a kernel on one device reading another's arrays is an illegal access (CUDA) at best
+            raise ValueError(f"model {model.name} is on device {model.device} but the planner and its map are on "
+                             f"{self.device}; make the model with device={str(self.device)!r}")
+
     def _sampling_params(self) -> mk.SamplingParams:
         mp, v = self.cfg.mppi, self.cfg.vehicle
         p = mk.SamplingParams()
@@ -208,8 +218,7 @@ class MPPIPlanner:
 
     def add_model(self, model) -> None:
         """Register a model (and, with graphs, compile and capture its cycle graph now)."""
-        if abs(model.dt - self.cfg.mppi.dt) > 1e-9:
-            raise ValueError(f"model {model.name} has dt = {model.dt} s but mppi.dt = {self.cfg.mppi.dt} s")
+        self._check_model(model)
         self.models[model.name] = model
         if self.use_graph:
             # compile every module with one real launch before capture, then restore the

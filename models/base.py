@@ -21,11 +21,14 @@ class DynamicsModel(Protocol):
         name: registry name ("m1", ...).
         dt: model step [s].
         sequential: whether step t needs step t-1's output (paper: Sequential Time Dependencies).
+        device: the Warp device its kernels run on and its weights live on (the planner's and the
+            map's: a planner refuses a model on another).
     """
 
     name: str
     dt: float
     sequential: bool
+    device: wp.Device
 
     def rollout(self, x0: wp.array, controls: wp.array, terrain, out: wp.array) -> None:
         """Roll out K control sequences; only launches kernels.

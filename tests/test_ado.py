@@ -4,6 +4,7 @@ the loop, and the reactive choice on the transition course."""
 
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -34,6 +35,7 @@ class _Bad:
     def __init__(self, name, vehicle, dt, mode):
         self._m = M1(vehicle, dt=dt)
         self.name, self.dt, self.sequential, self.mode = name, self._m.dt, self._m.sequential, mode
+        self.device = self._m.device
         self.calls = 0
 
     def rollout(self, x0, controls, terrain, out):
@@ -116,6 +118,19 @@ def test_a_failing_model_is_excluded_m1_drives_and_competence_is_untouched(monke
     assert comp["E"][1, 0] == 0.0 and comp["V"][1, 0] == 0.0 and comp["evidence"][1, 0] == 0.0
     assert comp["evidence"][0, 0] > 0  # M1's windows counted
     assert np.all(stack.history.model.numpy()[stack.history.order()] == 0)  # M1 ran every cycle
+
+
+def test_replay_models_and_map_on_another_device_are_named():
+    cfg = make_config(mppi={"samples": 8}, ado={"window_steps": 3})
+    v, dt = cfg.vehicle, cfg.mppi.dt
+    stack = _stack(cfg, [M1(v, dt=dt)])
+    elsewhere = M1(v, dt=dt)
+    elsewhere.device = "cuda:7"
+    with pytest.raises(ValueError, match=f"replay_models: m1 is on device cuda:7 but the stack is on {stack.history.device}"):
+        ReactiveADO(Orchestrator(["m1"], cfg.ado), stack, [elsewhere])
+    with pytest.raises(ValueError, match="replay_terrain is on device cuda:7"):
+        ReactiveADO(Orchestrator(["m1"], cfg.ado), stack, [M1(v, dt=dt)],
+                    replay_terrain=SimpleNamespace(heights=SimpleNamespace(device="cuda:7")))
 
 
 def test_compute_latency_holds_the_command_and_slows_the_cycle(monkeypatch, tmp_path):
@@ -221,7 +236,7 @@ class _Counting:
 
     def __init__(self, name, vehicle, dt):
         self._m = M1(vehicle, dt=dt)
-        self.name, self.dt, self.sequential = name, self._m.dt, self._m.sequential
+        self.name, self.dt, self.sequential, self.device = name, self._m.dt, self._m.sequential, self._m.device
         self.calls = 0
 
     def rollout(self, x0, controls, terrain, out):
@@ -273,7 +288,7 @@ class _Shifted:
 
     def __init__(self, name, vehicle, dt):
         self._m = M1(vehicle, dt=dt)
-        self.name, self.dt, self.sequential = name, self._m.dt, self._m.sequential
+        self.name, self.dt, self.sequential, self.device = name, self._m.dt, self._m.sequential, self._m.device
 
     def rollout(self, x0, controls, terrain, out):
         self._m.rollout(x0, controls, terrain, out)

@@ -82,7 +82,7 @@ def test_m3_patch_on_a_tilted_plane(device):
     rng = np.random.default_rng(0)
     arrays = random_m3_arrays(rng)
     arrays["norm.patch_scale"][:] = 0.5
-    model = M3(VEH, dt=DT, device=device, weights=arrays)
+    model = M3(VEH, dt=DT, device=device, weights=arrays, impl="scalar")  # the layered path keeps its patches
     x0 = np.zeros(NX, np.float32)
     x0[[X, Y, Z, YAW]] = [0.5, -0.3, 0.42, 0.7]
     warp_rollout(model, x0, np.zeros((2, 1, 2), np.float32), terrain, device)
@@ -102,7 +102,7 @@ def test_m3_patch_unknown_cells_are_zero(device):
     h = np.full((terrain.n, terrain.n), 0.5, np.float32)
     h[:, terrain.n // 2 :] = np.nan  # unknown for x > ~0
     terrain.set_heights(h)
-    model = M3(VEH, dt=DT, device=device, weights=random_m3_arrays(np.random.default_rng(0)))
+    model = M3(VEH, dt=DT, device=device, weights=random_m3_arrays(np.random.default_rng(0)), impl="scalar")
     x0 = np.zeros(NX, np.float32)
     x0[[X, Z]] = [-0.3, 0.61]  # ground 0.61 - 0.11 = 0.5 = the known height
     warp_rollout(model, x0, np.zeros((1, 1, 2), np.float32), terrain, device)

@@ -614,6 +614,25 @@ def test_model_dt_mismatch_is_rejected(device):
         MPPIPlanner(cfg, M1(cfg.vehicle, dt=0.1, device=device), terrain)
 
 
+def test_a_model_or_map_on_another_device_is_rejected():
+    """A planner, its map and its models on one device: a model made on another (its kernels would
+    read the map's memory from the wrong device: an illegal access on CUDA) is named, at
+    construction and at add_model. The model here only claims another device, so this runs on any
+    machine."""
+    cfg = make_config(mppi=dict(samples=8))
+    terrain = TerrainMap(cfg.map, cfg.vehicle, device="cpu")
+    elsewhere = M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu")
+    elsewhere.device = "cuda:7"
+    with pytest.raises(ValueError, match="model m1 is on device cuda:7 but the planner and its map are on cpu"):
+        MPPIPlanner(cfg, elsewhere, terrain)
+    planner = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu"), terrain, use_graph=False)
+    with pytest.raises(ValueError, match="model m1 is on device cuda:7"):
+        planner.add_model(elsewhere)
+    terrain.device = "cuda:7"
+    with pytest.raises(ValueError, match="terrain: the map is on device cuda:7 but device = cpu"):
+        MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu"), terrain, device="cpu")
+
+
 def test_graph_capture_matches_direct_launches():
     """On CUDA, the captured cycle gives the same commands as launching the kernels directly."""
     if not wp.is_cuda_available():

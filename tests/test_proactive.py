@@ -281,7 +281,8 @@ def test_a_proactive_stack_captures_its_context_into_every_models_graph():
     for graph in (False, True):
         t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device="cpu")
         _set_semantics(t, cells, probs)
-        stack = ControlStack(cfg, [M1(cfg.vehicle, dt=cfg.mppi.dt), M2(cfg.vehicle, dt=cfg.mppi.dt)], t,
+        models = [M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu"), M2(cfg.vehicle, dt=cfg.mppi.dt, device="cpu")]
+        stack = ControlStack(cfg, models, t,
                              route=np.array([(0.0, 0.0), (5.0, 0.0)]), known_heights=lambda x, y: np.zeros_like(x),
                              semantics=SemanticMap(cal, enc, device="cpu"), chooser=Alternate(), use_graph=graph)
         assert stack.planner.use_graph is graph
@@ -361,7 +362,7 @@ def test_stack_refuses_a_colour_frame_of_the_wrong_size_and_skips_non_finite_fea
     cal = SemanticCalibration.fit(rng.normal(size=(200, enc.n_features)).astype(np.float32), enc, n_clusters=2)
     smap = SemanticMap(cal, enc, device="cpu")
     t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=2, device="cpu")
-    stack = ControlStack(cfg, [M1(cfg.vehicle, dt=cfg.mppi.dt)], t, route=np.array([(0.0, 0.0), (5.0, 0.0)]),
+    stack = ControlStack(cfg, [M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu")], t, route=np.array([(0.0, 0.0), (5.0, 0.0)]),
                          known_heights=lambda x, y: np.zeros_like(x), semantics=smap)
     img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
     pose = np.eye(4)

@@ -51,7 +51,7 @@ class _Counting:
 
     def __init__(self, name, vehicle, dt):
         self._m = M1(vehicle, dt=dt, device="cpu")
-        self.name, self.dt, self.sequential = name, self._m.dt, self._m.sequential
+        self.name, self.dt, self.sequential, self.device = name, self._m.dt, self._m.sequential, self._m.device
         self._counter = wp.zeros(1, dtype=wp.int32, device="cpu")
 
     @property
