@@ -14,8 +14,8 @@ needs no launch or synchronisation of its own (:meth:`TerrainContext.update`, tw
 * ``P(k | xi_future)`` along the new nominal trajectory (the planar bicycle's path of the updated
   nominal controls from the cycle's start state, the same for every model in control), the steps
   weighted by ``lam^j``, plus the share of unknown ground as a last entry, written into the
-  planner's extra read-back when it has K + 1 slots (the control stack's planner: it comes back
-  with the command, no copy of its own), else into the context's own array (on CUDA copied to
+  planner's extra read-back when it has K + 1 slots (the control stack's planner: its graph copies
+  it to the host after the command, which does not wait for these launches), else into the context's own array (on CUDA copied to
   pinned host memory in the same graph); :attr:`TerrainContext.p_future` reads it after the cycle
   (the next cycle's selection uses it).
 
@@ -100,8 +100,9 @@ class TerrainContext:
         along its nominal trajectory (its ``x0``, ``nominal``, ``geom`` and ``cfg.mppi.dt``), in two
         launches (capturable once the planner's horizon has been seen; the stack's ``post_cycle``
         hook). A planner with an extra read-back (``extra_readout``, K + 1 floats) gets
-        ``P(k | xi_future)`` there: its cycle's one read-back brings it with the command, and
-        :attr:`p_future` reads :meth:`planner.read_extra`.
+        ``P(k | xi_future)`` there: its cycle's graph copies it to the host after the command (on
+        CUDA the command does not wait for these launches), and :attr:`p_future` reads
+        :meth:`planner.read_extra`.
 
         Raises:
             ValueError: the planner's extra read-back is not K + 1 floats, or on another device.
@@ -128,7 +129,10 @@ class TerrainContext:
     @property
     def p_future(self) -> np.ndarray:
         """``P(k | xi_future)`` (K,) and the unknown share, (K + 1,) float32, of the last planner
-        cycle (read after it: on CUDA the pinned copy, no synchronisation)."""
+        cycle (read after it: on CUDA the pinned copy, once the map's stream has done the copy)."""
         if self._reader is not None:
             return self._reader.read_extra()
-        return self._p_np if self._p_np is not None else self._p.numpy()
+        if self._p_np is None:
+            return self._p.numpy()
+        wp.synchronize_stream(wp.get_stream(self.device))
+        return self._p_np

@@ -111,12 +111,13 @@ class MPPIPlanner:
             captured graph (e.g. the control stack's history append,
             :meth:`ado_warp.history.History.launch_append`): capturable, no host synchronisation.
         post_cycle: callables that enqueue device work after the nominal update, inside the graph
-            and before the cycle's read-back (e.g. the terrain context along the new nominal);
-            ``post_cycle(planner)`` gets the planner. Both are fixed here: every model's graph
-            captures them (read-only attributes).
+            (e.g. the terrain context along the new nominal); ``post_cycle(planner)`` gets the
+            planner. On CUDA the command is copied to the host before them and :meth:`step`
+            returns without waiting for them: they lengthen the cycle's device work, not its
+            latency. Both are fixed here: every model's graph captures them (read-only attributes).
         extra_readout: floats that such work may write into :attr:`extra_readout` (device; None
-            for 0) to have them come back with the command in the cycle's one read-back
-            (:meth:`read_extra`).
+            for 0) to have them come back in the cycle's graph after the post-cycle hooks
+            (:meth:`read_extra` waits for them).
     """
 
     def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=(),
@@ -168,7 +169,11 @@ class MPPIPlanner:
         # the cycle waits on its own stream only: a ``.numpy()`` read would use CUDA's default stream,
         # which also waits for other streams' work (the orchestrator's replays)
         self._pinned = d.is_cuda
+        self._n_own = n_own
         if self._pinned:
+            # recorded (an external event node in the graphs) once the command is in pinned memory,
+            # before the post-cycle hooks: the command does not wait for work it does not need
+            self._command_ready = wp.Event(d)
             self._input_h = wp.zeros(self._input.shape, dtype=wp.float32, device="cpu", pinned=True)
             self._input_np = self._input_h.numpy()
             self._readout_h = wp.zeros(self._readout.shape, dtype=wp.float32, device="cpu", pinned=True)
@@ -291,10 +296,15 @@ class MPPIPlanner:
             block_dim=mk.REDUCE_BLOCK,
             device=d,
         )
+        if self._pinned:
+            n = self._n_own
+            wp.copy(self._readout_h, self._readout, count=n)
+            wp.get_stream(d).record_event(self._command_ready, external=True)
         for hook in post:
             hook(self)
-        if self._pinned:
-            wp.copy(self._readout_h, self._readout)
+        if self._pinned and self.extra_readout is not None:
+            n = self._n_own
+            wp.copy(self._readout_h, self._readout, dest_offset=n, src_offset=n, count=self.extra_readout.shape[0])
 
     def _path_start(self, xy) -> int:
         """Index of the path point nearest to xy among the PATH_WINDOW from the last one (never
@@ -339,18 +349,22 @@ class MPPIPlanner:
 
     def _read(self, name: str) -> np.ndarray:
         """The last cycle's ``command``, ``stats``, ``critic_mean`` or ``extra_readout`` on the host
-        (CUDA: the pinned copy, after waiting for this stream's work only)."""
+        (CUDA: the pinned copy; the first three once the cycle has copied them, before its
+        post-cycle hooks, the extra read-back once this stream's work is done)."""
         if not self._pinned:
             return getattr(self, name).numpy()
-        if name == "command":
+        if name == "extra_readout":
             wp.synchronize_stream(wp.get_stream(self.device))
+        else:
+            wp.synchronize_event(self._command_ready)
         return self._host_np[name]
 
     # ------------------------------------------------------------- readouts (for logs; valid after step)
     def read_extra(self) -> np.ndarray:
         """The last cycle's :attr:`extra_readout` on the host, (extra_readout,) float32: on CUDA a view
-        of the pinned read-back, on the CPU of the array itself (valid once :meth:`step` has returned;
-        the next cycle overwrites it); empty without extra slots."""
+        of the pinned read-back once the cycle's post-cycle work is done (this waits for it), on the
+        CPU of the array itself (valid once :meth:`step` has returned; the next cycle overwrites
+        it); empty without extra slots."""
         if self.extra_readout is None:
             return np.zeros(0, np.float32)
         return self._read("extra_readout")

@@ -229,7 +229,7 @@ class ControlStack:
         self.semantic_frames = 0
         self.semantic_failures = 0
         self.planner = MPPIPlanner(cfg, models[0], terrain, device=dev, pre_cycle=pre, post_cycle=post, use_graph=use_graph,
-                                   extra_readout=k + 1 if semantics is not None else 0)  # P(k | xi_future) back with the command
+                                   extra_readout=k + 1 if semantics is not None else 0)  # P(k | xi_future) back after the command
         for m in models[1:]:
             self.planner.add_model(m)
         self.planner.set_path(route)

@@ -10,8 +10,8 @@ H = 30, M1 in control on a rough map:
   on CUDA on a second stream, so the control cycle does not wait for them);
 * ``proactive``: as ``ado`` with proactive ADO over the shipped calibration's K clusters, every map
   cell seen (random responsibilities): each cycle adds the context of its record and the clusters
-  along the nominal (two kernels in the planner's graph) and Eq. 3 over K + 1 clusters. Its
-  ``planner_ms`` and ``choose_ms`` beside ``ado``'s are the per-cycle cost of the proactive score;
+  along the nominal (two kernels in the planner's graph, after the command's copy) and Eq. 3 over
+  K + 1 clusters. Its ``planner_ms`` and ``choose_ms`` beside ``ado``'s are the per-cycle cost of the proactive score;
   :func:`test_proactive_part_of_the_cycle_interleaved` measures that difference with the two
   stacks' cycles interleaved in one process (no drift between runs).
 
@@ -92,18 +92,36 @@ def _scenario(device, scenario):
         terrain.responsibilities.assign(np.ascontiguousarray(p, np.float32))
     cfg = replace_in(cfg, "ado", gamma=1e3)  # J is dominated by C: M1 stays in control
     names = ["m1", "m2", "m3"] if ado else ["m1"]
-    models = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names]
+    models = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names]
     # the scene's map stays put (no depth frames, no recentring): the timing is the cycle's alone
     stack = ControlStack(cfg, models, terrain, route=np.array([[0.0, 0.0], [60.0, 0.0]]), semantics=smap)
     if ado:
         orch = Orchestrator(names, replace_in(cfg, "ado", latency_profile="orin_nx").ado, clusters=k + 1 if smap else 1)
         chooser = ProactiveADO if smap is not None else ReactiveADO
-        stack.chooser = chooser(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt) for n in names])
+        stack.chooser = chooser(orch, stack, [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names])
     drive = _Drive(stack, x0, cfg.mppi.rate_hz)
     for _ in range(WARMUP_CYCLES if ado else 20):
         drive()
     drive.outputs.clear()
     return stack, drive, names
+
+
+def _context_device_us(stack, rounds: int = 50) -> float:
+    """Median device time of one cycle's terrain-context launches (``TerrainContext.update`` on the
+    stack's planner, uncaptured, Warp's CUDA kernel timing) [us]: the proactive part's device work,
+    which the planner's graph runs after the command has been copied out (so it is not in
+    ``planner_ms``). The launches rewrite what the last cycle wrote (same map, record and nominal)."""
+    import warp as wp
+
+    ctx, planner = stack.context, stack.planner
+    wp.synchronize_device(planner.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(rounds):
+        ctx.update(planner)
+    res = wp.timing_end()
+    per_launch = [r.elapsed * 1e3 for r in res if "context_" in r.name]  # ms -> us, the launches in order
+    n = len(per_launch) // rounds  # 2
+    return float(np.median([sum(per_launch[i * n : (i + 1) * n]) for i in range(rounds)]))
 
 
 def _median_ms(xs):
@@ -139,10 +157,13 @@ def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario
 def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
     """Reactive and proactive ADO stacks side by side in one process, their cycles interleaved
     (each round: one cycle of each, the order alternating, 20 ms of wall time after the last round):
-    the per-cycle cost of the proactive score as the difference of the two planners' medians
-    (the context kernel in the graph; its output comes back in the planner's read-back) plus that of their selections,
-    free of the drift between separate benchmark runs. ``extra_info``: both planners' and both
-    selections' medians, the difference and its share of the reactive (M1) cycle."""
+    the per-cycle cost of the proactive score on the command's latency as the difference of the
+    two planners' medians (the context's two launches run in the graph after the command is copied
+    out; the clusters ahead come back after them) plus that of their selections, free of the
+    drift between separate benchmark runs. ``extra_info``: both planners' and both selections'
+    medians, the difference and its share of the reactive (M1) cycle (``share_of_m1_cycle``), and
+    the context launches' device time and its share of the same (``context_device_us``,
+    ``context_device_share``): the device work the proactive part adds to each cycle."""
     if device == "cpu":
         pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
     _, r_drive, _ = _scenario(device, "ado")
@@ -161,6 +182,9 @@ def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
     lat, sel = parts["planner_ms"], parts["choose_ms"]
     # on the critical path: the planner's cycle and picking up the selection (Eq. 3 itself runs after the command)
     extra_us = (lat["proactive"] - lat["reactive"] + sel["proactive"] - sel["reactive"]) * 1e3
+    context_us = _context_device_us(p_drive.stack)
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, **parts, proactive_extra_us=round(extra_us, 2),
-                                share_of_m1_cycle=round(extra_us / (lat["reactive"] * 1e3), 4))  # fmt: skip
+                                share_of_m1_cycle=round(extra_us / (lat["reactive"] * 1e3), 4),
+                                context_device_us=round(context_us, 2),
+                                context_device_share=round(context_us / (lat["reactive"] * 1e3), 4))  # fmt: skip
     assert all(np.isfinite(o.command).all() for d in (r_drive, p_drive) for o in d.outputs)

@@ -254,11 +254,12 @@ def test_the_clusters_ahead_come_back_with_the_planners_command(device, graph):
         planner.post_cycle = ()  # fixed at construction: every model's graph holds the hooks
 
 
-def test_a_proactive_stack_captures_its_context_into_every_models_graph():
-    """A proactive control stack on the CPU with its models' cycles captured into graphs (Warp's
-    CPU graphs, the default) gives the commands and the clusters ahead (``context.p_future``) of
-    the same stack launching every cycle, for both models it switches between; the clusters ahead are the context's own output for each cycle's start state and
-    nominal (seen ground ahead)."""
+def test_a_proactive_stack_captures_its_context_into_every_models_graph(device):
+    """A proactive control stack with its models' cycles captured into graphs (CUDA graphs, or
+    Warp's CPU graphs) gives the commands and the clusters ahead (``context.p_future``) of the
+    same stack launching every cycle, for both models it switches between; the clusters ahead are
+    the context's own output for each cycle's start state and nominal (seen ground ahead). On CUDA
+    the command is copied out before the context's launches, which the clusters ahead wait for."""
     from ado_warp.config import make_config
     from ado_warp.models import M2
     from ado_warp.semantic_map import SemanticMap
@@ -269,7 +270,7 @@ def test_a_proactive_stack_captures_its_context_into_every_models_graph():
     rng = np.random.default_rng(3)
     enc = OpenCVEncoder(patch=8)
     cal = SemanticCalibration.fit(rng.normal(size=(200, enc.n_features)).astype(np.float32), enc, n_clusters=K)
-    t0 = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device="cpu")
+    t0 = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
     cells = [(iy, ix) for iy in range(120, 136) for ix in range(128, 180) if rng.random() < 0.7]
     probs = rng.dirichlet(np.ones(K), len(cells))
 
@@ -279,12 +280,12 @@ def test_a_proactive_stack_captures_its_context_into_every_models_graph():
 
     runs = {}
     for graph in (False, True):
-        t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device="cpu")
+        t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
         _set_semantics(t, cells, probs)
-        models = [M1(cfg.vehicle, dt=cfg.mppi.dt, device="cpu"), M2(cfg.vehicle, dt=cfg.mppi.dt, device="cpu")]
+        models = [M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), M2(cfg.vehicle, dt=cfg.mppi.dt, device=device)]
         stack = ControlStack(cfg, models, t,
                              route=np.array([(0.0, 0.0), (5.0, 0.0)]), known_heights=lambda x, y: np.zeros_like(x),
-                             semantics=SemanticMap(cal, enc, device="cpu"), chooser=Alternate(), use_graph=graph)
+                             semantics=SemanticMap(cal, enc, device=device), chooser=Alternate(), use_graph=graph)
         assert stack.planner.use_graph is graph
         x0 = np.zeros(NX)
         x0[X], x0[Y] = _cell_xy(t0, 128, 128)
@@ -292,7 +293,7 @@ def test_a_proactive_stack_captures_its_context_into_every_models_graph():
         for i in range(4):
             cmds.append(stack.step(i * cfg.mppi.dt, x0).command)
             ps.append(stack.context.p_future.copy())
-            ref = TerrainContext(t, History(8, xi_dim=K, device="cpu"), lam=cfg.ado.future_discount,
+            ref = TerrainContext(t, History(8, xi_dim=K, device=device), lam=cfg.ado.future_discount,
                                  radius=cfg.ado.context_radius)
             p = stack.planner
             ref.update(SimpleNamespace(x0=p.x0, nominal=p.nominal, geom=p.geom, cfg=cfg))
