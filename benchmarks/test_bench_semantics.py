@@ -11,6 +11,7 @@ two launches; inside the planner's graph on CUDA) plus reading it and scoring Eq
 ``Orchestrator.select``), beside the reactive selection alone.
 """
 
+import functools
 from types import SimpleNamespace
 
 import numpy as np
@@ -79,7 +80,8 @@ def test_semantic_map_update_per_frame(benchmark, device, size):
 @pytest.mark.parametrize("mode", ["reactive", "proactive"])
 def test_selection_per_cycle(benchmark, device, mode):
     """The per-cycle part: reactive selection, or the newest record's context and the clusters
-    along the nominal (two launches) plus Eq. 3."""
+    along the nominal (two launches; on CUDA captured into a graph, as they run inside the
+    planner's graph in the control stack) plus Eq. 3."""
     cal = SemanticCalibration.load(DEFAULT_SEMANTICS)
     k = cal.n_clusters
     terrain = TerrainMap(MapConfig(), VehicleConfig(), centre=(0.0, 0.0), n_clusters=k, device=device)
@@ -99,9 +101,16 @@ def test_selection_per_cycle(benchmark, device, mode):
     orch.E[:] = np.random.default_rng(0).uniform(0.05, 0.3, orch.E.shape)
 
     if mode == "proactive":
+        launch = functools.partial(ctx.update, planner)
+        if terrain.device.is_cuda:
+            launch()  # the first launch makes the scratch rows
+            with wp.ScopedCapture(device=terrain.device) as capture:
+                launch()
+            launch = functools.partial(wp.capture_launch, capture.graph)
+
         def run():
-            ctx.update(planner)
-            wp.synchronize_device(terrain.device)  # in the control stack the planner's own read-back waits
+            launch()
+            wp.synchronize_device(terrain.device)  # in the control stack the selection's read waits
             p = np.asarray(ctx.p_future, np.float64)
             orch.select(p / p.sum())
     else:
