@@ -8,13 +8,13 @@ import time
 
 import numpy as np
 import pytest
+import warp as wp
 
 from ado_warp.models import make_model
 from ado_warp.planner import MPPIPlanner
 from ado_warp.profile import rough_scene
 
 from .conftest import H_FULL, K_FULL, device_info
-
 
 
 def make_scene(device, K=K_FULL, H=H_FULL, seed=0, n_clusters=1):
@@ -41,3 +41,56 @@ def test_mppi_cycle(benchmark, device, name):
         benchmark.pedantic(lambda: planner.step(x0), rounds=3, warmup_rounds=0)
     else:
         benchmark(lambda: planner.step(x0))
+
+
+@wp.kernel
+def _touch_kernel(a: wp.array(dtype=wp.float32)):
+    if wp.tid() == 0:
+        a[0] = a[0] + 1.0
+
+
+def test_cycle_launch_floor(benchmark, device):
+    """The part of a cycle no kernel rewrite removes while the cycle keeps its shape: one captured
+    graph of the cycle's nodes with no work in them (the copy of the inputs in, six kernels with the
+    cycle's grids and blocks that do nothing, the event and the copy of the read-back out), launched
+    and waited for as ``MPPIPlanner.step`` does. The difference to ``test_mppi_cycle[m1]`` is what
+    the kernels' work costs."""
+    if device == "cpu":
+        pytest.skip("a CUDA graph's launch and node latency")
+    from ado_warp.kernels import bicycle as bk
+    from ado_warp.kernels import mppi as mk
+    from ado_warp.planner import PATH_WINDOW
+    from ado_warp.state import NU, NX
+
+    K, H = K_FULL, H_FULL
+    d = wp.get_device(device)
+    inp = wp.zeros(NX + 3 * PATH_WINDOW, dtype=wp.float32, device=d)
+    inp_h = wp.zeros(inp.shape, dtype=wp.float32, device="cpu", pinned=True)
+    out = wp.zeros(NU + 4 + mk.N_CRITICS, dtype=wp.float32, device=d)
+    out_h = wp.zeros(out.shape, dtype=wp.float32, device="cpu", pinned=True)
+    done = wp.Event(d)
+    grids = [(2 * K, 256), (K * bk.M1_BLOCK, bk.M1_BLOCK), (K * mk.PATH_BLOCK, mk.PATH_BLOCK),
+             (K * mk.CRITIC_BLOCK, mk.CRITIC_BLOCK), (mk.REDUCE_BLOCK, mk.REDUCE_BLOCK),
+             ((H + mk.N_CRITICS) * mk.REDUCE_BLOCK, mk.REDUCE_BLOCK)]  # sampling .. update
+
+    def cycle():
+        wp.copy(inp, inp_h)
+        for dim, block in grids:
+            wp.launch(_touch_kernel, dim=dim, inputs=[out], block_dim=block, device=d)
+        wp.copy(out_h, out)
+        wp.get_stream(d).record_event(done, external=True)
+
+    cycle()
+    wp.synchronize_device(d)
+    with wp.ScopedCapture(device=d) as capture:
+        cycle()
+    host = inp_h.numpy()
+
+    def step():
+        host[0] = 1.0
+        wp.capture_launch(capture.graph)
+        wp.synchronize_event(done)
+        return out_h.numpy()[0]
+
+    benchmark.extra_info.update(device_info(device), K=K, H=H, nodes=len(grids) + 3)
+    benchmark(step)
