@@ -6,7 +6,8 @@
 #
 # Stages, in order: the whole test suite (pytest -n 16, CUDA cases included), the ADO overhead
 # benchmark (proactive part's share of the M1 cycle), the semantic pipeline per frame and per cycle,
-# each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations),
+# each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations,
+# and M1's at K = 250, H = 10, where the sweep's cycle stops shrinking),
 # the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra), then with time left
 # the scaling sweep, the start-up times and the 100,000-cycle soak per model. Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
@@ -43,6 +44,7 @@ stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
 bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
+stage profile_floor 30 python3 scripts/profile_cycle.py --model m1 --samples 250 --horizon 10 --device cuda:0 --out "$OUT/profile-floor"
 stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"
 bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k cuda
 bench pytorch_mppi 120 benchmarks/test_bench_pytorch_mppi.py -k cuda
