@@ -279,13 +279,18 @@ def path_critic_kernel(
     seg = int(0)
     remaining = total
     counted = horizon
+    nx = states[k, 0, X]
+    ny = states[k, 0, Y]
     for t in range(horizon):
         first = int(0)
         last = n_seg
         if t > 0:
             first = wp.max(seg - PATH_SEARCH, 0)
             last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-        p = wp.vec2(states[k, t, X], states[k, t, Y])
+        p = wp.vec2(nx, ny)
+        if t + 1 < horizon:  # the next step's position, loaded while this step's search and reduction run
+            nx = states[k, t + 1, X]
+            ny = states[k, t + 1, Y]
         best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
         for i in range(first + lane, last, nb):
             best = nearer(best, segment_candidate(path, i, p))
