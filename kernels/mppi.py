@@ -561,9 +561,11 @@ def softmax_weights_kernel(
     temperature_max cannot reach the band (all but a few samples crash) lambda stays at the bound:
     the band yields to keeping crashing samples out of the average.
 
-    stats_out = (min cost, sum of terms, effective sample size, lambda). Each thread writes and
-    rereads only its own samples' weights, so the passes need no synchronisation beyond the block
-    reductions; every branch depends only on block-reduced values, so all threads take it together.
+    stats_out = (min cost, sum of terms, effective sample size, lambda). The sums at the lambda
+    used give the normaliser and the ESS, so the weights are written in one last pass with no
+    reduction of their own (two passes and two block reductions per cycle while lambda stays: the
+    minimum and the sums). Every branch depends only on block-reduced values, so all threads take
+    it together.
     """
     _block, lane = wp.tid()
     nb = wp.block_dim()
@@ -601,23 +603,15 @@ def softmax_weights_kernel(
                     hi = mids[node]
                     node = 2 * node + 1
         lam = wp.exp(0.5 * (lo + hi))
-    s = float(0.0)
+        sums = weight_sums(cost, lane, nb, cmin, lam)  # at the lambda bisection landed on
+    total = sums[0]  # the normaliser at lam (sums in the order a pass over the weights would)
     for i in range(lane, n, nb):
-        w = wp.exp(-(cost[i] - cmin) / lam)
-        weights_out[i] = w
-        s += w
-    total = block_sum(s)
-    sq = float(0.0)
-    for i in range(lane, n, nb):
-        w = weights_out[i] / total
-        weights_out[i] = w
-        sq += w * w
-    sq_total = block_sum(sq)
+        weights_out[i] = wp.exp(-(cost[i] - cmin) / lam) / total
     if lane == 0:
         temperature_out[0] = lam
         stats_out[0] = cmin
         stats_out[1] = total
-        stats_out[2] = 1.0 / sq_total
+        stats_out[2] = total * total / sums[1]
         stats_out[3] = lam
 
 

@@ -154,7 +154,9 @@ def test_ado_off_without_latency_drives_as_before(tmp_path):
     # the numbers of this run before the latency model and the orchestrator existed (commit ad57690),
     # but for the plane fit placing unseen wheel contacts on the seen ground instead of at the start's
     # ground height (the rollouts over the cells the camera has not seen yet at the start differ) and
-    # for the sampler's noise streams, one per sample and control channel since the twelfth session
+    # for the sampler's noise streams, one per sample and control channel since the twelfth session;
+    # the ESS statistic is (sum w)^2 / sum w^2 of the weights' own sums since the thirteenth (was
+    # 1 / sum of the normalised weights squared: the same number up to rounding, 3.2000008821487427)
     cfg = make_config(mppi={"samples": 64}, sim={"max_time": 3.0, "latency": "off"})
     res = run_sim(cfg, course=flat_course(size=4.0), device="cpu", out_dir=tmp_path, progress=False)
     assert res.outcome == "goal" and res.cycles == 134
@@ -163,7 +165,7 @@ def test_ado_off_without_latency_drives_as_before(tmp_path):
     assert res.max_abs_roll == pytest.approx(0.05759614664600977, rel=1e-9)
     assert res.max_abs_pitch == pytest.approx(0.06971544984428413, rel=1e-9)
     assert res.mean_abs_pitch == pytest.approx(0.011065642810847747, rel=1e-9)
-    assert res.ess_median == pytest.approx(3.2000008821487427, rel=1e-9)
+    assert res.ess_median == pytest.approx(3.2000011205673218, rel=1e-9)
     assert res.cycle_period_ms == pytest.approx(20.0)
 
 
