@@ -43,7 +43,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import resource
 import time
 from dataclasses import asdict, dataclass, field
@@ -94,7 +93,10 @@ class SoakReport:
         nonfinite_commands: returned commands with a non-finite entry (must be 0).
         fallbacks: cycles the stack reran with M1.
         errors: expected errors raised, by type name: ``{"count": n, "example": message, "by_fault":
-            {fault kind or "none": n}}``.
+            {fault kind or "none": n}, "unfaulted": [...]}``; ``unfaulted`` holds up to 5 of those
+            raised in a cycle with no fault, each ``{"cycle", "last_fault", "cycles_since", "state",
+            "message"}`` (the last fault injected before it and how many cycles before; the state handed
+            to the stack), to tell an error the last fault left behind from one of the cycle itself.
         unexpected: failures other than non-finite commands: ``{"count": n, "examples": [...]}``
             (each example ``{"cycle", "fault", "type", "message"}``, at most 10).
         faults: faults injected, by kind (every kind of :data:`FAULT_KINDS` present).
@@ -181,6 +183,9 @@ class SoakReport:
             for name, e in sorted(self.errors.items()):
                 faults = ", ".join(f"{k} {v}" for k, v in sorted(e["by_fault"].items()))
                 rows.append((f"error {name}", f"{e['count']} ({faults}), e.g. {e['example'][:100]}"))
+                for u in e.get("unfaulted", [])[:3]:
+                    after = f"{u['cycles_since']} cycles after {u['last_fault']}" if u["last_fault"] else "no fault before"
+                    rows.append(("  with no fault", f"cycle {u['cycle']}, {after}: {u['message'][:80]}"))
         else:
             rows.append(("errors raised", "0"))
         rows.append(("unexpected errors", str(self.unexpected["count"])))
@@ -402,8 +407,12 @@ def soak(
         if len(rep.unexpected["examples"]) < 10:
             rep.unexpected["examples"].append({"cycle": int(c), "fault": fault, "type": err_type, "message": str(message)[:400]})
 
+    last_fault = ("", -1)  # (kind, cycle) of the last fault injected
+    kind = ""
     for c in range(cycles):
         t = c * period
+        if kind:
+            last_fault = (kind, c - 1)
         kind = ""
         if c > 0:
             if schedule is not None:
@@ -466,9 +475,13 @@ def soak(
             out = stack.step(t, state, points)
         except EXPECTED_ERRORS as e:
             if error_names_input(e, kind, detail):
-                entry = rep.errors.setdefault(type(e).__name__, {"count": 0, "example": str(e)[:400], "by_fault": {}})
+                entry = rep.errors.setdefault(type(e).__name__, {"count": 0, "example": str(e)[:400], "by_fault": {},
+                                                                 "unfaulted": []})
                 entry["count"] += 1
                 entry["by_fault"][kind or "none"] = entry["by_fault"].get(kind or "none", 0) + 1
+                if not kind and len(entry["unfaulted"]) < 5:
+                    entry["unfaulted"].append({"cycle": c, "last_fault": last_fault[0], "cycles_since": c - last_fault[1],
+                                               "state": state.tolist(), "message": str(e)[:400]})
             else:
                 unexpected(c, kind, type(e).__name__, f"message names no input: {e}")
         except Exception as e:  # noqa: BLE001 - a crash deep in a kernel or a host bug: the failure counted

@@ -118,6 +118,30 @@ def test_a_stack_that_returns_nan_commands_or_crashes_is_counted_as_failing(monk
     assert not SoakReport.from_json((out / "soak-m1.json").read_text()).ok
 
 
+def test_an_error_in_a_cycle_without_a_fault_keeps_the_last_fault_and_the_state(monkeypatch):
+    """An expected error raised in a cycle with no fault keeps, for up to 5 of them, the last fault
+    injected before it, how many cycles before, and the state handed to the stack."""
+    step = ControlStack.step
+    seen = {}
+    calls = [0]
+
+    def failing(self, t, state, depth_points=None, rgb=None):
+        c, calls[0] = calls[0], calls[0] + 1  # the soak's cycle
+        if c in (13, 14):
+            seen[c] = np.array(state)
+            raise FloatingPointError(f"no sample of model m1 had a usable rollout from state x = {state[X]:.6g} m")
+        return step(self, t, state, depth_points, rgb)
+
+    monkeypatch.setattr(soak_mod.ControlStack, "step", failing)
+    rep = soak("m1", 20, device="cpu", samples=K, progress=False, schedule={10: "map_hole"})
+    e = rep.errors["FloatingPointError"]
+    assert e["count"] == 2 and e["by_fault"] == {"none": 2} and rep.ok
+    assert [(u["cycle"], u["last_fault"], u["cycles_since"]) for u in e["unfaulted"]] == [(13, "map_hole", 3), (14, "map_hole", 4)]
+    np.testing.assert_array_equal(e["unfaulted"][0]["state"], seen[13])
+    assert "cycle 13, 3 cycles after map_hole: no sample of model m1" in rep.table()
+    assert SoakReport.from_json(rep.to_json()).errors == rep.errors
+
+
 def test_an_error_that_names_no_input_is_not_expected():
     assert error_names_input(ValueError("state.x = nan is not finite"), "nonfinite_state", "x")
     assert not error_names_input(ValueError("state.y = nan is not finite"), "nonfinite_state", "x")  # the wrong field
