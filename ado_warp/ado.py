@@ -263,7 +263,11 @@ class ReactiveADO:
             for name in self.stack.model_names:
                 planner.set_model(name)
                 planner.step(state)  # warm-up (first launch on CPU compiles)
-                times = [planner.step(state).latency * 1e3 for _ in range(int(cycles))]
+                times = []
+                for _ in range(int(cycles)):
+                    times.append(planner.step(state).latency * 1e3)
+                    planner.read_extra()  # the cycle's post-cycle work done, as between cycles at run time
+
                 out[name] = float(np.median(times))
                 self.orch.record_latency(name, out[name])
         finally:

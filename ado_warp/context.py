@@ -72,6 +72,7 @@ class TerrainContext:
         # on CUDA the own output is copied to pinned host memory in the same launch sequence (graph)
         self._p_h = wp.zeros(k + 1, dtype=wp.float32, device="cpu", pinned=True) if self.device.is_cuda else None
         self._p_np = self._p_h.numpy() if self._p_h is not None else None
+        self._p_ready = wp.Event(self.device) if self.device.is_cuda else None  # recorded after that copy
         self._reader = None  # the planner whose read-back brought the last P(k | xi_future), if any
         self._sums = {}  # horizon -> the scratch rows of the two launches (_scratch)
 
@@ -125,14 +126,15 @@ class TerrainContext:
             self._reader = None  # the clusters ahead are in the context's own array now
             if self._p_h is not None:
                 wp.copy(self._p_h, self._p)
+                wp.get_stream(self.device).record_event(self._p_ready, external=True)
 
     @property
     def p_future(self) -> np.ndarray:
         """``P(k | xi_future)`` (K,) and the unknown share, (K + 1,) float32, of the last planner
-        cycle (read after it: on CUDA the pinned copy, once the map's stream has done the copy)."""
+        cycle (read after it: on CUDA the pinned copy, once the copy is done)."""
         if self._reader is not None:
             return self._reader.read_extra()
         if self._p_np is None:
             return self._p.numpy()
-        wp.synchronize_stream(wp.get_stream(self.device))
+        wp.synchronize_event(self._p_ready)
         return self._p_np

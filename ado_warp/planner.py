@@ -114,7 +114,8 @@ class MPPIPlanner:
             (e.g. the terrain context along the new nominal); ``post_cycle(planner)`` gets the
             planner. On CUDA the command is copied to the host before them and :meth:`step`
             returns without waiting for them: they lengthen the cycle's device work, not its
-            latency. Both are fixed here: every model's graph captures them (read-only attributes).
+            latency (and a fault in their kernels surfaces at the next read, not in that
+            ``step``). Both are fixed here: every model's graph captures them (read-only attributes).
         extra_readout: floats that such work may write into :attr:`extra_readout` (device; None
             for 0) to have them come back in the cycle's graph after the post-cycle hooks
             (:meth:`read_extra` waits for them).
@@ -171,9 +172,12 @@ class MPPIPlanner:
         self._pinned = d.is_cuda
         self._n_own = n_own
         if self._pinned:
-            # recorded (an external event node in the graphs) once the command is in pinned memory,
-            # before the post-cycle hooks: the command does not wait for work it does not need
+            # recorded (external event nodes in the graphs) once the command is in pinned memory,
+            # before the post-cycle hooks (the command does not wait for work it does not need), and
+            # once the extra read-back is (its reader waits for this cycle's graph only, not for
+            # what other work has since queued on the stream, e.g. the orchestrator's replay gather)
             self._command_ready = wp.Event(d)
+            self._extra_ready = wp.Event(d)
             self._input_h = wp.zeros(self._input.shape, dtype=wp.float32, device="cpu", pinned=True)
             self._input_np = self._input_h.numpy()
             self._readout_h = wp.zeros(self._readout.shape, dtype=wp.float32, device="cpu", pinned=True)
@@ -305,6 +309,7 @@ class MPPIPlanner:
         if self._pinned and self.extra_readout is not None:
             n = self._n_own
             wp.copy(self._readout_h, self._readout, dest_offset=n, src_offset=n, count=self.extra_readout.shape[0])
+            wp.get_stream(d).record_event(self._extra_ready, external=True)
 
     def _path_start(self, xy) -> int:
         """Index of the path point nearest to xy among the PATH_WINDOW from the last one (never
@@ -349,14 +354,11 @@ class MPPIPlanner:
 
     def _read(self, name: str) -> np.ndarray:
         """The last cycle's ``command``, ``stats``, ``critic_mean`` or ``extra_readout`` on the host
-        (CUDA: the pinned copy; the first three once the cycle has copied them, before its
-        post-cycle hooks, the extra read-back once this stream's work is done)."""
+        (CUDA: the pinned copy, once the cycle's graph has copied it: the first three before
+        its post-cycle hooks, the extra read-back after them)."""
         if not self._pinned:
             return getattr(self, name).numpy()
-        if name == "extra_readout":
-            wp.synchronize_stream(wp.get_stream(self.device))
-        else:
-            wp.synchronize_event(self._command_ready)
+        wp.synchronize_event(self._extra_ready if name == "extra_readout" else self._command_ready)
         return self._host_np[name]
 
     # ------------------------------------------------------------- readouts (for logs; valid after step)

@@ -120,7 +120,8 @@ def _context_device_us(stack, rounds: int = 50) -> float:
         ctx.update(planner)
     res = wp.timing_end()
     per_launch = [r.elapsed * 1e3 for r in res if "context_" in r.name]  # ms -> us, the launches in order
-    n = len(per_launch) // rounds  # 2
+    assert len(per_launch) == 2 * rounds, f"{len(per_launch)} context kernel records for {rounds} updates"
+    n = 2
     return float(np.median([sum(per_launch[i * n : (i + 1) * n]) for i in range(rounds)]))
 
 

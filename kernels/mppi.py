@@ -269,6 +269,7 @@ def path_critic_kernel(
     that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
     ``goal_radius`` of it are free), the path cost over those steps and the terminal progress cost
     (``critic_out[k, C_PATH]``, ``critic_out[k, C_PROGRESS]``). See :func:`step_critics_kernel`.
+    Needs H >= 1 (``mppi.horizon``).
     """
     k, lane = wp.tid()
     nb = wp.block_dim()
