@@ -15,9 +15,9 @@ needs no launch or synchronisation of its own (:meth:`TerrainContext.update`, tw
   nominal controls from the cycle's start state, the same for every model in control), the steps
   weighted by ``lam^j``, plus the share of unknown ground as a last entry, written into the
   planner's extra read-back when it has K + 1 slots (the control stack's planner: its graph copies
-  it to the host after the command, which does not wait for these launches), else into the context's own array (on CUDA copied to
-  pinned host memory in the same graph); :attr:`TerrainContext.p_future` reads it after the cycle
-  (the next cycle's selection uses it).
+  it to the host after the command, which does not wait for these launches), else into the
+  context's own array (on CUDA copied to pinned host memory in the same graph);
+  :attr:`TerrainContext.p_future` reads it after the cycle (the next cycle's selection uses it).
 
 Imports: numpy, warp, the proactive kernels and the state layout (the map and the history come in as objects).
 """
