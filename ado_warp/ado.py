@@ -267,7 +267,6 @@ class ReactiveADO:
                 for _ in range(int(cycles)):
                     times.append(planner.step(state).latency * 1e3)
                     planner.read_extra()  # the cycle's post-cycle work done, as between cycles at run time
-
                 out[name] = float(np.median(times))
                 self.orch.record_latency(name, out[name])
         finally:
