@@ -138,11 +138,16 @@ def _record_launches(found: dict, model: str):
     def launch_tiled(kernel, dim, inputs=(), outputs=(), *args, block_dim=None, **kw):
         note(kernel, block_dim)
 
+    # the models shape their launches as for wide CUDA blocks (a CPU block is otherwise one
+    # thread, and the block-per-samples rollouts then put one sample in a block)
+    real_cpu_blocks = wp.config.enable_cpu_blocks
     wp.launch, wp.launch_tiled = launch, launch_tiled
+    wp.config.enable_cpu_blocks = True
     try:
         yield
     finally:
         wp.launch, wp.launch_tiled = real
+        wp.config.enable_cpu_blocks = real_cpu_blocks
 
 
 def planner_modules(cfg=None, models=("m1", "m2", "m3"), *, weights: dict | None = None, stack: bool = True,

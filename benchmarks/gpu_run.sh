@@ -6,6 +6,7 @@
 #
 # Stages, in order: the whole test suite (pytest -n 16, CUDA cases included), the ADO overhead
 # benchmark (proactive part's share of the M1 cycle), the semantic pipeline per frame and per cycle,
+# the learned models' rollouts at other block shapes,
 # each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations,
 # and M1's at K = 250, H = 10, where the sweep's cycle stops shrinking),
 # the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra), then with time left
@@ -43,10 +44,11 @@ stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
 [ -f "$OUT/tests.txt" ] && { tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30; }
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
 bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
+bench blocks 90 benchmarks/test_bench_models.py -k "cuda and block_shape"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
 stage profile_floor 30 python3 scripts/profile_cycle.py --model m1 --samples 250 --horizon 10 --device cuda:0 --out "$OUT/profile-floor"
 stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"
-bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k cuda
+bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k "cuda and not block_shape"
 bench pytorch_mppi 120 benchmarks/test_bench_pytorch_mppi.py -k cuda
 stage scaling 300 python3 scripts/scaling.py --device cuda:0 --out "$OUT/scaling"
 stage startup 120 python3 scripts/startup.py --device cuda:0 --out "$OUT/startup"

@@ -83,6 +83,35 @@ def test_rollout_warp(benchmark, device, name, impl):
     benchmark(run)
 
 
+# block shapes (threads per block, samples per block) of the block-per-samples rollouts on CUDA: the
+# defaults (M2 64/1, M3 64/1) first, then fewer threads per sample, several samples per warp
+BLOCK_CASES = [("m2", "fused-block", t, s) for t, s in ((64, 1), (32, 1), (32, 2), (32, 4), (64, 4), (64, 8), (32, 8), (128, 16))] + [
+    ("m3", "fused", t, s) for t, s in ((64, 1), (32, 1), (128, 1), (64, 2), (128, 4), (64, 4))]
+
+
+@pytest.mark.parametrize(("name", "impl", "threads", "samples"), BLOCK_CASES,
+                         ids=[f"{n}-{t}x{s}" for n, _, t, s in BLOCK_CASES])
+def test_rollout_block_shape(benchmark, device, name, impl, threads, samples):
+    """The learned models' block rollouts at other block shapes (CUDA only; a CPU block is one
+    thread), each checked against the default shape's states before it is timed."""
+    if not wp.get_device(device).is_cuda:
+        pytest.skip("block shapes are a CUDA launch parameter")
+    cfg, terrain, controls, x0, model, arrays = build(name, device, impl)
+    shaped = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, weights=arrays, impl=impl,
+                        block_threads=threads, block_samples=samples)
+    wx, wc = wp.array(x0, device=device), wp.array(controls, device=device)
+    ref = wp.zeros((K_FULL, H_FULL, NX), dtype=wp.float32, device=device)
+    out = wp.zeros_like(ref)
+    model.rollout(wx, wc, terrain, ref)
+    shaped.rollout(wx, wc, terrain, out)
+    np.testing.assert_allclose(out.numpy(), ref.numpy(), rtol=1e-4, atol=1e-4)
+    with wp.ScopedCapture(device=device) as cap:
+        shaped.rollout(wx, wc, terrain, out)
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl=f"warp-{impl}",
+                                block_threads=threads, block_samples=samples, graph=True)
+    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
+
+
 @pytest.mark.parametrize("graph", [False, True], ids=["eager", "cudagraph"])
 @pytest.mark.parametrize("name", ["m1", "m2", "m3"])
 def test_rollout_torch(benchmark, device, name, graph):

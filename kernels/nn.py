@@ -236,29 +236,35 @@ def dense_vec(n_in: int, n_out: int, act: str):
 
 @functools.cache
 def dense_shared(n_in: int, n_out: int, act: str):
-    """Dense layer of one sample shared out over the threads of a block, as a ``@wp.func``:
-    ``func(x, w_t (n_in, n_out), b (n_out,), y, lane, nb)`` writes ``y[o] = act(b[o] + sum_n
-    w_t[n, o] x[n])`` for o < n_out, one output per thread per round, summed in the order of
-    :func:`dense_vec`.
+    """Dense layer of one sample shared out over some threads of a block, as a ``@wp.func``:
+    ``func(x, x0, w_t (n_in, n_out), b (n_out,), y, y0, sub, lanes)`` writes ``y[y0 + o] = act(b[o]
+    + sum_n w_t[n, o] x[x0 + n])`` for o < n_out, one output per thread per round, summed in the
+    order of :func:`dense_vec`.
 
     ``x`` is anything indexable by n: a vector every thread holds, or a shared-memory tile; ``y``
-    a shared tile of at least n_out entries (written with ``wp.tile_scatter_masked``, whose barrier
-    makes it visible to every thread when the call returns). ``w_t`` is the weight transposed
+    a shared tile (written with ``wp.tile_scatter_masked``, whose barrier makes it visible to every
+    thread when the call returns). ``x0``, ``y0`` are the sample's offsets in them (a block may
+    hold several samples, each in its own slice of the tiles). ``w_t`` is the weight transposed
     (contiguous), so that threads computing neighbouring outputs read neighbouring addresses.
-    Every thread of the block must call it (``lane``, ``nb``: its index and the block size).
+    ``sub`` is the thread's index among the ``lanes`` threads of its sample; every thread of the
+    block must call it with the same ``lanes`` (one barrier per round). A thread past the last
+    output of a round skips the sum (the round's masked write still needs it at the barrier).
     """
     _check_sizes(n_in=n_in, n_out=n_out)
     fn = activation(act)
 
     @wp.func(name=f"dense_shared_{n_in}_{n_out}_{act}", module="unique")
-    def layer(x: Any, w_t: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, lane: int, nb: int):
-        for r in range((wp.static(n_out) + nb - 1) // nb):
-            i = r * nb + lane
+    def layer(x: Any, x0: int, w_t: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, y0: int,
+              sub: int, lanes: int):
+        for r in range((wp.static(n_out) + lanes - 1) // lanes):
+            i = r * lanes + sub
             o = wp.min(i, wp.static(n_out) - 1)
-            acc = b[o]
-            for n in range(wp.static(n_in)):
-                acc += w_t[n, o] * x[n]
-            wp.tile_scatter_masked(y, o, wp.static(fn)(acc), i < wp.static(n_out))
+            acc = float(0.0)
+            if i < wp.static(n_out):
+                acc = b[o]
+                for n in range(wp.static(n_in)):
+                    acc += w_t[n, o] * x[x0 + n]
+            wp.tile_scatter_masked(y, y0 + o, wp.static(fn)(acc), i < wp.static(n_out))
 
     return layer
 
@@ -320,11 +326,11 @@ def conv2d_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
 
 @functools.cache
 def conv2d_shared(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stride: int, act: str):
-    """Unpadded 2D convolution of one sample shared out over the threads of a block, as a
-    ``@wp.func``: ``func(x, w (c_out, c_in, k, k), b (c_out,), y, lane, nb)`` reads the shared tile
-    ``x`` (c_in h_in w_in, channel-major as :func:`conv2d_kernel`) and writes the shared tile ``y``
-    (c_out h_out w_out), one output per thread per round, summed in the order of
-    :func:`conv2d_kernel` (see :func:`dense_shared` for the calling rules).
+    """Unpadded 2D convolution of one sample shared out over some threads of a block, as a
+    ``@wp.func``: ``func(x, x0, w (c_out, c_in, k, k), b (c_out,), y, y0, sub, lanes)`` reads the
+    shared tile ``x`` from ``x0`` (c_in h_in w_in, channel-major as :func:`conv2d_kernel`) and writes
+    the shared tile ``y`` from ``y0`` (c_out h_out w_out), one output per thread per round, summed in
+    the order of :func:`conv2d_kernel` (see :func:`dense_shared` for the calling rules).
     """
     _check_sizes(c_in=c_in, h_in=h_in, w_in=w_in, c_out=c_out, kernel=kernel, stride=stride)
     h_out = conv_out_size(h_in, kernel, stride, 0)
@@ -333,21 +339,24 @@ def conv2d_shared(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
     fn = activation(act)
 
     @wp.func(name=f"conv2d_shared_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}_{act}", module="unique")
-    def layer(x: Any, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, lane: int, nb: int):
-        for r in range((wp.static(n_out) + nb - 1) // nb):
-            i = r * nb + lane
+    def layer(x: Any, x0: int, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, y0: int,
+              sub: int, lanes: int):
+        for r in range((wp.static(n_out) + lanes - 1) // lanes):
+            i = r * lanes + sub
             o = wp.min(i, wp.static(n_out) - 1)
-            co = o // wp.static(h_out * w_out)
-            oy = (o // wp.static(w_out)) % wp.static(h_out)
-            ox = o % wp.static(w_out)
-            acc = b[co]
-            for ci in range(wp.static(c_in)):
-                for ky in range(wp.static(kernel)):
-                    for kx in range(wp.static(kernel)):
-                        iy = oy * wp.static(stride) + ky
-                        ix = ox * wp.static(stride) + kx
-                        acc += w[co, ci, ky, kx] * x[(ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
-            wp.tile_scatter_masked(y, o, wp.static(fn)(acc), i < wp.static(n_out))
+            acc = float(0.0)
+            if i < wp.static(n_out):
+                co = o // wp.static(h_out * w_out)
+                oy = (o // wp.static(w_out)) % wp.static(h_out)
+                ox = o % wp.static(w_out)
+                acc = b[co]
+                for ci in range(wp.static(c_in)):
+                    for ky in range(wp.static(kernel)):
+                        for kx in range(wp.static(kernel)):
+                            iy = oy * wp.static(stride) + ky
+                            ix = ox * wp.static(stride) + kx
+                            acc += w[co, ci, ky, kx] * x[x0 + (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
+            wp.tile_scatter_masked(y, y0 + o, wp.static(fn)(acc), i < wp.static(n_out))
 
     return layer
 

@@ -103,3 +103,23 @@ class LearnedModel:
         if name not in self._transposed:
             self._transposed[name] = wp.array(np.ascontiguousarray(self.params[name].numpy().T), dtype=wp.float32, device=self.device)
         return self._transposed[name]
+
+    def _set_block(self, threads: int, samples: int) -> None:
+        """Shape of a block of the block-per-samples rollouts (``threads`` threads sharing out the
+        work of ``samples`` samples, ``threads // samples`` each); checked here, so a bad shape is
+        a clear error at construction, not a wrong result in a kernel."""
+        for name, v in (("block_threads", threads), ("block_samples", samples)):
+            if isinstance(v, bool) or int(v) != v or not 1 <= v <= 1024:
+                raise ValueError(f"{name} = {v!r}: must be an integer in [1, 1024]")
+        if threads % samples:
+            raise ValueError(f"block_threads = {threads} is not a multiple of block_samples = {samples}: each sample needs the same number of threads")
+        self.block = (int(threads), int(samples))
+
+    def _block_launch(self, k: int) -> tuple[int, int, int]:
+        """(blocks, threads per block, samples per block) of a rollout of K samples. A CPU block is
+        one thread unless ``wp.config.enable_cpu_blocks`` is set (Warp runs wider CPU blocks as
+        fibers then): one sample per block there."""
+        threads, samples = self.block
+        if not (self.device.is_cuda or wp.config.enable_cpu_blocks):
+            samples = 1
+        return (k + samples - 1) // samples, threads, samples

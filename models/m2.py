@@ -321,20 +321,26 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
 
 
 BLOCK_THREADS = 64
-"""Threads per sample of the block rollout (:func:`m2_block_kernel`) on CUDA."""
+"""Threads per block of the block rollout (:func:`m2_block_kernel`) on CUDA."""
+BLOCK_SAMPLES = 1
+"""Samples per block of the block rollout on CUDA (each gets ``BLOCK_THREADS // BLOCK_SAMPLES``
+threads): several samples per warp run their per-step physics side by side instead of every
+thread of a block repeating one sample's."""
 
 
 @functools.cache
-def m2_block_kernel(hidden: int, act: str):
-    """The whole M2 rollout in one kernel, one block per sample: every thread holds the sample's
-    state, the hidden and output units of each layer are shared out over the threads and handed to
-    the next layer through shared-memory tiles (:func:`ado_warp.kernels.nn.dense_shared`). The sums
-    run in the order of the per-thread path (``fused-scalar``).
+def m2_block_kernel(hidden: int, act: str, samples: int):
+    """The whole M2 rollout in one kernel, a block of threads per ``samples`` samples: each sample
+    has ``block_dim // samples`` threads, every one of them holding the sample's state; the hidden
+    and output units of each layer are shared out over a sample's threads and handed to the next
+    layer through the sample's slice of shared-memory tiles (:func:`ado_warp.kernels.nn.dense_shared`).
+    The sums run in the order of the per-thread path (``fused-scalar``).
 
-    Launch: ``wp.launch_tiled(dim=K, block_dim=BLOCK_THREADS)``. Same arguments as
-    :func:`m2_fused_kernel`'s kernel, but the dense weights transposed, (n_in, n_out)
-    (:meth:`~ado_warp.models.base.LearnedModel.transposed`): the threads, one output each, then
-    read neighbouring addresses.
+    Launch: ``wp.launch_tiled(dim=ceil(K / samples), block_dim=T)`` with T a multiple of
+    ``samples`` (the last block's samples past K compute sample K - 1 again and write nothing).
+    Same arguments as :func:`m2_fused_kernel`'s kernel, but the dense weights transposed, (n_in,
+    n_out) (:meth:`~ado_warp.models.base.LearnedModel.transposed`): the threads, one output each,
+    then read neighbouring addresses.
     """
     fc0 = nn.dense_shared(N_FEATURES, hidden, act)
     fc1 = nn.dense_shared(hidden, hidden, act)
@@ -362,28 +368,34 @@ def m2_block_kernel(hidden: int, act: str):
         # Out:
         states_out: wp.array3d(dtype=wp.float32),
     ):
-        k, lane = wp.tid()
-        nb = wp.block_dim()
+        blk, lane = wp.tid()
+        lanes = wp.block_dim() // wp.static(samples)
+        s = lane // lanes
+        sub = lane - s * lanes
+        k = blk * wp.static(samples) + s
+        kk = wp.min(k, controls.shape[0] - 1)
         m = meta[0]
-        j = start_row(x0, k)
+        j = start_row(x0, kk)
         fallback = x0[j, Z] - geom.ride_height
         pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
         vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
         att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
-        t_h0 = wp.tile_zeros(shape=wp.static(hidden), dtype=wp.float32, storage="shared")
-        t_h1 = wp.tile_zeros(shape=wp.static(hidden), dtype=wp.float32, storage="shared")
-        t_r = wp.tile_zeros(shape=wp.static(N_OUTPUTS), dtype=wp.float32, storage="shared")
-        row = wp.where(lane == 0, k, -1)  # thread 0 writes the states
+        t_h0 = wp.tile_zeros(shape=wp.static(samples * hidden), dtype=wp.float32, storage="shared")
+        t_h1 = wp.tile_zeros(shape=wp.static(samples * hidden), dtype=wp.float32, storage="shared")
+        t_r = wp.tile_zeros(shape=wp.static(samples * N_OUTPUTS), dtype=wp.float32, storage="shared")
+        h_off = s * wp.static(hidden)
+        r_off = s * N_OUTPUTS
+        row = wp.where(sub == 0 and k == kk, k, -1)  # a sample's first thread writes its states
         for t in range(controls.shape[1]):
-            speed = controls[k, t, SPEED]
-            steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
+            speed = controls[kk, t, SPEED]
+            steer = wp.clamp(controls[kk, t, STEER], -geom.max_steer, geom.max_steer)
             f = m2_features(geom, vel, att[0], att[1], speed, steer, in_mean, in_std)
-            fc0(f, w0, b0, t_h0, lane, nb)
-            fc1(t_h0, w1, b1, t_h1, lane, nb)
-            fc2(t_h1, w2, b2, t_r, lane, nb)
+            fc0(f, 0, w0, b0, t_h0, h_off, sub, lanes)
+            fc1(t_h0, h_off, w1, b1, t_h1, h_off, sub, lanes)
+            fc2(t_h1, h_off, w2, b2, t_r, r_off, sub, lanes)
             residual = vec_out()
             for n in range(N_OUTPUTS):
-                residual[n] = t_r[n]
+                residual[n] = t_r[r_off + n]
             vel = m2_rates(geom, speed, steer, residual, out_scale)
             pose = integrate_planar(pose, vel, dt)
             att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, out_scale, row, t, states_out)
@@ -405,6 +417,10 @@ class M2(LearnedModel):
             the same names (``fc0.weight``, ..., ``norm.in_mean``, ...), or None for
             :data:`DEFAULT_WEIGHTS` (FileNotFoundError naming :data:`TRAIN_SCRIPT` if absent).
         impl: rollout structure, one of :data:`IMPLS`, or "auto" (:data:`AUTO_IMPL`).
+        block_threads: threads per block of ``impl="fused-block"`` (default :data:`BLOCK_THREADS`).
+        block_samples: samples per block of ``impl="fused-block"`` (default :data:`BLOCK_SAMPLES`);
+            ``block_threads`` must be a multiple of it. One sample per block on a CPU whose
+            blocks are one thread.
 
     Attributes:
         arch: the architecture (:func:`m2_arch`).
@@ -419,11 +435,12 @@ class M2(LearnedModel):
     DEFAULT_WEIGHTS = DEFAULT_WEIGHTS
     TRAIN_SCRIPT = TRAIN_SCRIPT
 
-    def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
+    def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto",
+                 block_threads: int = BLOCK_THREADS, block_samples: int = BLOCK_SAMPLES):
         self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m2_arch(float(dt)))
+        self._set_block(block_threads, block_samples)
         layers = self.arch["layers"]
         if self.impl == "fused-block":
-            self._kernel = m2_block_kernel(layers[0]["out"], layers[0]["act"])
             for n in ("fc0", "fc1", "fc2"):
                 self.transposed(n + ".weight")
         elif self.impl.startswith("fused"):
@@ -457,7 +474,10 @@ class M2(LearnedModel):
                 p["norm.in_mean"], p["norm.in_std"], p["norm.out_scale"],
             ]  # fmt: skip
             if self.impl == "fused-block":
-                wp.launch_tiled(self._kernel, dim=k, inputs=args, outputs=[out], block_dim=BLOCK_THREADS, device=d)
+                blocks, threads, samples = self._block_launch(k)
+                layers = self.arch["layers"]
+                kernel = m2_block_kernel(layers[0]["out"], layers[0]["act"], samples)
+                wp.launch_tiled(kernel, dim=blocks, inputs=args, outputs=[out], block_dim=threads, device=d)
             else:
                 n = (k + FUSED_BLOCK - 1) // FUSED_BLOCK * FUSED_BLOCK
                 wp.launch(self._kernel, dim=n, inputs=args, outputs=[out], block_dim=FUSED_BLOCK, device=d)

@@ -260,21 +260,25 @@ def m3_integrate_kernel(
 
 
 FUSED_BLOCK = 64
-"""Threads per sample of the fused rollout (:func:`m3_fused_kernel`) on CUDA."""
+"""Threads per block of the fused rollout (:func:`m3_fused_kernel`) on CUDA."""
+FUSED_SAMPLES = 1
+"""Samples per block of the fused rollout on CUDA (each gets ``FUSED_BLOCK // FUSED_SAMPLES`` threads)."""
 DENSE_LAYERS = ("encoder.fc", "head.fc0", "head.fc1", "head.fc2")
 """The dense layers, in order (the fused rollout takes their weights transposed)."""
 
 
 @functools.cache
-def m3_fused_kernel():
-    """The whole M3 rollout in one kernel: one block per sample, the horizon looped inside, each
-    step's patch, convolutions and dense layers shared out over the block's threads.
+def m3_fused_kernel(samples: int):
+    """The whole M3 rollout in one kernel: a block per ``samples`` samples, the horizon looped
+    inside, each step's patch, convolutions and dense layers shared out over a sample's
+    ``block_dim // samples`` threads.
 
-    Launch: ``wp.launch_tiled(dim=K, block_dim=FUSED_BLOCK)``. Each stage's outputs go to a
-    shared-memory tile (``tile_scatter_masked``, whose barrier makes them visible to the next
+    Launch: ``wp.launch_tiled(dim=ceil(K / samples), block_dim=T)`` with T a multiple of
+    ``samples`` (the last block's samples past K compute sample K - 1 again and write nothing).
+    Each stage's outputs go to the sample's slice of a shared-memory tile (``tile_scatter_masked``, whose barrier makes them visible to the next
     stage; the layers are :func:`ado_warp.kernels.nn.conv2d_shared` and
-    :func:`ado_warp.kernels.nn.dense_shared`); every thread holds the sample's state and integrates
-    it the same way, thread 0 writes it. The sums run in the order of the layer-by-layer scalar path, so both give the same states
+    :func:`ado_warp.kernels.nn.dense_shared`); every thread holds its sample's state and integrates
+    it the same way, the sample's first thread writes it. The sums run in the order of the layer-by-layer scalar path, so both give the same states
     up to the compiler's contractions. One launch per rollout instead of 8 H (the layer path).
 
     Returns:
@@ -335,43 +339,54 @@ def m3_fused_kernel():
         # Out:
         states_out: wp.array3d(dtype=wp.float32),
     ):
-        k, lane = wp.tid()
-        nb = wp.block_dim()
+        blk, lane = wp.tid()
+        lanes = wp.block_dim() // wp.static(samples)
+        q = lane // lanes  # the block's sample this thread works for
+        sub = lane - q * lanes
+        k = blk * wp.static(samples) + q
+        kk = wp.min(k, controls.shape[0] - 1)
         m = meta[0]
-        s = start_pose(x0, states_out, k, 0)
-        vel = start_rates(x0, states_out, k, 0)
-        t_patch = wp.tile_zeros(shape=wp.static(n_patch), dtype=wp.float32, storage="shared")
-        t_c0 = wp.tile_zeros(shape=wp.static(n0), dtype=wp.float32, storage="shared")
-        t_c1 = wp.tile_zeros(shape=wp.static(n1), dtype=wp.float32, storage="shared")
-        t_in = wp.tile_zeros(shape=wp.static(n_in), dtype=wp.float32, storage="shared")
-        t_h0 = wp.tile_zeros(shape=wp.static(f0), dtype=wp.float32, storage="shared")
-        t_h1 = wp.tile_zeros(shape=wp.static(f1), dtype=wp.float32, storage="shared")
-        t_out = wp.tile_zeros(shape=wp.static(N_OUTPUTS), dtype=wp.float32, storage="shared")
+        s = start_pose(x0, states_out, kk, 0)
+        vel = start_rates(x0, states_out, kk, 0)
+        t_patch = wp.tile_zeros(shape=wp.static(samples * n_patch), dtype=wp.float32, storage="shared")
+        t_c0 = wp.tile_zeros(shape=wp.static(samples * n0), dtype=wp.float32, storage="shared")
+        t_c1 = wp.tile_zeros(shape=wp.static(samples * n1), dtype=wp.float32, storage="shared")
+        t_in = wp.tile_zeros(shape=wp.static(samples * n_in), dtype=wp.float32, storage="shared")
+        t_h0 = wp.tile_zeros(shape=wp.static(samples * f0), dtype=wp.float32, storage="shared")
+        t_h1 = wp.tile_zeros(shape=wp.static(samples * f1), dtype=wp.float32, storage="shared")
+        t_out = wp.tile_zeros(shape=wp.static(samples * N_OUTPUTS), dtype=wp.float32, storage="shared")
+        o_patch = q * wp.static(n_patch)
+        o_c0 = q * wp.static(n0)
+        o_c1 = q * wp.static(n1)
+        o_in = q * wp.static(n_in)
+        o_h0 = q * wp.static(f0)
+        o_h1 = q * wp.static(f1)
+        o_out = q * N_OUTPUTS
         for t in range(controls.shape[1]):
             ground = s[2] - geom.ride_height
-            for r in range((wp.static(n_patch) + nb - 1) // nb):
-                i = r * nb + lane
+            for r in range((wp.static(n_patch) + lanes - 1) // lanes):
+                i = r * lanes + sub
                 c = wp.min(i, wp.static(n_patch) - 1)
                 v = patch_cell(pg, heights, m, s[0], s[1], s[5], ground, c) / patch_scale[0]
-                wp.tile_scatter_masked(t_patch, c, v, i < wp.static(n_patch))
-            conv0(t_patch, wc0, bc0, t_c0, lane, nb)
-            conv1(t_c0, wc1, bc1, t_c1, lane, nb)
+                wp.tile_scatter_masked(t_patch, o_patch + c, v, i < wp.static(n_patch))
+            conv0(t_patch, o_patch, wc0, bc0, t_c0, o_c0, sub, lanes)
+            conv1(t_c0, o_c0, wc1, bc1, t_c1, o_c1, sub, lanes)
             # the head's input: the embedding, then the step's features
-            emb(t_c1, we, be, t_in, lane, nb)
-            f = m3_features(geom, vel, s[3], s[4], controls[k, t, SPEED], controls[k, t, STEER], in_mean, in_std)
-            for r in range((N_FEATURES + nb - 1) // nb):
-                i = r * nb + lane
+            emb(t_c1, o_c1, we, be, t_in, o_in, sub, lanes)
+            f = m3_features(geom, vel, s[3], s[4], controls[kk, t, SPEED], controls[kk, t, STEER], in_mean, in_std)
+            for r in range((N_FEATURES + lanes - 1) // lanes):
+                i = r * lanes + sub
                 o = wp.min(i, N_FEATURES - 1)
-                wp.tile_scatter_masked(t_in, wp.static(n_emb) + o, f[o], i < N_FEATURES)
-            head0(t_in, wh0, bh0, t_h0, lane, nb)
-            head1(t_h0, wh1, bh1, t_h1, lane, nb)
-            head2(t_h1, wh2, bh2, t_out, lane, nb)
+                wp.tile_scatter_masked(t_in, o_in + wp.static(n_emb) + o, f[o], i < N_FEATURES)
+            head0(t_in, o_in, wh0, bh0, t_h0, o_h0, sub, lanes)
+            head1(t_h0, o_h0, wh1, bh1, t_h1, o_h1, sub, lanes)
+            head2(t_h1, o_h1, wh2, bh2, t_out, o_out, sub, lanes)
             d = vec_out()
             for i in range(N_OUTPUTS):
-                d[i] = out_mean[i] + out_std[i] * t_out[i]
+                d[i] = out_mean[i] + out_std[i] * t_out[o_out + i]
             s = m3_integrate(s, d)
             vel = wp.vec3(d[6], d[7], d[8])
-            if lane == 0:
+            if sub == 0 and k == kk:
                 m3_write_row(states_out, k, t, s, d)
 
     return m3_rollout
@@ -388,6 +403,10 @@ class M3(LearnedModel):
             the same names (``encoder.conv0.weight``, ..., ``norm.out_std``), or None for
             :data:`DEFAULT_WEIGHTS` (FileNotFoundError naming :data:`TRAIN_SCRIPT` if absent).
         impl: layer paths, one of :data:`IMPLS`, or "auto" (:data:`AUTO_IMPL`).
+        block_threads: threads per block of ``impl="fused"`` (default :data:`FUSED_BLOCK`).
+        block_samples: samples per block of ``impl="fused"`` (default :data:`FUSED_SAMPLES`);
+            ``block_threads`` must be a multiple of it. One sample per block on a CPU whose
+            blocks are one thread.
 
     Attributes:
         arch: the architecture (:func:`m3_arch`).
@@ -402,8 +421,10 @@ class M3(LearnedModel):
     DEFAULT_WEIGHTS = DEFAULT_WEIGHTS
     TRAIN_SCRIPT = TRAIN_SCRIPT
 
-    def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto"):
+    def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto",
+                 block_threads: int = FUSED_BLOCK, block_samples: int = FUSED_SAMPLES):
         self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m3_arch(float(dt)))
+        self._set_block(block_threads, block_samples)
         self.patch = patch_geom(self.arch["patch"])
         self._tile = {"dense": self.impl in ("tile", "tile-dense"), "conv2d": self.impl == "tile"}
         if self.impl == "fused":
@@ -455,13 +476,14 @@ class M3(LearnedModel):
         x0 = start_states(x0, k)
         p = self.params
         if self.impl == "fused":
+            blocks, threads, samples = self._block_launch(k)
             wp.launch_tiled(
-                m3_fused_kernel(), dim=k,
+                m3_fused_kernel(samples), dim=blocks,
                 inputs=[self.geom, self.patch, terrain.heights, terrain.meta, x0, controls]
                 + [p["encoder.conv0.weight"], p["encoder.conv0.bias"], p["encoder.conv1.weight"], p["encoder.conv1.bias"]]
                 + [a for n in DENSE_LAYERS for a in (self.transposed(n + ".weight"), p[n + ".bias"])]
                 + [p["norm.in_mean"], p["norm.in_std"], p["norm.patch_scale"], p["norm.out_mean"], p["norm.out_std"]],
-                outputs=[out], block_dim=FUSED_BLOCK, device=self.device,
+                outputs=[out], block_dim=threads, device=self.device,
             )  # fmt: skip
             return
         self.prepare(k)

@@ -236,15 +236,25 @@ def test_m2_shipped_weights_match_torch_at_full_horizon(rng, impl):
     assert np.linalg.norm(got[:, -1, X : Y + 1] - x0[:, X : Y + 1], axis=1).min() > 0.1
 
 
-@pytest.mark.parametrize("wide", [False, True], ids=["one-thread-blocks", "cuda-width-blocks"])
-def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide):
-    """The block rollout (a block per sample, the hidden units shared out over its threads through
-    shared-memory tiles) against one thread per sample (``fused-scalar``), which sums in the same
-    order: the same states up to rounding, at one thread per block and at the CUDA block width."""
+@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 64, 4), (True, 64, 1), (True, 32, 4), (True, 24, 3), (True, 8, 8)],
+                         ids=["one-thread-blocks", "64-threads-1-sample", "32-threads-4-samples", "24-threads-3-samples",
+                              "8-threads-8-samples"])
+def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide, threads, samples):
+    """The block rollout (a block per few samples, each sample's hidden units shared out over its
+    threads through its slice of shared-memory tiles) against one thread per sample
+    (``fused-scalar``), which sums in the same order: the same states up to rounding, at one
+    thread per block and at CUDA block widths, with 6 samples in blocks of 1, 3, 4 (a last block
+    half past K) and 8 (one thread per sample, every unit in turn)."""
     import warp as wp
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
-    block, thread = cpu_rollouts_at_h30(rng, M2(VEH, dt=DT, device="cpu", impl="fused-block"),
-                                        M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
+    model = M2(VEH, dt=DT, device="cpu", impl="fused-block", block_threads=threads, block_samples=samples)
+    block, thread = cpu_rollouts_at_h30(rng, model, M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
     assert np.all(np.isfinite(block))
     np.testing.assert_allclose(block, thread, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(("threads", "samples"), [(64, 0), (0, 1), (30, 4), (2048, 1), (32.5, 1), (True, 1)])
+def test_m2_rejects_a_bad_block_shape(threads, samples):
+    with pytest.raises(ValueError, match="block_(threads|samples)"):
+        M2(VEH, dt=DT, device="cpu", impl="fused-block", block_threads=threads, block_samples=samples)

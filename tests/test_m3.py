@@ -186,14 +186,17 @@ def test_m3_shipped_weights_match_torch_at_full_horizon(rng, impl):
     assert np.linalg.norm(got[:, -1, X : Y + 1] - x0[:, X : Y + 1], axis=1).min() > 0.1
 
 
-@pytest.mark.parametrize("wide", [False, True], ids=["one-thread-blocks", "cuda-width-blocks"])
-def test_m3_fused_rollout_matches_the_layer_path(rng, monkeypatch, wide):
-    """The one-launch rollout (a block per sample, each stage shared out over its threads through
-    shared-memory tiles) against the layer-by-layer scalar path, which sums in the same order: the
-    same states up to rounding, at one thread per block and at the CUDA block width."""
+@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 64, 2), (True, 64, 1), (True, 64, 4), (True, 20, 5)],
+                         ids=["one-thread-blocks", "64-threads-1-sample", "64-threads-4-samples", "20-threads-5-samples"])
+def test_m3_fused_rollout_matches_the_layer_path(rng, monkeypatch, wide, threads, samples):
+    """The one-launch rollout (a block per few samples, each stage of a sample shared out over its
+    threads through its slice of shared-memory tiles) against the layer-by-layer scalar path,
+    which sums in the same order: the same states up to rounding, at one thread per block and at
+    CUDA block widths, with 6 samples in blocks of 1, 4 and 5 (last blocks partly past K)."""
     import warp as wp
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
-    fused, layers = cpu_rollouts_at_h30(rng, M3(VEH, dt=DT, device="cpu", impl="fused"), M3(VEH, dt=DT, device="cpu", impl="scalar"))
+    model = M3(VEH, dt=DT, device="cpu", impl="fused", block_threads=threads, block_samples=samples)
+    fused, layers = cpu_rollouts_at_h30(rng, model, M3(VEH, dt=DT, device="cpu", impl="scalar"))
     assert np.all(np.isfinite(fused))
     np.testing.assert_allclose(fused, layers, rtol=1e-5, atol=1e-5)

@@ -119,9 +119,9 @@ def _shared_chain(x: wp.array2d(dtype=wp.float32), w0: wp.array4d(dtype=wp.float
     for r in range((225 + nb - 1) // nb):
         i = wp.min(r * nb + lane, 224)
         wp.tile_scatter_masked(t_x, i, x[k, i], r * nb + lane < 225)
-    _CONV0(t_x, w0, b0, t_a, lane, nb)
-    _CONV1(t_a, w1, b1, t_b, lane, nb)
-    _DENSE(t_b, w2t, b2, t_y, lane, nb)
+    _CONV0(t_x, 0, w0, b0, t_a, 0, lane, nb)
+    _CONV1(t_a, 0, w1, b1, t_b, 0, lane, nb)
+    _DENSE(t_b, 0, w2t, b2, t_y, 0, lane, nb)
     if lane == 0:
         for j in range(16):
             y_out[k, j] = t_y[j]
