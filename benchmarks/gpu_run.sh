@@ -14,6 +14,7 @@
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
 # seconds. With TAR (a path outside OUT), the whole of OUT is also packed into that one file after
 # every stage (for a machine that hands back only a few files; a run cut off keeps the stages done).
+# OUT/clocks.csv samples the GPU's clocks, power and utilisation every 0.5 s meanwhile.
 # SKIP="name ..." in the environment leaves those stages out (a second call for the later stages). Run plain
 # `pytest` against an installed package (importlib import mode), not the source tree, when the
 # tree is not installed editable.
@@ -29,9 +30,9 @@ stage() {  # stage NAME SECONDS CMD...: at most SECONDS, and never past LIMIT
   case " ${SKIP:-} " in *" $n "*) echo "$n skipped: SKIP" >> "$OUT/log.txt"; return;; esac
   l=$(( $(left) - 5 )); [ "$s" -lt "$l" ] || s=$l
   if [ "$s" -le 5 ]; then echo "$n skipped: no time left" | tee -a "$OUT/log.txt"; return; fi
-  a=$(date +%s)
+  a=$(date +%s); local from; from=$(date -u +%T)
   timeout "$s" "$@" > "$OUT/$n.txt" 2>&1
-  echo "$n rc=$? in $(( $(date +%s) - a )) s" | tee -a "$OUT/log.txt"
+  echo "$n rc=$? in $(( $(date +%s) - a )) s (from $from UTC)" | tee -a "$OUT/log.txt"
   pack
 }
 pack() { [ -z "$TAR" ] || tar -czf "$TAR" -C "$(dirname "$OUT")" "$(basename "$OUT")"; }
@@ -40,6 +41,11 @@ bench() {  # bench NAME SECONDS PYTEST_ARGS...: a benchmark stage, its JSON in O
   stage "$n" "$s" pytest -p no:cacheprovider "$@" --benchmark-json "$OUT/$n.json"
 }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
+# the SM and memory clocks, power and utilisation every 0.5 s for the whole run (read only): the
+# latency figures of short kernels depend on the clocks the GPU runs them at
+nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,clocks.mem,power.draw,utilization.gpu --format=csv -lms 500 > "$OUT/clocks.csv" 2>&1 &
+CLOCKS=$!
+trap 'kill $CLOCKS 2>/dev/null' EXIT
 stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
 [ -f "$OUT/tests.txt" ] && { tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30; }
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
