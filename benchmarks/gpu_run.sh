@@ -54,7 +54,7 @@ bench blocks 90 benchmarks/test_bench_models.py -k "cuda and block_shape"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
 stage profile_floor 30 python3 scripts/profile_cycle.py --model m1 --samples 250 --horizon 10 --device cuda:0 --out "$OUT/profile-floor"
 stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"
-bench models 90 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k "cuda and not block_shape"
+bench models 100 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k "cuda and not block_shape"
 bench pytorch_mppi 120 benchmarks/test_bench_pytorch_mppi.py -k cuda
 stage scaling 300 python3 scripts/scaling.py --device cuda:0 --out "$OUT/scaling"
 stage startup 120 python3 scripts/startup.py --device cuda:0 --out "$OUT/startup"

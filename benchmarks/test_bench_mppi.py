@@ -94,3 +94,39 @@ def test_cycle_launch_floor(benchmark, device):
 
     benchmark.extra_info.update(device_info(device), K=K, H=H, nodes=len(grids) + 3)
     benchmark(step)
+
+
+@pytest.mark.parametrize("impl", ["warp", "thread"])
+def test_path_critic(benchmark, device, impl):
+    """The path critic alone on one planner cycle's rollouts (K = 2000, H = 30, M1, the cycle's
+    path window): the block version (one warp per sample, a block reduction per step) against the
+    one-thread-per-sample candidate (unrolled window, no reduction); both give the same outputs
+    bit for bit (checked here too)."""
+    if device == "cpu":
+        pytest.skip("the path critic's CUDA implementations")
+    from ado_warp.kernels import mppi as mk
+
+    cfg, terrain, _, x0 = make_scene(device)
+    planner = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
+    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+    planner.step(x0)
+    args = [planner.critics, planner.path, planner.path_length, planner.states]
+
+    def outputs():
+        return [wp.zeros_like(planner._remaining), wp.zeros_like(planner._counted), wp.zeros_like(planner.critic)]
+
+    def launch(o, which):
+        if which == "warp":
+            wp.launch_tiled(mk.path_critic_kernel, dim=K_FULL, inputs=args, outputs=o, block_dim=mk.PATH_BLOCK, device=device)
+        else:
+            wp.launch(mk.path_critic_thread_kernel, dim=K_FULL, inputs=args, outputs=o, device=device)
+
+    ref, out = outputs(), outputs()
+    launch(ref, "warp")
+    launch(out, impl)
+    for a, b in zip(out, ref):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    with wp.ScopedCapture(device=device) as cap:
+        launch(out, impl)
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, impl=impl, graph=True)
+    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
