@@ -96,37 +96,49 @@ def test_cycle_launch_floor(benchmark, device):
     benchmark(step)
 
 
-@pytest.mark.parametrize("impl", ["warp", "thread"])
-def test_path_critic(benchmark, device, impl):
-    """The path critic alone on one planner cycle's rollouts (K = 2000, H = 30, M1, the cycle's
-    path window): the block version (one warp per sample, a block reduction per step) against the
-    one-thread-per-sample candidate (unrolled window, no reduction); both give the same outputs
-    bit for bit (checked here too)."""
+@pytest.mark.parametrize("impl", ["empty", "warp", "thread", "step-critics"])
+def test_critic_kernel(benchmark, device, impl):
+    """One critics kernel alone, as a graph of one node, on one planner cycle's rollouts (K = 2000,
+    H = 30, M1, the cycle's path window): the path critic's block version (one warp per sample, a
+    block reduction per step) and its one-thread-per-sample candidate (unrolled window, no
+    reduction), which give the same outputs bit for bit (checked here too), and the step critics
+    (one warp per sample, a thread per step); "empty" is a kernel of the same grid that does
+    nothing (the graph's launch and wait alone). Beside the cycle's breakdown, whose kernel times
+    come from uncaptured launches."""
     if device == "cpu":
-        pytest.skip("the path critic's CUDA implementations")
+        pytest.skip("the critics' CUDA kernels in a graph")
     from ado_warp.kernels import mppi as mk
 
     cfg, terrain, _, x0 = make_scene(device)
     planner = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
     planner.set_path([[0.0, 0.0], [6.0, 0.5]])
     planner.step(x0)
-    args = [planner.critics, planner.path, planner.path_length, planner.states]
+    p = planner
+    args = [p.critics, p.path, p.path_length, p.states]
 
     def outputs():
-        return [wp.zeros_like(planner._remaining), wp.zeros_like(planner._counted), wp.zeros_like(planner.critic)]
+        return [wp.zeros_like(p._remaining), wp.zeros_like(p._counted), wp.zeros_like(p.critic)]
 
     def launch(o, which):
         if which == "warp":
             wp.launch_tiled(mk.path_critic_kernel, dim=K_FULL, inputs=args, outputs=o, block_dim=mk.PATH_BLOCK, device=device)
-        else:
+        elif which == "empty":
+            wp.launch(_touch_kernel, dim=K_FULL * mk.PATH_BLOCK, inputs=[o[2].flatten()], block_dim=mk.PATH_BLOCK, device=device)
+        elif which == "thread":
             wp.launch(mk.path_critic_thread_kernel, dim=K_FULL, inputs=args, outputs=o, device=device)
+        else:
+            wp.launch_tiled(mk.step_critics_kernel, dim=K_FULL,
+                            inputs=[p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.controls, p.states,
+                                    p._remaining, p._counted], outputs=[wp.zeros_like(p.cost), o[2]],
+                            block_dim=mk.CRITIC_BLOCK, device=device)
 
     ref, out = outputs(), outputs()
-    launch(ref, "warp")
-    launch(out, impl)
-    for a, b in zip(out, ref):
-        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    if impl in ("warp", "thread"):
+        launch(ref, "warp")
+        launch(out, impl)
+        for a, b in zip(out, ref):
+            np.testing.assert_array_equal(a.numpy(), b.numpy())
     with wp.ScopedCapture(device=device) as cap:
         launch(out, impl)
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, impl=impl, graph=True)
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True)
     benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
