@@ -50,7 +50,7 @@ stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
 [ -f "$OUT/tests.txt" ] && { tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30; }
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
 bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
-bench blocks 90 benchmarks/test_bench_models.py -k "cuda and block_shape"
+bench blocks 110 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k "cuda and block_shape"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
 stage profile_floor 30 python3 scripts/profile_cycle.py --model m1 --samples 250 --horizon 10 --device cuda:0 --out "$OUT/profile-floor"
 stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"

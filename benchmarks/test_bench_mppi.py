@@ -43,6 +43,26 @@ def test_mppi_cycle(benchmark, device, name):
         benchmark(lambda: planner.step(x0))
 
 
+CYCLE_BLOCK_CASES = [("m2", 32, 4), ("m2", 64, 8), ("m3", 64, 4), ("m3", 128, 4)]
+
+
+@pytest.mark.parametrize(("name", "threads", "samples"), CYCLE_BLOCK_CASES,
+                         ids=[f"{n}-{t}x{s}" for n, t, s in CYCLE_BLOCK_CASES])
+def test_mppi_cycle_block_shape(benchmark, device, name, threads, samples):
+    """The whole cycle as :func:`test_mppi_cycle`, with the learned model's block rollout at another
+    block shape (threads per block x samples per block; CUDA only), for the default's choice."""
+    if device == "cpu":
+        pytest.skip("block shapes are a CUDA launch parameter")
+    cfg, terrain, _, x0 = make_scene(device)
+    model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, block_threads=threads, block_samples=samples)
+    planner = MPPIPlanner(cfg, model, terrain)
+    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+    planner.step(x0)
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl="warp-" + model.impl,
+                                block_threads=threads, block_samples=samples, graph=planner.use_graph)
+    benchmark(lambda: planner.step(x0))
+
+
 @wp.kernel
 def _touch_kernel(a: wp.array(dtype=wp.float32)):
     if wp.tid() == 0:
