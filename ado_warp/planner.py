@@ -279,8 +279,8 @@ class MPPIPlanner:
         pre, post = self._hooks
         for hook in pre:
             hook()
-        wp.launch(mk.sample_controls_kernel, dim=(self.K, NU), inputs=[self.sampling, self.seed, self.nominal],
-                  outputs=[self.controls], device=d)
+        wp.launch_tiled(mk.sample_controls_kernel, dim=self.K, inputs=[self.sampling, self.seed, self.nominal],
+                        outputs=[self.controls], block_dim=mk.SAMPLE_BLOCK, device=d)
         model.rollout(self.x0, self.controls, self.terrain, self.states)
         mk.launch_critics(self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length,
                           self.controls, self.states, self._remaining, self._counted, self.cost, self.critic, device=d)

@@ -87,7 +87,20 @@ class CriticParams:
     w_control: float
 
 
-@wp.kernel
+SAMPLE_BLOCK = 64
+"""Threads per sample of :func:`sample_controls_kernel` on CUDA (half per control channel; a
+horizon longer than half the block gives each thread a run of consecutive steps)."""
+
+
+@wp.func
+def noise_draw(seed: int, k: int, c: int, t: int, horizon: int, sigma: float) -> float:
+    """The normal draw [sigma units scaled to sigma] of sample k, channel c, step t: its own
+    counter-based stream (offset (k NU + c) H + t), so any thread can draw any step."""
+    rng = wp.rand_init(seed, (k * 2 + c) * horizon + t)
+    return wp.randn(rng) * sigma
+
+
+@wp.kernel(module="unique", enable_backward=False)
 def sample_controls_kernel(
     # Params:
     params: SamplingParams,
@@ -97,33 +110,69 @@ def sample_controls_kernel(
     # Out:
     controls_out: wp.array3d(dtype=wp.float32),
 ):
-    """controls[k, t, c] = clip(nominal[t, c] + eps[k, t, c]) with AR(1)-smoothed Gaussian noise eps.
+    """controls[k, t, c] = clip(nominal[t, c] + eps[k, t, c]) with AR(1)-smoothed Gaussian noise
+    eps: eps[0] = n[0], eps[t] = a eps[t - 1] + sqrt(1 - a^2) n[t], n ~ N(0, sigma_c^2).
 
-    Launch: ``dim=(K, NU)``, one thread per sample and control channel (speed, steering), each
-    with its own random stream: the channels' noise is independent, and each thread draws H
-    normals in a row instead of 2 H (the draws are a chain of dependent hashes and the sample
-    count fills only a fraction of a large GPU).
+    Launch: ``wp.launch_tiled(dim=K, block_dim=SAMPLE_BLOCK)``, a block per sample, half its threads
+    per control channel (a one-thread block loops over both), each thread a run of consecutive
+    steps (:func:`~ado_warp.kernels.layout.step_run`). Every step has its own counter-based draw
+    (:func:`noise_draw`), so the draws are parallel over the horizon; the recurrence is not: each
+    thread runs it over its run from zero (``eps_end = A eps_in + B``, A = a^len, or 0 when the run
+    holds step 0), hands (A, B) on through shared memory, and starts its run from the fold of the
+    runs before it. With one step per thread the fold is the sequential recurrence's own
+    arithmetic, so the noise is bit for bit that of one thread running it over the horizon.
     Sample 0 is the nominal itself and sample 1 a full stop, so the update can always keep them.
-    The noise of a cycle is drawn with the counter ``seed[0] + 1``, which :func:`update_nominal_kernel`
-    stores at the end of the cycle: each cycle draws new noise, reproducibly (counter-based RNG).
+    The noise of a cycle is drawn with the counter ``seed[0] + 1``, which
+    :func:`update_nominal_kernel` stores at the end of the cycle: each cycle draws new noise,
+    reproducibly.
     """
-    k, c = wp.tid()
-    rng = wp.rand_init(seed[0] + 1, 2 * k + c)
+    k, lane = wp.tid()
+    nb = wp.block_dim()
+    horizon = nominal.shape[0]
+    lpc = wp.max(nb // 2, 1)  # threads per channel
+    groups = nb // lpc  # channels handled side by side (1 or 2)
+    g = lane // lpc
+    sub = lane - g * lpc
     a = params.smoothing
     b = wp.sqrt(1.0 - a * a)
-    sigma = params.sigma[c]
-    lo = params.u_min[c]
-    hi = params.u_max[c]
-    eps = wp.randn(rng) * sigma
-    for t in range(nominal.shape[0]):
-        if t > 0:
-            eps = a * eps + b * (wp.randn(rng) * sigma)
-        u = nominal[t, c]
-        if k == 1 and c == SPEED:
-            u = 0.0
-        elif k > 1:
-            u = u + eps
-        controls_out[k, t, c] = wp.clamp(u, lo, hi)
+    s = seed[0] + 1
+    ends = wp.tile_zeros(shape=wp.static(2 * SAMPLE_BLOCK), dtype=wp.float32, storage="shared")
+    for it in range((2 + groups - 1) // groups):
+        c = wp.min(it * groups + g, 1)
+        active = it * groups + g < 2 and lane < groups * lpc
+        sigma = params.sigma[c]
+        run = step_run(horizon, sub, lpc)
+        # this run's recurrence from zero: eps_end = A eps_in + B
+        big_a = float(1.0)
+        big_b = float(0.0)
+        for t in range(run[0], run[1]):
+            n = noise_draw(s, k, c, t, horizon, sigma)
+            if t == 0:
+                big_a = 0.0
+                big_b = n
+            else:
+                big_a = a * big_a
+                big_b = a * big_b + b * n
+        wp.tile_scatter_masked(ends, 2 * lane, big_a, active)
+        wp.tile_scatter_masked(ends, 2 * lane + 1, big_b, active)
+        if active:
+            eps = float(0.0)
+            for j in range(g * lpc, lane):  # the runs before this one, in step order
+                eps = ends[2 * j] * eps + ends[2 * j + 1]
+            lo = params.u_min[c]
+            hi = params.u_max[c]
+            for t in range(run[0], run[1]):
+                n = noise_draw(s, k, c, t, horizon, sigma)
+                if t == 0:
+                    eps = n
+                else:
+                    eps = a * eps + b * n
+                u = nominal[t, c]
+                if k == 1 and c == SPEED:
+                    u = 0.0
+                elif k > 1:
+                    u = u + eps
+                controls_out[k, t, c] = wp.clamp(u, lo, hi)
 
 
 @wp.func

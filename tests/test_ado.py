@@ -154,18 +154,19 @@ def test_ado_off_without_latency_drives_as_before(tmp_path):
     # the numbers of this run before the latency model and the orchestrator existed (commit ad57690),
     # but for the plane fit placing unseen wheel contacts on the seen ground instead of at the start's
     # ground height (the rollouts over the cells the camera has not seen yet at the start differ) and
-    # for the sampler's noise streams, one per sample and control channel since the twelfth session;
-    # the ESS statistic is (sum w)^2 / sum w^2 of the weights' own sums since the thirteenth (was
-    # 1 / sum of the normalised weights squared: the same number up to rounding, 3.2000008821487427)
+    # for the sampler's noise streams (one per sample and control channel in the twelfth session,
+    # one draw per sample, channel and step since the fourteenth: 134 cycles, 2.68 s before it); the
+    # ESS statistic is (sum w)^2 / sum w^2 of the weights' own sums since the thirteenth (was
+    # 1 / sum of the normalised weights squared: the same number up to rounding)
     cfg = make_config(mppi={"samples": 64}, sim={"max_time": 3.0, "latency": "off"})
     res = run_sim(cfg, course=flat_course(size=4.0), device="cpu", out_dir=tmp_path, progress=False)
-    assert res.outcome == "goal" and res.cycles == 134
-    assert res.traversal_time == pytest.approx(2.68, abs=1e-9)
-    assert res.path_length == pytest.approx(2.655975515731895, rel=1e-9)
-    assert res.max_abs_roll == pytest.approx(0.05759614664600977, rel=1e-9)
-    assert res.max_abs_pitch == pytest.approx(0.06971544984428413, rel=1e-9)
-    assert res.mean_abs_pitch == pytest.approx(0.011065642810847747, rel=1e-9)
-    assert res.ess_median == pytest.approx(3.2000011205673218, rel=1e-9)
+    assert res.outcome == "goal" and res.cycles == 138
+    assert res.traversal_time == pytest.approx(2.76, abs=1e-9)
+    assert res.path_length == pytest.approx(2.6558947284228824, rel=1e-9)
+    assert res.max_abs_roll == pytest.approx(0.026577661499151507, rel=1e-9)
+    assert res.max_abs_pitch == pytest.approx(0.04462768294267992, rel=1e-9)
+    assert res.mean_abs_pitch == pytest.approx(0.010186580583425892, rel=1e-9)
+    assert res.ess_median == pytest.approx(3.200000047683716, rel=1e-9)
     assert res.cycle_period_ms == pytest.approx(20.0)
 
 

@@ -41,7 +41,8 @@ def built(tmp_path_factory):
 def _expected():
     """(module, CUDA block size) of every launch of a CUDA planner, from the models' own documented
     choices (AUTO_IMPL["cuda"], the factories, the block constants), not from the recorder."""
-    want = {(mppi.sample_controls_kernel.module, 256), (bicycle.m1_rollout_kernel.module, bicycle.M1_BLOCK),
+    want = {(mppi.sample_controls_kernel.module, mppi.SAMPLE_BLOCK), (mppi.softmax_weights_kernel.module, 256),
+            (bicycle.m1_rollout_kernel.module, bicycle.M1_BLOCK),
             (mppi.step_critics_kernel.module, mppi.CRITIC_BLOCK), (mppi.path_critic_kernel.module, mppi.PATH_BLOCK)}
     assert m2.AUTO_IMPL["cuda"] == "fused-block" and m3.AUTO_IMPL["cuda"] == "fused"
     want.add((m2.m2_block_kernel(m2.HIDDEN, m2.ACTIVATION, m2.BLOCK_SAMPLES).module, m2.BLOCK_THREADS))
@@ -56,19 +57,19 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     mods = aot.planner_modules()
     got = {(p.module, p.block_dim) for p in mods}
     assert got == _expected()
-    # 4 (mppi, its path and step critics, bicycle) + 1 (M2's block kernel) + 1 (M3's fused kernel) + 3 (stack)
-    assert len(mods) == 9
+    # 5 (mppi, its sampler, path and step critics, bicycle) + 1 (M2's block kernel) + 1 (M3's fused kernel) + 3 (stack)
+    assert len(mods) == 10
     by_name = {p.name: p for p in mods}
     assert by_name["ado_warp.kernels.mppi"].models == ["m1", "m2", "m3"]
     assert set(by_name["ado_warp.kernels.mppi"].kernels) == {
-        "sample_controls_kernel", "softmax_weights_kernel", "update_nominal_kernel"}
+        "softmax_weights_kernel", "update_nominal_kernel"}
     # modules of functions only (layout, the nn factories' own module) have nothing to compile: never listed
     assert "ado_warp.kernels.layout" not in by_name and "ado_warp.kernels.nn" not in by_name
     # M2's layer-by-layer kernels and M3's (their own modules) are not launched on CUDA, so not built
     assert "ado_warp.models.m2" not in by_name and "ado_warp.models.m3" not in by_name
     assert [p.name for p in aot.planner_modules(models=("m1",), stack=False)] == [
-        "ado_warp.kernels.mppi", "ado_warp.kernels.bicycle", mppi.path_critic_kernel.module.name,
-        mppi.step_critics_kernel.module.name]
+        mppi.sample_controls_kernel.module.name, "ado_warp.kernels.bicycle", mppi.path_critic_kernel.module.name,
+        mppi.step_critics_kernel.module.name, "ado_warp.kernels.mppi"]
     with pytest.raises(ValueError, match="m9"):
         aot.planner_modules(models=("m9",))
     # proactive ADO: the semantic map's module and the terrain-context kernel of that cluster count
@@ -99,7 +100,7 @@ def test_build_writes_every_module_with_the_live_hash(built):
         assert m["bytes"] == sum(f.stat().st_size for f in folder.iterdir())
         assert m["compile_s"] > 0
         assert m["name"] in stdout
-    assert "12 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
+    assert "13 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
 
 
 def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):

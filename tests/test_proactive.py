@@ -224,7 +224,9 @@ def test_the_clusters_ahead_come_back_with_the_planners_command(device, graph):
     t = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
     t.fill_from(lambda x, y: 0.0 * x)
     rng = np.random.default_rng(5)
-    cells = [(iy, ix) for iy in range(120, 136) for ix in range(128, 180) if rng.random() < 0.7]
+    # known ground (70% of the cells) from 0.4 m behind the start to 0.35 m ahead of it, unknown
+    # beyond: the nominal's 4.5 s ahead reach past it at any speed over 0.08 m/s
+    cells = [(iy, ix) for iy in range(120, 136) for ix in range(120, 136) if rng.random() < 0.7]
     _set_semantics(t, cells, rng.dirichlet(np.ones(K), len(cells)))
     x0 = np.zeros(NX)
     x0[X], x0[Y] = _cell_xy(t, 128, 128)
@@ -271,7 +273,9 @@ def test_a_proactive_stack_captures_its_context_into_every_models_graph(device):
     enc = OpenCVEncoder(patch=8)
     cal = SemanticCalibration.fit(rng.normal(size=(200, enc.n_features)).astype(np.float32), enc, n_clusters=K)
     t0 = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), n_clusters=K, device=device)
-    cells = [(iy, ix) for iy in range(120, 136) for ix in range(128, 180) if rng.random() < 0.7]
+    # known ground (70% of the cells) from 0.4 m behind the start to 0.35 m ahead of it, unknown
+    # beyond: the nominal's 4.5 s ahead reach past it at any speed over 0.08 m/s
+    cells = [(iy, ix) for iy in range(120, 136) for ix in range(120, 136) if rng.random() < 0.7]
     probs = rng.dirichlet(np.ones(K), len(cells))
 
     class Alternate:
