@@ -27,11 +27,11 @@ buffers, so a rollout can be captured in a CUDA graph:
   registers; the tile variant stages the weights once in shared memory and evaluates each layer
   for the block's samples with one cooperative ``wp.tile_matmul`` (``wp.tile`` of the per-thread
   features in, ``wp.untile`` of the residuals out to the scalar physics).
-* ``"fused-block"``: one kernel too, but one block of threads per sample
-  (:func:`m2_block_kernel`): each layer's units are shared out over the block's threads and
-  handed to the next layer through shared-memory tiles, so K samples fill K blocks (the fused
-  kernels above put 32 samples in a block: 63 blocks at K = 2000 on a 132-SM H100). ``auto``
-  picks it on CUDA.
+* ``"fused-block"``: one kernel too, but a group of threads per sample (:func:`m2_block_kernel`;
+  ``block_threads`` per block, ``block_samples`` samples per block, by default one): each layer's
+  units are shared out over the sample's threads and handed to the next layer through
+  shared-memory tiles, so K samples fill K blocks at one sample per block (the fused kernels above
+  put 32 samples in a block: 63 blocks at K = 2000 on a 132-SM H100). ``auto`` picks it on CUDA.
 * ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
   each parallel over K x n_out threads; the generic layer-by-layer path.

@@ -29,7 +29,8 @@ buffers allocated once per K, so the rollout can be captured in a CUDA graph. Th
 launches keep every stage parallel over K x (outputs) threads, where a fused per-sample kernel
 would serialise 22k MAC and 225 lookups per thread. Layers run on the scalar or the tile path of
 :mod:`ado_warp.kernels.nn` per ``impl`` (see :data:`AUTO_IMPL`). ``impl="fused"`` runs the whole
-rollout as one launch instead (:func:`m3_fused_kernel`): a block of threads per sample shares out
+rollout as one launch instead (:func:`m3_fused_kernel`): a group of threads per sample
+(``block_threads`` per block, ``block_samples`` samples per block, by default one) shares out
 each stage of a step (patch cells, conv outputs, dense outputs) through shared-memory tiles, so the
 work stays parallel within a sample without the 8 H launches.
 """
