@@ -251,19 +251,33 @@ def dense_shared(n_in: int, n_out: int, act: str):
     output of a round skips the sum (the round's masked write still needs it at the barrier).
     """
     _check_sizes(n_in=n_in, n_out=n_out)
+
+    @wp.func(name=f"dense_shared_out_{n_in}_{n_out}", module="unique")
+    def output(x: Any, x0: int, w_t: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), o: int) -> float:
+        acc = b[o]
+        for n in range(wp.static(n_in)):
+            acc += w_t[n, o] * x[x0 + n]
+        return acc
+
+    return _shared_rounds(f"dense_shared_{n_in}_{n_out}_{act}", n_out, act, output)
+
+
+def _shared_rounds(name: str, n_out: int, act: str, output):
+    """The ``@wp.func`` ``(x, x0, w, b, y, y0, sub, lanes)`` of the block-shared layers: output o
+    of the sample is ``act(output(x, x0, w, b, o))``, one per thread per round of ``lanes``
+    outputs, written into ``y`` from ``y0`` with ``wp.tile_scatter_masked`` (one barrier per round,
+    so every thread of the block calls it with the same ``lanes``); a thread past the round's last
+    output skips ``output`` and only joins the barrier (see :func:`dense_shared`)."""
     fn = activation(act)
 
-    @wp.func(name=f"dense_shared_{n_in}_{n_out}_{act}", module="unique")
-    def layer(x: Any, x0: int, w_t: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, y0: int,
-              sub: int, lanes: int):
+    @wp.func(name=name, module="unique")
+    def layer(x: Any, x0: int, w: Any, b: wp.array1d(dtype=wp.float32), y: Any, y0: int, sub: int, lanes: int):
         for r in range((wp.static(n_out) + lanes - 1) // lanes):
             i = r * lanes + sub
             o = wp.min(i, wp.static(n_out) - 1)
             acc = float(0.0)
             if i < wp.static(n_out):
-                acc = b[o]
-                for n in range(wp.static(n_in)):
-                    acc += w_t[n, o] * x[x0 + n]
+                acc = wp.static(output)(x, x0, w, b, o)
             wp.tile_scatter_masked(y, y0 + o, wp.static(fn)(acc), i < wp.static(n_out))
 
     return layer
@@ -336,29 +350,22 @@ def conv2d_shared(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
     h_out = conv_out_size(h_in, kernel, stride, 0)
     w_out = conv_out_size(w_in, kernel, stride, 0)
     n_out = c_out * h_out * w_out
-    fn = activation(act)
 
-    @wp.func(name=f"conv2d_shared_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}_{act}", module="unique")
-    def layer(x: Any, x0: int, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y: Any, y0: int,
-              sub: int, lanes: int):
-        for r in range((wp.static(n_out) + lanes - 1) // lanes):
-            i = r * lanes + sub
-            o = wp.min(i, wp.static(n_out) - 1)
-            acc = float(0.0)
-            if i < wp.static(n_out):
-                co = o // wp.static(h_out * w_out)
-                oy = (o // wp.static(w_out)) % wp.static(h_out)
-                ox = o % wp.static(w_out)
-                acc = b[co]
-                for ci in range(wp.static(c_in)):
-                    for ky in range(wp.static(kernel)):
-                        for kx in range(wp.static(kernel)):
-                            iy = oy * wp.static(stride) + ky
-                            ix = ox * wp.static(stride) + kx
-                            acc += w[co, ci, ky, kx] * x[x0 + (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
-            wp.tile_scatter_masked(y, y0 + o, wp.static(fn)(acc), i < wp.static(n_out))
+    @wp.func(name=f"conv2d_shared_out_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}", module="unique")
+    def output(x: Any, x0: int, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), o: int) -> float:
+        co = o // wp.static(h_out * w_out)
+        oy = (o // wp.static(w_out)) % wp.static(h_out)
+        ox = o % wp.static(w_out)
+        acc = b[co]
+        for ci in range(wp.static(c_in)):
+            for ky in range(wp.static(kernel)):
+                for kx in range(wp.static(kernel)):
+                    iy = oy * wp.static(stride) + ky
+                    ix = ox * wp.static(stride) + kx
+                    acc += w[co, ci, ky, kx] * x[x0 + (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
+        return acc
 
-    return layer
+    return _shared_rounds(f"conv2d_shared_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}_{act}", n_out, act, output)
 
 
 @functools.cache
