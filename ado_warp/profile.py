@@ -24,6 +24,10 @@
    the copies (memcpy HtoD of the staged state and path, DtoH of the read-out) and memsets come with
    their device times too.
 
+On CUDA each kernel also gets its :class:`KernelResources` from the driver (registers and local
+memory per thread, shared memory, resident blocks per SM at its launch's block size): what a
+kernel's time is bounded by when it runs far from the device's throughput.
+
 Times are grouped per cycle: a kernel launched n times per cycle (e.g. once per horizon step) is
 one row with ``calls = n`` and the sum of its n times per cycle; means and medians are over the
 repeats [us].
@@ -38,6 +42,7 @@ stack's history append) is not undone: profile a planner without hooks, or accep
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import statistics
 import time
@@ -83,6 +88,108 @@ class Timing:
 
 
 @dataclass
+class KernelResources:
+    """What one compiled CUDA kernel asks of a streaming multiprocessor (SM), from the CUDA driver
+    (``cuFuncGetAttribute``, ``cuOccupancyMaxActiveBlocksPerMultiprocessor``).
+
+    Attributes:
+        block_dim: threads per block of the launch.
+        registers: registers per thread.
+        local_bytes: local memory per thread [bytes]: register spills and arrays the compiler could
+            not keep in registers (0 is what a fast kernel shows).
+        static_smem_bytes: statically allocated shared memory per block [bytes].
+        dynamic_smem_bytes: dynamic shared memory the launch asks for per block [bytes] (Warp's tiles).
+        blocks_per_sm: blocks of this size resident on one SM at once (the occupancy limit of
+            registers, shared memory and threads).
+        occupancy: resident warps over the most an SM holds (``blocks_per_sm`` x warps per block
+            / max threads per SM x 32).
+    """
+
+    block_dim: int
+    registers: int
+    local_bytes: int
+    static_smem_bytes: int
+    dynamic_smem_bytes: int
+    blocks_per_sm: int
+    occupancy: float
+
+
+_CU_FUNC_ATTRIBUTE = {"static_smem_bytes": 1, "local_bytes": 3, "registers": 4}
+_CU_DEVICE_ATTRIBUTE_MAX_THREADS_PER_MULTIPROCESSOR = 39
+
+
+def _cuda_driver():
+    try:
+        return ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return ctypes.CDLL("nvcuda.dll")  # Windows
+
+
+def _cu_check(code: int, what: str) -> None:
+    if code != 0:
+        raise RuntimeError(f"{what} returned CUDA error {code}")
+
+
+def kernel_resources(kernel, device, block_dim: int | None = None) -> KernelResources:
+    """The :class:`KernelResources` of ``kernel`` compiled for ``device`` at ``block_dim`` threads
+    per block (None: its module's default), loading its module there if it is not loaded yet.
+
+    Raises:
+        ValueError: ``device`` is not a CUDA device.
+        RuntimeError: a CUDA driver call failed (the call and its error code).
+    """
+    device = wp.get_device(device)
+    if not device.is_cuda:
+        raise ValueError(f"device = {device}: kernel resources exist only for a CUDA device")
+    module_exec = kernel.module.load(device, block_dim)
+    hooks = module_exec.get_kernel_hooks(kernel)
+    threads = int(module_exec.block_dim)
+    func = ctypes.c_void_p(hooks.forward)
+    cu = _cuda_driver()
+    attrs = {}
+    for name, attr in _CU_FUNC_ATTRIBUTE.items():
+        v = ctypes.c_int(0)
+        _cu_check(cu.cuFuncGetAttribute(ctypes.byref(v), ctypes.c_int(attr), func), f"cuFuncGetAttribute({name})")
+        attrs[name] = int(v.value)
+    dyn = int(hooks.forward_smem_bytes)
+    with wp.ScopedDevice(device):  # the occupancy query runs in the current context
+        blocks = ctypes.c_int(0)
+        _cu_check(cu.cuOccupancyMaxActiveBlocksPerMultiprocessor(ctypes.byref(blocks), func, ctypes.c_int(threads),
+                                                                 ctypes.c_size_t(dyn)),
+                  "cuOccupancyMaxActiveBlocksPerMultiprocessor")  # fmt: skip
+        dev, per_sm = ctypes.c_int(0), ctypes.c_int(0)
+        _cu_check(cu.cuDeviceGet(ctypes.byref(dev), ctypes.c_int(device.ordinal)), "cuDeviceGet")
+        _cu_check(cu.cuDeviceGetAttribute(ctypes.byref(per_sm), ctypes.c_int(_CU_DEVICE_ATTRIBUTE_MAX_THREADS_PER_MULTIPROCESSOR),
+                                          dev), "cuDeviceGetAttribute")  # fmt: skip
+    warps = -(-threads // 32)
+    return KernelResources(block_dim=threads, dynamic_smem_bytes=dyn, blocks_per_sm=int(blocks.value),
+                           occupancy=int(blocks.value) * warps / (per_sm.value // 32), **attrs)  # fmt: skip
+
+
+def launch_resources(fn, device) -> dict[str, KernelResources]:
+    """Run ``fn()`` (launches on CUDA ``device``, not captured) with its ``wp.launch`` /
+    ``wp.launch_tiled`` calls recorded, and return the :class:`KernelResources` of each kernel it
+    launched, by key (factory kernels ``factory.inner``), at the block size of its first launch.
+
+    Raises:
+        ValueError: ``device`` is not a CUDA device.
+        RuntimeError: a CUDA driver call failed.
+    """
+    device = wp.get_device(device)
+    if not device.is_cuda:
+        raise ValueError(f"device = {device}: kernel resources exist only for a CUDA device")
+    rec = _Recorder()
+    with rec.active():
+        fn()
+    out = {}
+    for ln in rec.launches:
+        key = ln.kernel.key.replace("__locals__", ".")
+        if key not in out:
+            out[key] = kernel_resources(ln.kernel, device, ln.block_dim)
+    return out
+
+
+@dataclass
 class KernelTime:
     """One kernel of the cycle (or, in ``CycleProfile.transfers``, one kind of copy / memset).
 
@@ -98,6 +205,9 @@ class KernelTime:
             of the launches on the CPU.
         launch_host: per cycle, host wall time of the launch calls [us] (on CUDA the enqueue cost;
             on the CPU equal to ``time``); None for transfers.
+        resources: CUDA only: the kernel's :class:`KernelResources` at its launch's block size
+            (None on the CPU, for transfers, and where the driver could not be asked: see
+            ``CycleProfile.resources_error``).
     """
 
     name: str
@@ -106,6 +216,7 @@ class KernelTime:
     calls: float
     time: Timing
     launch_host: Timing | None = None
+    resources: KernelResources | None = None
 
 
 @dataclass
@@ -124,6 +235,7 @@ class CycleProfile:
         cycle: whole-cycle times: "step latency" (``MPPIPlanner.step``, graph where it has one),
             "graph on device" (CUDA graph only), "uncaptured wall" (copies in, the launches run
             directly with each timed, read back), "kernels sum" (sum of ``kernels`` times).
+        resources_error: CUDA only: why the kernels' resources could not be read (None: they were).
     """
 
     model: str
@@ -140,6 +252,7 @@ class CycleProfile:
     transfers: list[KernelTime] = field(default_factory=list)
     host: dict[str, Timing] = field(default_factory=dict)
     cycle: dict[str, Timing] = field(default_factory=dict)
+    resources_error: str | None = None
 
     def to_dict(self) -> dict:
         """Plain-data form (times in us)."""
@@ -176,6 +289,17 @@ class CycleProfile:
         if cuda:
             row += f" {sum(k.launch_host.mean_us for k in self.kernels):.1f} |"
         lines.append(row)
+        if any(k.resources is not None for k in self.kernels):
+            lines += ["", "Kernel resources (CUDA driver; local bytes are spills, blocks per SM the occupancy limit).", "",
+                      "| kernel | block | registers | local bytes | shared bytes (static + dynamic) | blocks per SM | occupancy |",
+                      "|---|---|---|---|---|---|---|"]  # fmt: skip
+            for k in self.kernels:
+                r = k.resources
+                if r is not None:
+                    lines.append(f"| {k.name} | {r.block_dim} | {r.registers} | {r.local_bytes} | "
+                                 f"{r.static_smem_bytes} + {r.dynamic_smem_bytes} | {r.blocks_per_sm} | {r.occupancy:.2f} |")
+        if self.resources_error:
+            lines += ["", f"Kernel resources not read: {self.resources_error}"]
         if self.transfers:
             lines += ["", "Copies and memsets of the uncaptured cycle (device time per cycle).", "",
                       "| transfer | calls | mean us | median us |", "|---|---|---|---|"]  # fmt: skip
@@ -214,6 +338,7 @@ class _Launch:
     stage: str
     dim: str
     host_s: float
+    block_dim: int | None = None
 
 
 class _Recorder:
@@ -237,7 +362,7 @@ class _Recorder:
                 dt = time.perf_counter() - t
             finally:
                 self._depth -= 1
-            self.launches.append(_Launch(kernel, stage, _dim(dim), dt))
+            self.launches.append(_Launch(kernel, stage, _dim(dim), dt, kw.get("block_dim")))
             return out
 
         return launch
@@ -328,12 +453,14 @@ def _timed_cycle(planner, x: np.ndarray, *, graph: bool, rec: _Recorder | None =
     return [t1 - t0, t2 - t1, t3 - t2, t4 - t3], cmd
 
 
-def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | None) -> list[KernelTime]:
-    """Group each repeat's launches by (stage, kernel); sums per cycle."""
+def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | None, device=None) -> tuple[list[KernelTime], str | None]:
+    """Group each repeat's launches by (stage, kernel); sums per cycle. With a CUDA ``device``, each
+    row's :class:`KernelResources` too; returns (rows, why the resources could not be read or None)."""
     groups: dict[tuple, dict] = {}
     for r, launches in enumerate(per_repeat):
         for i, ln in enumerate(launches):
             g = groups.setdefault((ln.stage, id(ln.kernel)), {"kernel": ln.kernel, "stage": ln.stage, "dims": [],
+                                                             "block_dim": ln.block_dim,
                                                              "calls": [0] * len(per_repeat),
                                                              "host": [0.0] * len(per_repeat),
                                                              "dev": [0.0] * len(per_repeat)})  # fmt: skip
@@ -342,7 +469,7 @@ def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | 
             g["host"][r] += ln.host_s
             if device_s is not None:
                 g["dev"][r] += device_s[r][i]
-    rows, seen = [], {}
+    rows, seen, error = [], {}, None
     for g in groups.values():
         key = g["kernel"].key.replace("__locals__", ".")
         n = seen[key] = seen.get(key, 0) + 1
@@ -356,9 +483,17 @@ def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | 
             time=Timing.of(g["dev"]) if device_s is not None else host,
             launch_host=host,
         ))  # fmt: skip
+        if device is not None and error is None:
+            try:
+                rows[-1].resources = kernel_resources(g["kernel"], device, g["block_dim"])
+            except (OSError, AttributeError, KeyError, RuntimeError) as e:  # no driver library, another Warp's internals
+                error = f"{type(e).__name__}: {e}"
+    if error is not None:
+        for k in rows:
+            k.resources = None
     order = {s: i for i, s in enumerate(STAGE_ORDER)}
     rows.sort(key=lambda k: order.get(k.stage, len(order)))  # stable: launch order within a stage
-    return rows
+    return rows, error
 
 
 def _match_device_times(launches: list[_Launch], results) -> tuple[list[float], list]:
@@ -450,13 +585,14 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
     finally:
         _restore(planner, saved)
 
+    resources_error = None
     if cuda:
-        rows = _kernel_rows(dev_launches, dev_times)
-        host_rows = {(k.stage, k.name): k.launch_host for k in _kernel_rows(host_launches, None)}
+        rows, resources_error = _kernel_rows(dev_launches, dev_times, planner.device)
+        host_rows = {(k.stage, k.name): k.launch_host for k in _kernel_rows(host_launches, None)[0]}
         for k in rows:  # enqueue times from the run without CUDA timing
             k.launch_host = host_rows.get((k.stage, k.name), k.launch_host)
     else:
-        rows = _kernel_rows(host_launches, None)
+        rows = _kernel_rows(host_launches, None)[0]
     transfers = []
     if cuda:
         names = list(dict.fromkeys(o.name for rep in others for o in rep))
@@ -489,6 +625,7 @@ def profile_cycle(planner, state, repeats: int = 20, *, warmup: int = 1) -> Cycl
         transfers=transfers,
         host=host,
         cycle=cycle,
+        resources_error=resources_error,
     )
 
 

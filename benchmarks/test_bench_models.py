@@ -17,6 +17,7 @@ from ado_warp.models.m2 import IMPLS as M2_IMPLS
 from ado_warp.models.m2 import random_m2_arrays
 from ado_warp.models.m3 import IMPLS as M3_IMPLS
 from ado_warp.models.m3 import random_m3_arrays
+from ado_warp.profile import launch_resources
 from ado_warp.state import NX
 
 from .conftest import H_FULL, K_FULL, device_info
@@ -103,12 +104,15 @@ def test_rollout_block_shape(benchmark, device, name, impl, threads, samples):
     ref = wp.zeros((K_FULL, H_FULL, NX), dtype=wp.float32, device=device)
     out = wp.zeros_like(ref)
     model.rollout(wx, wc, terrain, ref)
-    shaped.rollout(wx, wc, terrain, out)
+    res = launch_resources(lambda: shaped.rollout(wx, wc, terrain, out), device)  # also the check's rollout
     np.testing.assert_allclose(out.numpy(), ref.numpy(), rtol=1e-4, atol=1e-4)
     with wp.ScopedCapture(device=device) as cap:
         shaped.rollout(wx, wc, terrain, out)
+    (r,) = res.values()  # the one kernel of a block rollout: what the shape asks of an SM
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl=f"warp-{impl}",
-                                block_threads=threads, block_samples=samples, graph=True)
+                                block_threads=threads, block_samples=samples, graph=True, registers=r.registers,
+                                local_bytes=r.local_bytes, smem_bytes=r.static_smem_bytes + r.dynamic_smem_bytes,
+                                blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)  # fmt: skip
     benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
 
 

@@ -13,7 +13,8 @@ writes to ``<out>/<model>-<impl>``. Writes ``<out>/<model>/breakdown.md`` (the t
 ``<out>/<model>/breakdown.json`` (the
 :class:`ado_warp.profile.CycleProfile`) for each model and prints the tables. On CUDA the kernel
 times are device times (Warp's CUDA activity timing of an uncaptured cycle); on the CPU they are
-host wall times of each launch. Exit codes: 0 done, 2 bad input (option or device).
+host wall times of each launch; on CUDA the table also lists each kernel's registers, spills,
+shared memory and resident blocks per SM. Exit codes: 0 done, 2 bad input (option or device).
 """
 
 from __future__ import annotations

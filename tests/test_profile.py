@@ -1,6 +1,7 @@
 """The cycle breakdown (ado_warp.profile, scripts/profile_cycle.py) on the CPU, at small sizes."""
 
 import collections
+import ctypes
 import json
 import math
 import subprocess
@@ -12,9 +13,11 @@ import pytest
 import warp as wp
 
 from ado_warp.config import make_config
+from ado_warp.kernels import mppi as mk
 from ado_warp.models import make_model
 from ado_warp.planner import MPPIPlanner
-from ado_warp.profile import HOST_PARTS, _kernel_rows, _Launch, _match_device_times, _timed_cycle, profile_cycle
+from ado_warp.profile import (HOST_PARTS, _cuda_driver, _kernel_rows, _Launch, _match_device_times, _timed_cycle, kernel_resources,
+                              launch_resources, profile_cycle)
 from ado_warp.state import NX, VX, X, Y, Z
 from ado_warp.terrain import TerrainMap
 
@@ -186,7 +189,8 @@ def test_cuda_records_are_matched_to_launches_in_order():
     times, others = _match_device_times(launches, recs)
     assert times == pytest.approx([10e-6, 20e-6, 30e-6])  # ms -> s
     assert [o.name for o in others] == ["memcpy HtoD", "memcpy DtoH"]
-    rows = _kernel_rows([launches, launches], [times, times])
+    rows, error = _kernel_rows([launches, launches], [times, times])
+    assert error is None and all(r.resources is None for r in rows)  # no device given: none asked for
     assert [(r.name, r.stage, r.calls) for r in rows] == [("dense_kernel.dense", "rollout", 2), ("step_critics_kernel", "critics", 1)]
     assert rows[0].time.mean_us == pytest.approx(30.0)  # 10 + 20 us per cycle
     assert rows[0].launch_host.mean_us == pytest.approx(2.0)
@@ -213,6 +217,63 @@ def test_table_and_json_carry_every_kernel():
     assert d["model"] == "m1" and d["samples"] == K and d["horizon"] == H and d["repeats"] == 2
     assert [k["name"] for k in d["kernels"]] == [k.name for k in prof.kernels]
     assert set(d["kernels"][0]["time"]) == {"mean_us", "median_us"}
+    # kernel resources are a CUDA driver's: none on the CPU, and no table for them
+    assert all(k.resources is None for k in prof.kernels) and prof.resources_error is None
+    assert "Kernel resources" not in table
+    with pytest.raises(ValueError, match="device = cpu"):
+        kernel_resources(mk.sample_controls_kernel, "cpu")
+    with pytest.raises(ValueError, match="device = cpu"):
+        launch_resources(lambda: None, "cpu")
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("name", ["m1", "m2", "m3"])
+def test_cuda_kernel_resources_fit_the_device(name):
+    """Every kernel of a CUDA cycle gets its resources at the block size it was launched with, and
+    they fit the SM the driver reports: registers x threads x resident blocks within the register
+    file, shared memory x resident blocks within the SM's, at least one block resident."""
+    cfg = make_config(mppi={"samples": 64, "horizon": 5})
+    terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device="cuda:0")
+    terrain.fill_from(lambda X_, Y_: 0.1 * np.sin(1.3 * X_))
+    planner = MPPIPlanner(cfg, make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device="cuda:0"), terrain, device="cuda:0")
+    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+    blocks = {}
+    real = wp.launch_tiled
+
+    def launch_tiled(kernel, *a, **kw):
+        blocks[kernel.key.replace("__locals__", ".")] = kw.get("block_dim")
+        return real(kernel, *a, **kw)
+
+    wp.launch_tiled = launch_tiled
+    try:
+        planner.step(start(planner))
+    finally:
+        wp.launch_tiled = real
+    prof = profile_cycle(planner, start(planner), repeats=1)
+    assert prof.resources_error is None
+    cu, dev = _cuda_driver(), ctypes.c_int(0)
+    assert cu.cuDeviceGet(ctypes.byref(dev), 0) == 0
+
+    def attr(a):
+        v = ctypes.c_int(0)
+        assert cu.cuDeviceGetAttribute(ctypes.byref(v), a, dev) == 0
+        return v.value
+
+    regs_per_sm, smem_per_sm = attr(82), attr(81)  # MAX_REGISTERS_PER_MULTIPROCESSOR, MAX_SHARED_MEMORY_PER_MULTIPROCESSOR
+    for k in prof.kernels:
+        r = k.resources
+        assert r is not None, k.name
+        if k.name in blocks and blocks[k.name] is not None:
+            assert r.block_dim == blocks[k.name], k.name
+        assert r.registers > 0 and r.local_bytes >= 0 and r.blocks_per_sm >= 1, (k.name, r)
+        assert r.registers * r.block_dim * r.blocks_per_sm <= regs_per_sm, (k.name, r)
+        assert (r.static_smem_bytes + r.dynamic_smem_bytes) * r.blocks_per_sm <= smem_per_sm, (k.name, r)
+        assert 0.0 < r.occupancy <= 1.0, (k.name, r)
+    assert f"| {prof.kernels[0].name} | {prof.kernels[0].resources.block_dim} |" in prof.table()
+    model = planner.models[name]
+    res = launch_resources(lambda: model.rollout(planner.x0, planner.controls, terrain, planner.states), "cuda:0")
+    rollout = {k.name: k.resources for k in prof.kernels if k.stage == "rollout"}
+    assert res == rollout
 
 
 def test_bad_arguments_are_refused():
