@@ -41,6 +41,7 @@ bench() {  # bench NAME SECONDS PYTEST_ARGS...: a benchmark stage, its JSON in O
   stage "$n" "$s" pytest -p no:cacheprovider "$@" --benchmark-json "$OUT/$n.json"
 }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$OUT/gpu.txt" 2>&1
+for t in ncu nsys nvcc cuobjdump; do echo "$t: $(command -v $t || echo absent)"; done >> "$OUT/gpu.txt"  # profilers at hand
 # the SM and memory clocks, power and utilisation every 0.5 s for the whole run (read only): the
 # latency figures of short kernels depend on the clocks the GPU runs them at
 nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,clocks.mem,power.draw,utilization.gpu --format=csv -lms 500 > "$OUT/clocks.csv" 2>&1 &
