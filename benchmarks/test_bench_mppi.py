@@ -12,7 +12,7 @@ import warp as wp
 
 from ado_warp.models import make_model
 from ado_warp.planner import MPPIPlanner
-from ado_warp.profile import rough_scene
+from ado_warp.profile import launch_resources, rough_scene
 
 from .conftest import H_FULL, K_FULL, device_info
 
@@ -116,15 +116,26 @@ def test_cycle_launch_floor(benchmark, device):
     benchmark(step)
 
 
-@pytest.mark.parametrize("impl", ["empty", "warp", "thread", "step-critics"])
+STEP_CRITICS_MIN_BLOCKS = (12, 16, 21)
+"""Resident blocks per SM asked of the step critics' register allocation (``__launch_bounds__``)
+in :func:`test_critic_kernel`: at 207 registers a thread (sm_90, Warp 1.19's NVRTC) 9 one-warp
+blocks fit an SM, 1,188 on a 132-SM H100, so K = 2000 samples run in two waves; 16 (128
+registers) fit them in one, at the price of spills."""
+
+
+@pytest.mark.parametrize("impl", ["empty", "warp", "thread", "step-critics"]
+                         + [f"step-critics-lb{n}" for n in STEP_CRITICS_MIN_BLOCKS])
 def test_critic_kernel(benchmark, device, impl):
     """One critics kernel alone, as a graph of one node, on one planner cycle's rollouts (K = 2000,
     H = 30, M1, the cycle's path window): the path critic's block version (one warp per sample, a
     block reduction per step) and its one-thread-per-sample candidate (unrolled window, no
     reduction), which give the same outputs bit for bit (checked here too), and the step critics
-    (one warp per sample, a thread per step); "empty" is a kernel of the same grid that does
-    nothing (the graph's launch and wait alone). Beside the cycle's breakdown, whose kernel times
-    come from uncaptured launches."""
+    (one warp per sample, a thread per step), also compiled with launch bounds that ask for n
+    resident blocks per SM (``step-critics-lbN``: fewer registers, more samples at once; the same
+    outputs bit for bit, checked); "empty" is a kernel of the same grid that does nothing (the
+    graph's launch and wait alone). Beside the cycle's breakdown, whose kernel times come from
+    uncaptured launches. Each kernel's registers, spills and resident blocks go into the extra
+    info."""
     if device == "cpu":
         pytest.skip("the critics' CUDA kernels in a graph")
     from ado_warp.kernels import mppi as mk
@@ -141,24 +152,44 @@ def test_critic_kernel(benchmark, device, impl):
 
     def launch(o, which):
         if which == "warp":
-            wp.launch_tiled(mk.path_critic_kernel, dim=K_FULL, inputs=args, outputs=o, block_dim=mk.PATH_BLOCK, device=device)
+            wp.launch_tiled(mk.path_critic_kernel, dim=K_FULL, inputs=args, outputs=o[:3], block_dim=mk.PATH_BLOCK, device=device)
         elif which == "empty":
             wp.launch(_touch_kernel, dim=K_FULL * mk.PATH_BLOCK, inputs=[o[2].flatten()], block_dim=mk.PATH_BLOCK, device=device)
         elif which == "thread":
-            wp.launch(mk.path_critic_thread_kernel, dim=K_FULL, inputs=args, outputs=o, device=device)
+            wp.launch(mk.path_critic_thread_kernel, dim=K_FULL, inputs=args, outputs=o[:3], device=device)
         else:
-            wp.launch_tiled(mk.step_critics_kernel, dim=K_FULL,
+            kernel = bounded if which == impl and bounded is not None else mk.step_critics_kernel
+            wp.launch_tiled(kernel, dim=K_FULL,
                             inputs=[p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.controls, p.states,
-                                    p._remaining, p._counted], outputs=[wp.zeros_like(p.cost), o[2]],
+                                    p._remaining, p._counted], outputs=[o[3], o[2]],
                             block_dim=mk.CRITIC_BLOCK, device=device)
 
-    ref, out = outputs(), outputs()
+    bounded = None
+    if impl.startswith("step-critics-lb"):  # the same function, compiled with launch bounds
+        bounds = (mk.CRITIC_BLOCK, int(impl.rsplit("lb", 1)[1]))
+        bounded = wp.kernel(module="unique", enable_backward=False, launch_bounds=bounds)(mk.step_critics_kernel.func)
+
+    def outputs_with_cost():
+        return [*outputs(), wp.zeros_like(p.cost)]
+
+    ref, out = outputs_with_cost(), outputs_with_cost()
     if impl in ("warp", "thread"):
         launch(ref, "warp")
-        launch(out, impl)
+        res = launch_resources(lambda: launch(out, impl), device)
         for a, b in zip(out, ref):
             np.testing.assert_array_equal(a.numpy(), b.numpy())
+    elif impl.startswith("step-critics"):
+        launch(ref, "warp")  # the path columns the step critics add in
+        launch(out, "warp")
+        launch(ref, "step-critics")
+        res = launch_resources(lambda: launch(out, impl), device)
+        for a, b in zip(out, ref):
+            np.testing.assert_array_equal(a.numpy(), b.numpy())
+    else:
+        res = launch_resources(lambda: launch(out, impl), device)
     with wp.ScopedCapture(device=device) as cap:
         launch(out, impl)
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True)
+    (r,) = res.values()
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True, registers=r.registers,
+                                local_bytes=r.local_bytes, blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)
     benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
