@@ -30,7 +30,11 @@ on a second Warp stream, as captured graphs (one that snapshots the map and gath
 one per model that replays and scores them and copies e to pinned host memory): the call only
 launches the graphs, and a later :meth:`~ReactiveADO.after_cycle` reads the errors once the
 graphs' event has completed (queried, never waited for). While one batch is in flight no new one
-is launched (its models stay due), so the control cycle never waits for the replays. The main
+is launched (its models stay due), so the control cycle never waits for the replays. With
+``replay_wait`` (a simulation that models the loop's timing, :func:`ado_warp.sim.run_sim` with a
+latency profile) that ``after_cycle`` waits for the batch instead, after the command is out: the
+errors then reach the same cycle's selection whatever else loads the GPU, so a run is
+reproducible (the timing below, for a robot whose replays finish within a cycle). The main
 stream waits (on the device only) for the window gather and the map snapshot before its next
 history append and map update. A model whose replay cannot be captured (it raised during the
 capture) is replayed with eager launches on the second stream, where it raises again and is
@@ -123,13 +127,17 @@ class ReactiveADO:
             inactive-model period plus 8, so an inactive model's new windows fit one launch).
         replay_terrain: the map the replays read (an object with ``heights`` and ``meta``, like
             :class:`~ado_warp.terrain.TerrainMap`); default the planner's map (what the robot knows).
+        replay_wait: CUDA: the next ``after_cycle`` waits for the replays launched in this one
+            (off the control cycle's critical path) instead of taking them only once done: the
+            same drive for the same seed under any GPU load (simulation); the robot leaves it off.
 
     Raises:
         ValueError: the orchestrator's, the stack's and the replay models' names differ.
     """
 
     def __init__(self, orchestrator: Orchestrator, stack, replay_models: Sequence | Mapping, *,
-                 fixed: str | None = None, max_windows: int | None = None, replay_terrain=None):
+                 fixed: str | None = None, max_windows: int | None = None, replay_terrain=None,
+                 replay_wait: bool = False):
         models = dict(replay_models) if isinstance(replay_models, Mapping) else {m.name: m for m in replay_models}
         names = tuple(stack.model_names)
         if tuple(orchestrator.models) != names:
@@ -179,6 +187,7 @@ class ReactiveADO:
         self.replays = {name: 0 for name in names}
         self._exclude_next: list[ReplayResult] = []
         self._async = dev.is_cuda
+        self.replay_wait = bool(replay_wait)
         self._inflight: list[tuple[str, int, bool, str, tuple]] = []
         m = len(names)
         self._no_scores = np.full(m, math.nan)
@@ -342,8 +351,13 @@ class ReactiveADO:
         return ReplayResult(name, errors, active, why)
 
     def _collect(self) -> list[ReplayResult]:
-        """The results of the batch launched earlier once its event has completed (CUDA; never waits)."""
-        if not self._inflight or not self._done.is_complete:
+        """The results of the batch launched earlier once its event has completed (CUDA; waits for
+        it only with ``replay_wait``)."""
+        if not self._inflight:
+            return []
+        if self.replay_wait:
+            wp.synchronize_event(self._done)
+        elif not self._done.is_complete:
             return []
         out = []
         for name, rows, active, error, starts in self._inflight:
@@ -394,15 +408,18 @@ class ReactiveADO:
         self.launch_time = time.perf_counter() - t0 - sync
 
     def _replays_after_cycle(self, t: float) -> float:
-        """Collect, then replay the due models; returns the wall time of replays run here (CPU) [s]."""
+        """Collect, then replay the due models; returns the wall time of replays run or waited for
+        here (CPU; CUDA with ``replay_wait``) [s]."""
+        w0 = time.perf_counter()
         self.results = self._collect() if self._async else []
+        waited = time.perf_counter() - w0 if self.replay_wait else 0.0
         self._exclude_next.extend(r for r in self.results if r.excluded)
         h = self.stack.history
         if h.size < 2 or h.last_time - h.first_time < self.n_steps * self.dt - TIME_TOL:
-            return 0.0  # no window fits the history yet: nothing to replay, and no model booked as evaluated
+            return waited  # no window fits the history yet: nothing to replay, and no model booked as evaluated
         if self._async and self._inflight:
             self.deferred += 1  # the last batch is still running: its models stay due
-            return 0.0
+            return waited
         active = self.orch.active if self.fixed is None else self.fixed
         if self.fixed is not None:
             due = [self.fixed]
@@ -415,13 +432,13 @@ class ReactiveADO:
         jobs = [(name, self._new_rows(name, starts[0])) for name in due]
         jobs = [(name, rows) for name, rows in jobs if rows > 0]
         if not jobs:
-            return 0.0
+            return waited
         self.launches += 1
         for name, _ in jobs:
             self.replays[name] += 1
         if self._async:
             self._launch(jobs, active, starts)
-            return 0.0
+            return waited
         r0 = time.perf_counter()
         self.results = self._run_sync(jobs, active, starts)
         self._exclude_next.extend(r for r in self.results if r.excluded)

@@ -282,12 +282,14 @@ def run_sim(
     else:
         orch = Orchestrator(names, cfg.ado, clusters=clusters)
     replay = [make_model(n, cfg.vehicle, dt=cfg.mppi.dt, device=device) for n in names]
-    if ado == "proactive":
-        chooser = ProactiveADO(orch, stack, replay)
-    else:
-        chooser = ReactiveADO(orch, stack, replay, fixed=model if ado == "off" else None)
-    stack.chooser = chooser
     profile = None if cfg.ado.latency_profile == MEASURED else LATENCY_PROFILES[cfg.ado.latency_profile]
+    # a profile's loop runs in simulated time: the replays' errors arrive at a fixed cycle too (reproducible)
+    wait = profile is not None
+    if ado == "proactive":
+        chooser = ProactiveADO(orch, stack, replay, replay_wait=wait)
+    else:
+        chooser = ReactiveADO(orch, stack, replay, fixed=model if ado == "off" else None, replay_wait=wait)
+    stack.chooser = chooser
     if ado != "off" and profile is None:
         chooser.calibrate(state)
     latency_on = cfg.sim.latency == "on"

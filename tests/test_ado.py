@@ -265,6 +265,33 @@ def test_every_model_is_replayed_as_soon_as_a_window_fits(monkeypatch):
     assert ado.replays == {"m1": 1, "b": 1}
 
 
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="the replays run on a second stream on CUDA only")
+@pytest.mark.parametrize("wait", [False, True], ids=["query", "replay_wait"])
+def test_replay_wait_takes_a_batch_still_running_at_the_next_cycle(monkeypatch, wait):
+    """On CUDA a batch of replays is taken once its event reports completion. A batch still
+    running at the next cycle (as under another process's load on the GPU) is left for later
+    without ``replay_wait`` (its models stay due, the launch deferred), and waited for and folded
+    in at that cycle with it: the cycle its errors reach the selection does not depend on the load."""
+    monkeypatch.setitem(LATENCY_PROFILES, "test", {"m1": 1.0, "b": 5.0})
+    cfg = make_config(mppi={"samples": 32, "rate_hz": 10.0},
+                      ado={"latency_profile": "test", "window_steps": 3, "inactive_rate_hz": 3.0})
+    v, dt = cfg.vehicle, cfg.mppi.dt
+    stack = _stack(cfg, [M1(v, dt=dt), _Counting("b", v, dt)])
+    assert stack.history.device.is_cuda
+    stack.chooser = ado = ReactiveADO(Orchestrator(["m1", "b"], cfg.ado), stack, [_Counting("m1", v, dt), _Counting("b", v, dt)],
+                                      replay_wait=wait)  # fmt: skip
+    _drive(stack, 7, 0.1)  # the first window fits at t = 0.6 s: both models' replays launched then
+    assert ado.launches == 1 and len(ado._inflight) == 2
+    monkeypatch.setattr(wp.Event, "is_complete", property(lambda self: False))  # never reported done
+    stack.step(0.7, np.zeros(NX))
+    if wait:
+        assert sorted(r.model for r in ado.results) == ["b", "m1"]  # (the cycle's own launch may follow)
+        assert all(np.isfinite(r.errors).all() and len(r.errors) >= 1 for r in ado.results)
+        assert ado.deferred == 0
+    else:
+        assert ado.results == [] and len(ado._inflight) == 2 and ado.deferred == 1
+
+
 def test_calibrate_times_every_model_and_leaves_the_run_as_without_it():
     cfg = make_config(mppi={"samples": 32, "rate_hz": 10.0}, ado={"latency_profile": "measured"})
     v, dt = cfg.vehicle, cfg.mppi.dt
