@@ -157,8 +157,10 @@ def test_control_cycle_with_and_without_orchestrator(benchmark, device, scenario
 
 def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
     """Reactive and proactive ADO stacks side by side in one process, their cycles interleaved
-    (each round: one cycle of each, the order alternating, 20 ms of wall time after the last round):
-    the per-cycle cost of the proactive score on the command's latency as the difference of the
+    (each round one cycle, of the two stacks in turn, 20 ms of wall time after the last of either,
+    so each stack's replays and post-command work finish in the gap as on the robot; a round of
+    both stacks back to back charged the second the first's leftover device work, +21.4 us for
+    proactive on an H100 where the paced scenarios differ by -2.3 us): the per-cycle cost of the proactive score on the command's latency as the difference of the
     two planners' medians (the context's two launches run in the graph after the command is copied
     out; the clusters ahead come back after them) plus that of their selections, free of the
     drift between separate benchmark runs. ``extra_info``: both planners' and both selections'
@@ -169,15 +171,14 @@ def test_proactive_part_of_the_cycle_interleaved(benchmark, device):
         pytest.skip("the M2/M3 replays take a CPU second per window set: benchmarked on CUDA")
     _, r_drive, _ = _scenario(device, "ado")
     _, p_drive, _ = _scenario(device, "proactive")
-    order = [r_drive, p_drive]
+    turn = [0]
 
-    def one_round():
-        order[0]()
-        order[1]()
-        order.reverse()
+    def one_cycle():
+        (r_drive, p_drive)[turn[0] % 2]()
+        turn[0] += 1
 
-    # each round 20 ms after the last (the reactive drive's clock, whatever the order)
-    benchmark.pedantic(one_round, setup=r_drive.wait_for_period, rounds=PACED_ROUNDS, iterations=1, warmup_rounds=5)
+    # each cycle 20 ms after the last of either stack (the reactive drive's clock)
+    benchmark.pedantic(one_cycle, setup=r_drive.wait_for_period, rounds=2 * PACED_ROUNDS, iterations=1, warmup_rounds=10)
     parts = {part: {n: _median_ms([getattr(o, attr) for o in d.outputs]) for n, d in (("reactive", r_drive), ("proactive", p_drive))}
              for part, attr in PARTS.items()}  # fmt: skip
     lat, sel = parts["planner_ms"], parts["choose_ms"]
