@@ -28,10 +28,10 @@ buffers, so a rollout can be captured in a CUDA graph:
   for the block's samples with one cooperative ``wp.tile_matmul`` (``wp.tile`` of the per-thread
   features in, ``wp.untile`` of the residuals out to the scalar physics).
 * ``"fused-block"``: one kernel too, but a group of threads per sample (:func:`m2_block_kernel`;
-  ``block_threads`` per block, ``block_samples`` samples per block, by default one): each layer's
-  units are shared out over the sample's threads and handed to the next layer through
-  shared-memory tiles, so K samples fill K blocks at one sample per block (the fused kernels above
-  put 32 samples in a block: 63 blocks at K = 2000 on a 132-SM H100). ``auto`` picks it on CUDA.
+  ``block_threads`` per block, ``block_samples`` samples per block, by default 64 and 4): each
+  layer's units are shared out over the sample's threads and handed to the next layer through
+  shared-memory tiles, so K samples fill K / 4 blocks (the fused kernels above put 32 samples in a
+  block, one thread each: 63 blocks at K = 2000 on a 132-SM H100). ``auto`` picks it on CUDA.
 * ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
   each parallel over K x n_out threads; the generic layer-by-layer path.
@@ -45,7 +45,9 @@ on 2026-12-21 (after the fourth session's planner changes), fused-block 0.543 ms
 scalar kernel, 1.5x fused-tile) and the CPU fused-scalar (a CPU block is one thread, so the tile
 and block variants have nothing to share; the fused kernel is twice as fast as the layered one
 without a graph: counterfactual replay). With cuBLASDx (:data:`ado_warp.kernels.nn.MATHDX_GEMM`) fused-tile
-took 0.99 ms on an H200 after 130-160 s of LTO compile per kernel, so it stays off.
+took 0.99 ms on an H200 after 130-160 s of LTO compile per kernel, so it stays off. On an H100
+on 2026-12-22, fused-block at four samples per block (:data:`BLOCK_SAMPLES`) 0.308 ms against
+0.604 ms at one, fused-tile 0.803 ms.
 """
 
 import functools
@@ -322,10 +324,15 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
 
 BLOCK_THREADS = 64
 """Threads per block of the block rollout (:func:`m2_block_kernel`) on CUDA."""
-BLOCK_SAMPLES = 1
-"""Samples per block of the block rollout on CUDA (each gets ``BLOCK_THREADS // BLOCK_SAMPLES``
+BLOCK_SAMPLES = 4
+"""Samples per block of the block rollout on CUDA (each gets ``BLOCK_THREADS // BLOCK_SAMPLES`` = 16
 threads): several samples per warp run their per-step physics side by side instead of every
-thread of a block repeating one sample's."""
+thread of a block repeating one sample's. The kernel needs ~141-149 registers a thread, so an
+SM holds 6 blocks of 64 threads: at one sample per block K = 2000 samples run in three waves of
+792 on a 132-SM H100, at four in one (3,168 at once). Measured there (fifteenth session,
+BENCHMARKS.md): 308 us a rollout against 604 us at 64 x 1; 32 x 2 (also 16 threads a sample, one
+wave) 308 us, 32 x 4 and 64 x 8 (8 threads) 425-428 us, 32 x 8 834 us. On a smaller GPU (Orin) no
+shape fits one wave and 16 threads a sample leave fewer of them idle in the 5-output layer."""
 
 
 @functools.cache

@@ -262,8 +262,12 @@ def m3_integrate_kernel(
 
 FUSED_BLOCK = 64
 """Threads per block of the fused rollout (:func:`m3_fused_kernel`) on CUDA."""
-FUSED_SAMPLES = 1
-"""Samples per block of the fused rollout on CUDA (each gets ``FUSED_BLOCK // FUSED_SAMPLES`` threads)."""
+FUSED_SAMPLES = 4
+"""Samples per block of the fused rollout on CUDA (each gets ``FUSED_BLOCK // FUSED_SAMPLES`` = 16
+threads). At ~167 registers a thread an SM holds 6 blocks of 64: K = 2000 samples fit a 132-SM
+H100 in one wave at four samples per block (three at one). Measured there (fifteenth session,
+BENCHMARKS.md): 1181 us a rollout against 1452 us at 64 x 1; 32 x 1 1390, 64 x 2 1413,
+128 x 4 1462, 128 x 1 1976 us."""
 DENSE_LAYERS = ("encoder.fc", "head.fc0", "head.fc1", "head.fc2")
 """The dense layers, in order (the fused rollout takes their weights transposed)."""
 
