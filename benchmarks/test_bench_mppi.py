@@ -116,23 +116,21 @@ def test_cycle_launch_floor(benchmark, device):
     benchmark(step)
 
 
-STEP_CRITICS_MIN_BLOCKS = (12, 16, 21)
-"""Resident blocks per SM asked of the step critics' register allocation (``__launch_bounds__``)
-in :func:`test_critic_kernel`: at 207 registers a thread (sm_90, Warp 1.19's NVRTC) 9 one-warp
-blocks fit an SM, 1,188 on a 132-SM H100, so K = 2000 samples run in two waves; 16 (128
-registers) fit them in one, at the price of spills."""
+STEP_CRITICS_MIN_BLOCKS = (0, 12, 21)
+"""Other launch bounds for the step critics in :func:`test_critic_kernel` (``step-critics-lbN``:
+N resident blocks per SM asked of the compiler, 0 none) beside the planner's
+(:data:`ado_warp.kernels.mppi.CRITIC_MIN_BLOCKS`, ``step-critics``)."""
 
 
-@pytest.mark.parametrize("impl", ["empty", "warp", "thread", "step-critics"]
+@pytest.mark.parametrize("impl", ["empty", "warp", "step-critics"]
                          + [f"step-critics-lb{n}" for n in STEP_CRITICS_MIN_BLOCKS])
 def test_critic_kernel(benchmark, device, impl):
     """One critics kernel alone, as a graph of one node, on one planner cycle's rollouts (K = 2000,
-    H = 30, M1, the cycle's path window): the path critic's block version (one warp per sample, a
-    block reduction per step) and its one-thread-per-sample candidate (unrolled window, no
-    reduction), which give the same outputs bit for bit (checked here too), and the step critics
-    (one warp per sample, a thread per step), also compiled with launch bounds that ask for n
-    resident blocks per SM (``step-critics-lbN``: fewer registers, more samples at once; the same
-    outputs bit for bit, checked); "empty" is a kernel of the same grid that does nothing (the
+    H = 30, M1, the cycle's path window): the path critic (one warp per sample, a block reduction
+    per step; a one-thread-per-sample version took 57.0 us against its 32.6 on an H100 and was
+    dropped) and the step critics (one warp per sample, a thread per step), also compiled with
+    other launch bounds (``step-critics-lbN``: N resident blocks per SM asked for, fewer registers,
+    more samples at once; the same outputs bit for bit, checked); "empty" is a kernel of the same grid that does nothing (the
     graph's launch and wait alone). Beside the cycle's breakdown, whose kernel times come from
     uncaptured launches. Each kernel's registers, spills and resident blocks go into the extra
     info."""
@@ -155,8 +153,6 @@ def test_critic_kernel(benchmark, device, impl):
             wp.launch_tiled(mk.path_critic_kernel, dim=K_FULL, inputs=args, outputs=o[:3], block_dim=mk.PATH_BLOCK, device=device)
         elif which == "empty":
             wp.launch(_touch_kernel, dim=K_FULL * mk.PATH_BLOCK, inputs=[o[2].flatten()], block_dim=mk.PATH_BLOCK, device=device)
-        elif which == "thread":
-            wp.launch(mk.path_critic_thread_kernel, dim=K_FULL, inputs=args, outputs=o[:3], device=device)
         else:
             kernel = bounded if which == impl and bounded is not None else mk.step_critics_kernel
             wp.launch_tiled(kernel, dim=K_FULL,
@@ -165,20 +161,16 @@ def test_critic_kernel(benchmark, device, impl):
                             block_dim=mk.CRITIC_BLOCK, device=device)
 
     bounded = None
-    if impl.startswith("step-critics-lb"):  # the same function, compiled with launch bounds
-        bounds = (mk.CRITIC_BLOCK, int(impl.rsplit("lb", 1)[1]))
-        bounded = wp.kernel(module="unique", enable_backward=False, launch_bounds=bounds)(mk.step_critics_kernel.func)
+    if impl.startswith("step-critics-lb"):  # the same function, compiled with other launch bounds
+        n = int(impl.rsplit("lb", 1)[1])
+        opts = {"launch_bounds": (mk.CRITIC_BLOCK, n)} if n else {}
+        bounded = wp.kernel(module="unique", enable_backward=False, **opts)(mk.step_critics_kernel.func)
 
     def outputs_with_cost():
         return [*outputs(), wp.zeros_like(p.cost)]
 
     ref, out = outputs_with_cost(), outputs_with_cost()
-    if impl in ("warp", "thread"):
-        launch(ref, "warp")
-        res = launch_resources(lambda: launch(out, impl), device)
-        for a, b in zip(out, ref):
-            np.testing.assert_array_equal(a.numpy(), b.numpy())
-    elif impl.startswith("step-critics"):
+    if impl.startswith("step-critics"):
         launch(ref, "warp")  # the path columns the step critics add in
         launch(out, "warp")
         launch(ref, "step-critics")

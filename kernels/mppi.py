@@ -359,75 +359,19 @@ def path_critic_kernel(
         critic_out[k, C_PROGRESS] = cp.w_progress * remaining
 
 
-PATH_WIDTH = wp.constant(2 * PATH_SEARCH + 1)
-"""Segments of a step's search window after the first step (the window's loop is unrolled)."""
-
-
-@wp.kernel(module="unique", enable_backward=False)
-def path_critic_thread_kernel(
-    # Params:
-    cp: CriticParams,
-    # In:
-    path: wp.array(dtype=wp.vec3),
-    path_length: wp.array(dtype=wp.float32),
-    states: wp.array3d(dtype=wp.float32),
-    # Out:
-    remaining_out: wp.array2d(dtype=wp.float32),
-    counted_out: wp.array(dtype=wp.int32),
-    critic_out: wp.array2d(dtype=wp.float32),
-):
-    """:func:`path_critic_kernel` as one thread per sample (launch: ``wp.launch(dim=K)``), bit for
-    bit: the first step searches the whole path window, every later step its window of
-    :data:`PATH_WIDTH` segments as one unrolled loop (the candidates' loads and arithmetic are
-    independent, so they overlap; the picks run in segment order, keeping the first minimum), with
-    the next step's position loaded meanwhile. The dependent chain per step is one window's
-    search and no block reduction; a candidate timed against the block version on CUDA.
-    """
-    k = wp.tid()
-    horizon = states.shape[1]
-    n_seg = path.shape[0] - 1
-    total = path_length[0]
-    c_path = float(0.0)
-    seg = int(0)
-    remaining = total
-    counted = horizon
-    nx = states[k, 0, X]
-    ny = states[k, 0, Y]
-    for t in range(horizon):
-        p = wp.vec2(nx, ny)
-        if t + 1 < horizon:  # the next step's position, loaded while this step's search runs
-            nx = states[k, t + 1, X]
-            ny = states[k, t + 1, Y]
-        near = wp.vec3(1.0e30, 0.0, 0.0)  # no segment nearer: (1e30, 0, the window's first)
-        if t == 0:
-            for i in range(n_seg):
-                near = nearer(near, segment_candidate(path, i, p))
-        else:
-            first = wp.max(seg - PATH_SEARCH, 0)
-            near = wp.vec3(1.0e30, 0.0, float(first))
-            for j in range(PATH_WIDTH):
-                i = seg - PATH_SEARCH + j
-                if i >= 0 and i < n_seg:
-                    near = nearer(near, segment_candidate(path, i, p))
-        seg = int(near[2])
-        remaining = total - near[1]
-        remaining_out[k, t] = remaining
-        if t < counted:
-            c_path += cp.w_path * near[0]
-            if remaining <= cp.goal_radius:
-                counted = t + 1
-    counted_out[k] = counted
-    critic_out[k, C_PATH] = c_path
-    critic_out[k, C_PROGRESS] = cp.w_progress * remaining
-
-
 CRITIC_BLOCK = 32
 """Threads per sample of :func:`step_critics_kernel` on CUDA (one warp; a horizon longer than the
 block gives each thread a run of consecutive steps). The kernel is a module of its own, so this
 block size does not compile the rest of this module a second time."""
+CRITIC_MIN_BLOCKS = 16
+"""Resident blocks per SM the step critics' launch bounds ask the compiler for: it then keeps to
+128 registers a thread (sm_90; 207 unbounded, 8 one-warp blocks an SM, so K = 2000 samples ran
+in two waves on a 132-SM H100) and spills 280 bytes to local memory. Measured on an H100
+(fifteenth session, the kernel alone as a graph): 26.3 us against 32.1 unbounded; asking for 12
+or 21 blocks gave 33.5 and 45.3 us."""
 
 
-@wp.kernel(module="unique", enable_backward=False)
+@wp.kernel(module="unique", enable_backward=False, launch_bounds=(CRITIC_BLOCK, CRITIC_MIN_BLOCKS))
 def step_critics_kernel(
     # Params:
     cp: CriticParams,

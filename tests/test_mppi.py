@@ -338,10 +338,9 @@ def _sequential_path_critic_kernel(cp: mk.CriticParams, path: wp.array(dtype=wp.
     critic_out[k, mk.C_PROGRESS] = cp.w_progress * remaining
 
 
-@pytest.mark.parametrize("block_dim", [mk.PATH_BLOCK, 5, 1, "thread"])
+@pytest.mark.parametrize("block_dim", [mk.PATH_BLOCK, 5, 1])
 def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
     """The path critic shares each step's search out over a block and reduces: at any block width
-    (and as one thread per sample with each window's loop unrolled, ``path_critic_thread_kernel``)
     it picks the segment a search in segment order picks, ties included (a point nearest to a path
     vertex is as near to both segments that meet there, and the lower one must win, or the next
     step's window moves), so remaining length, counted steps and costs are bit for bit those of
@@ -367,8 +366,6 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
                  wp.zeros((K, mk.N_CRITICS), dtype=wp.float32, device=device)]
             if seq:
                 wp.launch(_sequential_path_critic_kernel, dim=K, inputs=args, outputs=o, device=device)
-            elif block_dim == "thread":  # the one-thread-per-sample candidate (unrolled window)
-                wp.launch(mk.path_critic_thread_kernel, dim=K, inputs=args, outputs=o, device=device)
             else:
                 wp.launch_tiled(mk.path_critic_kernel, dim=K, inputs=args, outputs=o, block_dim=block_dim, device=device)
             outs.append([a.numpy() for a in o])
