@@ -43,7 +43,9 @@ def test_mppi_cycle(benchmark, device, name):
         benchmark(lambda: planner.step(x0))
 
 
-CYCLE_BLOCK_CASES = [("m2", 32, 4), ("m2", 64, 8), ("m3", 64, 4), ("m3", 128, 4)]
+CYCLE_BLOCK_CASES = [("m2", 64, 1), ("m2", 32, 2), ("m3", 64, 1), ("m3", 32, 1)]
+"""Whole cycles at other block shapes than the default (64 x 4): the old default (64 x 1) and the
+runner-up of the rollout sweep."""
 
 
 @pytest.mark.parametrize(("name", "threads", "samples"), CYCLE_BLOCK_CASES,
