@@ -166,6 +166,11 @@ def kernel_resources(kernel, device, block_dim: int | None = None) -> KernelReso
                            occupancy=int(blocks.value) * warps / (per_sm.value // 32), **attrs)  # fmt: skip
 
 
+def _kernel_name(kernel) -> str:
+    """A kernel's Warp key, a factory's inner kernel as ``factory.inner``."""
+    return kernel.key.replace("__locals__", ".")
+
+
 def launch_resources(fn, device) -> dict[str, KernelResources]:
     """Run ``fn()`` (launches on CUDA ``device``, not captured) with its ``wp.launch`` /
     ``wp.launch_tiled`` calls recorded, and return the :class:`KernelResources` of each kernel it
@@ -183,7 +188,7 @@ def launch_resources(fn, device) -> dict[str, KernelResources]:
         fn()
     out = {}
     for ln in rec.launches:
-        key = ln.kernel.key.replace("__locals__", ".")
+        key = _kernel_name(ln.kernel)
         if key not in out:
             out[key] = kernel_resources(ln.kernel, device, ln.block_dim)
     return out
@@ -471,7 +476,7 @@ def _kernel_rows(per_repeat: list[list[_Launch]], device_s: list[list[float]] | 
                 g["dev"][r] += device_s[r][i]
     rows, seen, error = [], {}, None
     for g in groups.values():
-        key = g["kernel"].key.replace("__locals__", ".")
+        key = _kernel_name(g["kernel"])
         n = seen[key] = seen.get(key, 0) + 1
         dims = set(g["dims"])
         host = Timing.of(g["host"])
