@@ -30,7 +30,7 @@ launches keep every stage parallel over K x (outputs) threads, where a fused per
 would serialise 22k MAC and 225 lookups per thread. Layers run on the scalar or the tile path of
 :mod:`ado_warp.kernels.nn` per ``impl`` (see :data:`AUTO_IMPL`). ``impl="fused"`` runs the whole
 rollout as one launch instead (:func:`m3_fused_kernel`): a group of threads per sample
-(``block_threads`` per block, ``block_samples`` samples per block, by default one) shares out
+(``block_threads`` per block, ``block_samples`` samples per block, by default 64 and 4) shares out
 each stage of a step (patch cells, conv outputs, dense outputs) through shared-memory tiles, so the
 work stays parallel within a sample without the 8 H launches.
 """
