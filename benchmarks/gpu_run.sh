@@ -8,7 +8,8 @@
 # benchmark (proactive part's share of the M1 cycle), the semantic pipeline per frame and per cycle,
 # the learned models' rollouts at other block shapes,
 # each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations,
-# and M1's at K = 250, H = 10, where the sweep's cycle stops shrinking),
+# and M1's at K = 250, H = 10, where the sweep's cycle stops shrinking), Nsight Compute's view of
+# the rollouts and the planner's kernels where the machine has ncu (stages ncu_m1, ncu_m2, ncu_m3),
 # the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra), then with time left
 # the scaling sweep, the start-up times and the 100,000-cycle soak per model. Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
@@ -54,6 +55,20 @@ bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
 bench blocks 110 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k "cuda and block_shape"
 stage profile 60 python3 scripts/profile_cycle.py --model all --device cuda:0 --out "$OUT/profile"
 stage profile_floor 30 python3 scripts/profile_cycle.py --model m1 --samples 250 --horizon 10 --device cuda:0 --out "$OUT/profile-floor"
+# Nsight Compute on one launch of each model's rollout and of the planner's critics and weights
+# (where the machine has ncu and lets it read the counters): stall reasons, occupancy, throughput
+ncu_stage() {  # ncu_stage NAME MODEL KERNEL_REGEX COUNT
+  stage "$1" 45 ncu --kernel-name "regex:$3" --launch-skip 2 --launch-count "$4" --section SpeedOfLight \
+    --section Occupancy --section LaunchStats --section WarpStateStats --section SchedulerStats --csv --page details \
+    python3 scripts/profile_cycle.py --model "$2" --repeats 1 --device cuda:0 --out "$OUT/profile-ncu"
+}
+if command -v ncu > /dev/null; then
+  ncu_stage ncu_m2 m2 m2_rollout_block 1
+  ncu_stage ncu_m3 m3 m3_rollout 1
+  ncu_stage ncu_m1 m1 "m1_rollout|path_critic|step_critics|softmax_weights|update_nominal|sample_controls" 6
+else
+  echo "ncu skipped: not on this machine" >> "$OUT/log.txt"
+fi
 stage profile_alt 50 python3 scripts/profile_cycle.py --model m2,m3 --impl m2=fused-tile --impl m3=tile --device cuda:0 --out "$OUT/profile"
 bench models 100 benchmarks/test_bench_models.py benchmarks/test_bench_mppi.py -k "cuda and not block_shape"
 bench pytorch_mppi 120 benchmarks/test_bench_pytorch_mppi.py -k cuda
