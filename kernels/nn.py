@@ -307,9 +307,8 @@ def conv2d_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
     _check_sizes(c_in=c_in, h_in=h_in, w_in=w_in, c_out=c_out, kernel=kernel, stride=stride)
     if padding < 0:
         raise ValueError(f"padding = {padding}: must be >= 0")
-    h_out = conv_out_size(h_in, kernel, stride, padding)
-    w_out = conv_out_size(w_in, kernel, stride, padding)
     fn = activation(act)
+    output = conv2d_output(c_in, h_in, w_in, c_out, kernel, stride, padding)
 
     @wp.kernel(module="unique", **_KERNEL_OPTS)
     def conv2d(
@@ -321,6 +320,23 @@ def conv2d_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
         y_out: wp.array2d(dtype=wp.float32),
     ):
         k, o = wp.tid()
+        y_out[k, o] = wp.static(fn)(wp.static(output)(x[k], 0, w, b, o))
+
+    return conv2d
+
+
+@functools.cache
+def conv2d_output(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stride: int, padding: int):
+    """One output of a 2D convolution (cross-correlation, as torch, before the activation) as a
+    ``@wp.func``: ``func(x, x0, w (c_out, c_in, k, k), b (c_out,), o)`` for output o (channel-major,
+    c_out h_out w_out) of the input read from ``x`` (an array or a shared tile) at ``x0``, channel
+    after channel, row after row (the order every conv path here sums in); terms in the zero
+    padding are skipped (no bounds checks at all without padding)."""
+    h_out = conv_out_size(h_in, kernel, stride, padding)
+    w_out = conv_out_size(w_in, kernel, stride, padding)
+
+    @wp.func(name=f"conv2d_out_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}_{padding}", module="unique")
+    def output(x: Any, x0: int, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), o: int) -> float:
         co = o // wp.static(h_out * w_out)
         oy = (o // wp.static(w_out)) % wp.static(h_out)
         ox = o % wp.static(w_out)
@@ -328,14 +344,16 @@ def conv2d_kernel(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
         for ci in range(wp.static(c_in)):
             for ky in range(wp.static(kernel)):
                 iy = oy * wp.static(stride) - wp.static(padding) + ky
-                if iy >= 0 and iy < wp.static(h_in):
-                    for kx in range(wp.static(kernel)):
-                        ix = ox * wp.static(stride) - wp.static(padding) + kx
-                        if ix >= 0 and ix < wp.static(w_in):
-                            acc += w[co, ci, ky, kx] * x[k, (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
-        y_out[k, o] = wp.static(fn)(acc)
+                for kx in range(wp.static(kernel)):
+                    ix = ox * wp.static(stride) - wp.static(padding) + kx
+                    inside = True
+                    if wp.static(padding > 0):
+                        inside = iy >= 0 and iy < wp.static(h_in) and ix >= 0 and ix < wp.static(w_in)
+                    if inside:
+                        acc += w[co, ci, ky, kx] * x[x0 + (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
+        return acc
 
-    return conv2d
+    return output
 
 
 @functools.cache
@@ -350,21 +368,7 @@ def conv2d_shared(c_in: int, h_in: int, w_in: int, c_out: int, kernel: int, stri
     h_out = conv_out_size(h_in, kernel, stride, 0)
     w_out = conv_out_size(w_in, kernel, stride, 0)
     n_out = c_out * h_out * w_out
-
-    @wp.func(name=f"conv2d_shared_out_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}", module="unique")
-    def output(x: Any, x0: int, w: wp.array4d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), o: int) -> float:
-        co = o // wp.static(h_out * w_out)
-        oy = (o // wp.static(w_out)) % wp.static(h_out)
-        ox = o % wp.static(w_out)
-        acc = b[co]
-        for ci in range(wp.static(c_in)):
-            for ky in range(wp.static(kernel)):
-                for kx in range(wp.static(kernel)):
-                    iy = oy * wp.static(stride) + ky
-                    ix = ox * wp.static(stride) + kx
-                    acc += w[co, ci, ky, kx] * x[x0 + (ci * wp.static(h_in) + iy) * wp.static(w_in) + ix]
-        return acc
-
+    output = conv2d_output(c_in, h_in, w_in, c_out, kernel, stride, 0)
     return _shared_rounds(f"conv2d_shared_{c_in}_{h_in}_{w_in}_{c_out}_{kernel}_{stride}_{act}", n_out, act, output)
 
 
