@@ -147,8 +147,8 @@ def test_critic_kernel(benchmark, device, impl):
     p = planner
     args = [p.critics, p.path, p.path_length, p.states]
 
-    def outputs():
-        return [wp.zeros_like(p._remaining), wp.zeros_like(p._counted), wp.zeros_like(p.critic)]
+    def outputs():  # (remaining, counted, critics, cost)
+        return [wp.zeros_like(p._remaining), wp.zeros_like(p._counted), wp.zeros_like(p.critic), wp.zeros_like(p.cost)]
 
     def launch(o, which):
         if which == "warp":
@@ -168,10 +168,7 @@ def test_critic_kernel(benchmark, device, impl):
         opts = {"launch_bounds": (mk.CRITIC_BLOCK, n)} if n else {}
         bounded = wp.kernel(module="unique", enable_backward=False, **opts)(mk.step_critics_kernel.func)
 
-    def outputs_with_cost():
-        return [*outputs(), wp.zeros_like(p.cost)]
-
-    ref, out = outputs_with_cost(), outputs_with_cost()
+    ref, out = outputs(), outputs()
     if impl.startswith("step-critics"):
         launch(ref, "warp")  # the path columns the step critics add in
         launch(out, "warp")
