@@ -65,7 +65,7 @@ def test_mppi_cycle_block_shape(benchmark, device, name, threads, samples):
     benchmark(lambda: planner.step(x0))
 
 
-@wp.kernel
+@wp.kernel(module="unique", enable_backward=False)
 def _touch_kernel(a: wp.array(dtype=wp.float32)):
     if wp.tid() == 0:
         a[0] = a[0] + 1.0

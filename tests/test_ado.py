@@ -329,7 +329,7 @@ class _Shifted:
         wp.launch(_shift_x, dim=out.shape[:2], inputs=[out, 3.0], device=out.device)  # capturable (CUDA graph)
 
 
-@wp.kernel
+@wp.kernel(module="unique", enable_backward=False)
 def _shift_x(out: wp.array3d(dtype=wp.float32), dx: float):
     k, j = wp.tid()
     out[k, j, X] = out[k, j, X] + dx

@@ -132,7 +132,7 @@ def test_grid_terrain_lookup_equals_the_course_grid(small_data):
     np.testing.assert_allclose(m.origin, origin)
     pts = np.random.default_rng(0).uniform(-0.5, 5.5, (64, 2))
 
-    @wp.kernel
+    @wp.kernel(module="unique", enable_backward=False)
     def lookup(heights: wp.array2d(dtype=wp.float32), meta: wp.array(dtype=MapMeta), p: wp.array(dtype=wp.vec2), out: wp.array(dtype=float)):
         i = wp.tid()
         out[i] = height_bilinear(heights, meta[0], p[i][0], p[i][1], 0.0)[0]

@@ -80,7 +80,7 @@ def test_conv2d_matches_torch(device, rng, tile, c_in, hw, c_out, kernel, stride
 def test_dense_vec_func_matches_torch(device, rng):
     layer, vin, _ = nn.dense_vec(6, 4, "elu")
 
-    @wp.kernel
+    @wp.kernel(module="unique", enable_backward=False)
     def apply(x: wp.array2d(dtype=wp.float32), w: wp.array2d(dtype=wp.float32), b: wp.array1d(dtype=wp.float32), y_out: wp.array2d(dtype=wp.float32)):
         i = wp.tid()
         v = vin()
@@ -106,7 +106,7 @@ _CONV1 = nn.conv2d_shared(8, 7, 7, 16, 3, 2, "elu")
 _DENSE = nn.dense_shared(144, 16, "none")
 
 
-@wp.kernel
+@wp.kernel(module="unique", enable_backward=False)
 def _shared_chain(x: wp.array2d(dtype=wp.float32), w0: wp.uint64, b0: wp.uint64, w1: wp.uint64, b1: wp.uint64, w2t: wp.uint64,
                   b2: wp.uint64, y_out: wp.array2d(dtype=wp.float32)):
     k, lane = wp.tid()

@@ -40,7 +40,7 @@ def _bicycle(state: np.ndarray, command: np.ndarray, dt: float, wheelbase: float
     return s
 
 
-@wp.kernel
+@wp.kernel(module="unique", enable_backward=False)
 def _count(counter: wp.array(dtype=wp.int32)):
     counter[0] = counter[0] + 1
 
