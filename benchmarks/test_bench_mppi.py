@@ -184,3 +184,65 @@ def test_critic_kernel(benchmark, device, impl):
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True, registers=r.registers,
                                 local_bytes=r.local_bytes, blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)
     benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
+
+
+REDUCE_CASES = [f"softmax-{n}" for n in (256, 512, 1024)] + [f"softmax-bisect-{n}" for n in (256, 1024)] \
+    + [f"update-{n}" for n in (256, 512, 1024)]
+"""The cycle's two reduction kernels at block sizes other than the planner's
+(:data:`ado_warp.kernels.mppi.REDUCE_BLOCK`): ``softmax-N`` the importance weights with the
+temperature kept (the ESS in its band, the usual cycle), ``softmax-bisect-N`` with the temperature
+re-solved on every launch (a band no ESS is in), ``update-N`` the weighted control average."""
+
+
+@pytest.mark.parametrize("impl", REDUCE_CASES)
+def test_reduce_kernel(benchmark, device, impl):
+    """One reduction kernel of the cycle alone, as a graph of one node, on one M1 cycle's costs, weights and
+    controls (K = 2000, H = 30), at a block of N threads (a thread sums K / N samples, then one tile
+    reduction per pass). The outputs agree with the planner's block size within float32 summation
+    order (checked). 1024-thread blocks are compiled with launch bounds (at most 64 registers a
+    thread), others as the planner compiles them."""
+    if device == "cpu":
+        pytest.skip("the block size of a CUDA launch")
+    from ado_warp.kernels import mppi as mk
+    from ado_warp.planner import weight_params
+
+    cfg, terrain, _, x0 = make_scene(device)
+    p = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
+    p.set_path([[0.0, 0.0], [6.0, 0.5]])
+    p.step(x0)
+    p.step(x0)
+    kind, block = impl.rsplit("-", 1)
+    block = int(block)
+    base = mk.update_nominal_kernel if kind == "update" else mk.softmax_weights_kernel
+    kernel = base
+    if block > 512:  # 120 registers x 1024 threads would not fit an SM's 64 K
+        kernel = wp.kernel(module="unique", enable_backward=False, launch_bounds=(block, 1))(base.func)
+    params = p.weighting
+    if kind == "softmax-bisect":
+        params = weight_params(cfg.mppi, p.K)
+        params.ess_min = params.ess_max = 1.0  # no cost spread has ESS 1 exactly: bisection every launch
+    temp0 = p.temperature.numpy()
+
+    def outputs():
+        if kind == "update":
+            return [wp.zeros_like(p.nominal), wp.zeros_like(p.command), wp.zeros_like(p.critic_mean), wp.clone(p.seed)]
+        return [wp.array(temp0, dtype=wp.float32, device=device), wp.zeros_like(p.weights), wp.zeros_like(p.stats)]
+
+    def launch(k, n, o):
+        if kind == "update":
+            wp.launch_tiled(k, dim=p.H + mk.N_CRITICS, inputs=[p.shift, p.weights, p.controls, p.critic], outputs=o,
+                            block_dim=n, device=device)
+        else:
+            wp.launch_tiled(k, dim=1, inputs=[params, p.cost], outputs=o, block_dim=n, device=device)
+
+    ref, out = outputs(), outputs()
+    launch(base, mk.REDUCE_BLOCK, ref)
+    res = launch_resources(lambda: launch(kernel, block, out), device)
+    for a, b in zip(out, ref):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-7)
+    with wp.ScopedCapture(device=device) as cap:
+        launch(kernel, block, out)
+    (r,) = res.values()
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True, registers=r.registers,
+                                local_bytes=r.local_bytes, blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)
+    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
