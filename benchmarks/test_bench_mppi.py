@@ -91,7 +91,7 @@ def test_cycle_launch_floor(benchmark, device):
     out = wp.zeros(NU + 4 + mk.N_CRITICS, dtype=wp.float32, device=d)
     out_h = wp.zeros(out.shape, dtype=wp.float32, device="cpu", pinned=True)
     done = wp.Event(d)
-    grids = [(2 * K, 256), (K * bk.M1_BLOCK, bk.M1_BLOCK), (K * mk.PATH_BLOCK, mk.PATH_BLOCK),
+    grids = [(2 * K, 256), (K * bk.M1_BLOCK, bk.M1_BLOCK), (K * mk.PATH_LANES, mk.PATH_BLOCK),
              (K * mk.CRITIC_BLOCK, mk.CRITIC_BLOCK), (mk.REDUCE_BLOCK, mk.REDUCE_BLOCK),
              ((H + mk.N_CRITICS) * mk.REDUCE_BLOCK, mk.REDUCE_BLOCK)]  # sampling .. update
 
@@ -128,7 +128,7 @@ N resident blocks per SM asked of the compiler, 0 none) beside the planner's
                          + [f"step-critics-lb{n}" for n in STEP_CRITICS_MIN_BLOCKS])
 def test_critic_kernel(benchmark, device, impl):
     """One critics kernel alone, as a graph of one node, on one planner cycle's rollouts (K = 2000,
-    H = 30, M1, the cycle's path window): the path critic (one warp per sample, a register-shuffle
+    H = 30, M1, the cycle's path window): the path critic (two samples a warp, a register-shuffle
     reduction per step; a one-thread-per-sample version took 57.0 us against its 32.6 on an H100 and was
     dropped) and the step critics (one warp per sample, a thread per step), also compiled with
     other launch bounds (``step-critics-lbN``: N resident blocks per SM asked for, fewer registers,
@@ -152,9 +152,9 @@ def test_critic_kernel(benchmark, device, impl):
 
     def launch(o, which):
         if which == "warp":
-            wp.launch_tiled(mk.path_critic_kernel, dim=K_FULL, inputs=args, outputs=o[:3], block_dim=mk.PATH_BLOCK, device=device)
+            mk.launch_path_critic(*args, *o[:3], device=device)
         elif which == "empty":
-            wp.launch(_touch_kernel, dim=K_FULL * mk.PATH_BLOCK, inputs=[o[2].flatten()], block_dim=mk.PATH_BLOCK, device=device)
+            wp.launch(_touch_kernel, dim=K_FULL * mk.PATH_LANES, inputs=[o[2].flatten()], block_dim=mk.PATH_BLOCK, device=device)
         else:
             kernel = bounded if which == impl and bounded is not None else mk.step_critics_kernel
             wp.launch_tiled(kernel, dim=K_FULL,

@@ -145,8 +145,10 @@ def sample_controls_kernel(
         # this run's recurrence from zero: eps_end = A eps_in + B
         big_a = float(1.0)
         big_b = float(0.0)
+        n_last = float(0.0)
         for t in range(run[0], run[1]):
             n = noise_draw(s, k, c, t, horizon, sigma)
+            n_last = n
             if t == 0:
                 big_a = 0.0
                 big_b = n
@@ -157,12 +159,18 @@ def sample_controls_kernel(
         wp.tile_scatter_masked(ends, 2 * lane + 1, big_b, active)
         if active:
             eps = float(0.0)
-            for j in range(g * lpc, lane):  # the runs before this one, in step order
-                eps = ends[2 * j] * eps + ends[2 * j + 1]
+            # the runs before this one, in step order: a loop of constant length with the runs
+            # after this one masked out, so the shared loads need not wait on the fold
+            for jr in range(wp.static(SAMPLE_BLOCK // 2)):
+                j = g * lpc + jr
+                if j < lane:
+                    eps = wp.tile_extract(ends, 2 * j) * eps + wp.tile_extract(ends, 2 * j + 1)
             lo = params.u_min[c]
             hi = params.u_max[c]
             for t in range(run[0], run[1]):
-                n = noise_draw(s, k, c, t, horizon, sigma)
+                n = n_last  # a one-step run (H <= lpc, the planner's case) draws once
+                if run[1] - run[0] > 1:
+                    n = noise_draw(s, k, c, t, horizon, sigma)
                 if t == 0:
                     eps = n
                 else:
@@ -205,9 +213,11 @@ def nearer(a: wp.vec3, b: wp.vec3) -> wp.vec3:
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    if (lanes == 32) {
+    if (lanes == 32 || lanes == 16) {
         wp::vec3 b = best;
+        #pragma unroll
         for (int off = 16; off > 0; off >>= 1) {
+            if (off >= lanes) continue;  // (uniform) the first round only in a 32-thread group
             const float d = __shfl_xor_sync(0xffffffffu, b[0], off);
             const float s = __shfl_xor_sync(0xffffffffu, b[1], off);
             const float i = __shfl_xor_sync(0xffffffffu, b[2], off);
@@ -220,14 +230,14 @@ def nearer(a: wp.vec3, b: wp.vec3) -> wp.vec3:
     return best;
 """)
 def warp_nearest(best: wp.vec3, lanes: int) -> wp.vec3:
-    """:func:`nearer` over the 32 threads of a one-warp block, returned to every thread: a butterfly
-    of register shuffles (``__shfl_xor_sync``), no shared memory and no barrier. ``lanes`` is the
-    block's size; call it with every thread of the warp, ``lanes == 32`` and on CUDA only
-    (:func:`on_cuda`; any other ``lanes``, and the CPU, return ``best`` unchanged). The snippet
-    repeats :func:`nearer`'s comparison (a native snippet cannot call a Warp function); the path
-    critic's bit-for-bit test against a sequential search holds it to it on CUDA. The pick is the
-    first minimum whatever the order of the pairings, because :func:`nearer` is a total order over
-    the non-NaN partials it meets."""
+    """:func:`nearer` over each aligned group of ``lanes`` threads of a warp (16 or 32), returned to
+    every thread of the group: a butterfly of register shuffles (``__shfl_xor_sync``; an offset
+    below the group's width never leaves it), no shared memory and no barrier. Call it with every
+    thread of the warp and on CUDA only (:func:`on_cuda`; any other ``lanes``, and the CPU, return
+    ``best`` unchanged). The snippet repeats :func:`nearer`'s comparison (a native snippet cannot
+    call a Warp function); the path critic's bit-for-bit test against a sequential search holds it
+    to it on CUDA. The pick is the first minimum whatever the order of the pairings, because
+    :func:`nearer` is a total order over the non-NaN partials it meets."""
     ...
 
 
@@ -318,14 +328,34 @@ def track_end_height(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, ax: f
 
 
 PATH_BLOCK = 32
-"""Threads per sample of :func:`path_critic_kernel` on CUDA (one warp): each step's search window
-(2 PATH_SEARCH + 1 segments, the whole path window at the first step) is shared out over them."""
+"""Threads of a block of :func:`path_critic_kernel` on CUDA (one warp)."""
+PATH_LANES = 16
+"""Threads per sample of :func:`path_critic_kernel` in the one-warp CUDA block (two samples a
+warp): a step's window after the first (2 PATH_SEARCH + 1 = 9 segments) fits, and the pick is a
+4-round butterfly, for half the warps of one sample a warp."""
+
+
+def path_samples_per_block(device, block_dim: int = PATH_BLOCK) -> int:
+    """Samples of one block of :func:`path_critic_kernel`: PATH_BLOCK / PATH_LANES in the one-warp
+    CUDA block, else one (the CPU, where a block is one thread, and the other block sizes tests use)."""
+    return PATH_BLOCK // PATH_LANES if wp.get_device(device).is_cuda and block_dim == PATH_BLOCK else 1
+
+
+def launch_path_critic(cp, path, path_length, states, remaining, counted, critic_out, *, device,
+                       block_dim: int = PATH_BLOCK) -> None:
+    """:func:`path_critic_kernel` over the K samples of ``states`` (K, H, NX) at ``block_dim``
+    threads a block (:func:`path_samples_per_block` samples a block)."""
+    spb = path_samples_per_block(device, block_dim)
+    k = states.shape[0]
+    wp.launch_tiled(path_critic_kernel, dim=(k + spb - 1) // spb, inputs=[cp, spb, path, path_length, states],
+                    outputs=[remaining, counted, critic_out], block_dim=block_dim, device=device)
 
 
 @wp.kernel(module="unique", enable_backward=False)
 def path_critic_kernel(
     # Params:
     cp: CriticParams,
+    samples_per_block: int,
     # In:
     path: wp.array(dtype=wp.vec3),
     path_length: wp.array(dtype=wp.float32),
@@ -335,16 +365,17 @@ def path_critic_kernel(
     counted_out: wp.array(dtype=wp.int32),
     critic_out: wp.array2d(dtype=wp.float32),
 ):
-    """The path-following part of sample k's cost, one block per sample (launch:
-    ``wp.launch_tiled(dim=K, block_dim=PATH_BLOCK)``; the only part of the critics that is
-    sequential over the horizon): each step's nearest path point is searched near the previous
-    step's (the path is monotone), the window's segments shared out over the block's threads and
-    the nearest picked by one reduction over the block (:func:`nearer`: the first minimum, as a
-    search in segment order picks it; register shuffles in a one-warp block,
-    :func:`warp_nearest`, else a tile reduction), so the result does not depend on the block size.
-    In a one-warp CUDA block the step positions are loaded 32 steps at a time, one a thread, before
-    the searches, and handed to the warp step by step (:func:`warp_broadcast`): the chain of
-    dependent searches waits on no load of the states.
+    """The path-following part of sample k's cost (launch: :func:`launch_path_critic`; the only
+    part of the critics that is sequential over the horizon), each sample on block_dim /
+    ``samples_per_block`` threads: each step's nearest path point is searched near the previous
+    step's (the path is monotone), the window's segments shared out over the sample's threads and
+    the nearest picked by one reduction (:func:`nearer`: the first minimum, as a search in segment
+    order picks it; in the one-warp CUDA block register shuffles over PATH_LANES threads,
+    :func:`warp_nearest`, else a tile reduction over a one-sample block), so the result does not
+    depend on the block. In the one-warp block the step positions are loaded PATH_LANES steps at a
+    time, one a thread, and handed round by :func:`warp_broadcast` (the search chain waits on no
+    load of the states); both samples of a warp run the same steps, so every shuffle meets the
+    whole warp, and a second sample past K computes on the last one and writes nothing.
 
     Writes the remaining path length at every step (``remaining_out`` (K, H) [m]), the number of steps
     that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
@@ -352,8 +383,14 @@ def path_critic_kernel(
     (``critic_out[k, C_PATH]``, ``critic_out[k, C_PROGRESS]``). See :func:`step_critics_kernel`.
     Needs H >= 1 (``mppi.horizon``).
     """
-    k, lane = wp.tid()
+    blk, lane = wp.tid()
     nb = wp.block_dim()
+    lanes = nb // samples_per_block  # threads per sample
+    g = lane // lanes
+    sub = lane - g * lanes
+    k = blk * samples_per_block + g
+    kk = wp.min(k, states.shape[0] - 1)
+    owner = sub == 0 and k == kk  # the thread that writes the sample's results
     horizon = states.shape[1]
     n_seg = path.shape[0] - 1
     total = path_length[0]
@@ -361,16 +398,16 @@ def path_critic_kernel(
     seg = int(0)
     remaining = total
     counted = horizon
-    one_warp = nb == 32 and on_cuda()  # CUDA's launch: register shuffles
-    for c0 in range(0, horizon, nb):
+    one_warp = nb == 32 and on_cuda() and (lanes == 16 or lanes == 32)  # CUDA's launch: register shuffles
+    for c0 in range(0, horizon, lanes):
         # one warp: the chunk's step positions loaded at once, one step a thread, and handed to the
-        # whole warp step by step (the search chain then waits on no global load of the states)
+        # sample's threads step by step (the search chain then waits on no global load of the states)
         own_x = float(0.0)
         own_y = float(0.0)
-        if one_warp and c0 + lane < horizon:
-            own_x = states[k, c0 + lane, X]
-            own_y = states[k, c0 + lane, Y]
-        for t in range(c0, wp.min(c0 + nb, horizon)):
+        if one_warp and c0 + sub < horizon:
+            own_x = states[kk, c0 + sub, X]
+            own_y = states[kk, c0 + sub, Y]
+        for t in range(c0, wp.min(c0 + lanes, horizon)):
             first = int(0)
             last = n_seg
             if t > 0:
@@ -378,26 +415,27 @@ def path_critic_kernel(
                 last = wp.min(seg + PATH_SEARCH + 1, n_seg)
             p = wp.vec2(0.0, 0.0)
             if one_warp:
-                p = wp.vec2(warp_broadcast(own_x, t - c0), warp_broadcast(own_y, t - c0))
+                src = g * lanes + t - c0
+                p = wp.vec2(warp_broadcast(own_x, src), warp_broadcast(own_y, src))
             else:
-                p = wp.vec2(states[k, t, X], states[k, t, Y])
+                p = wp.vec2(states[kk, t, X], states[kk, t, Y])
             best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
-            for i in range(first + lane, last, nb):
+            for i in range(first + sub, last, lanes):
                 best = nearer(best, segment_candidate(path, i, p))
             near = best
             if one_warp:
-                near = warp_nearest(best, nb)
-            elif nb > 1:  # any other block (tests): a tile reduction; every thread gets the pick
+                near = warp_nearest(best, lanes)
+            elif nb > 1:  # any other block (tests; one sample a block): a tile reduction; every thread gets the pick
                 near = wp.tile_extract(wp.tile_reduce(nearer, wp.tile(best, preserve_type=True)), 0)
             seg = int(near[2])
             remaining = total - near[1]
-            if lane == 0:
+            if owner:
                 remaining_out[k, t] = remaining
             if t < counted:
                 c_path += cp.w_path * near[0]
                 if remaining <= cp.goal_radius:
                     counted = t + 1
-    if lane == 0:
+    if owner:
         counted_out[k] = counted
         critic_out[k, C_PATH] = c_path
         critic_out[k, C_PROGRESS] = cp.w_progress * remaining
@@ -563,8 +601,7 @@ def launch_critics(cp, geom, heights, meta, x0, path, path_length, controls, sta
     shared by the block's threads), then :func:`step_critics_kernel` (the steps shared by its
     threads). ``block_dim`` is the step critics' block (tests vary it).
     """
-    wp.launch_tiled(path_critic_kernel, dim=states.shape[0], inputs=[cp, path, path_length, states],
-                    outputs=[remaining, counted, critic_out], block_dim=PATH_BLOCK, device=device)
+    launch_path_critic(cp, path, path_length, states, remaining, counted, critic_out, device=device)
     wp.launch_tiled(step_critics_kernel, dim=states.shape[0],
                     inputs=[cp, geom, heights, meta, x0, controls, states, remaining, counted],
                     outputs=[cost_out, critic_out], block_dim=block_dim, device=device)

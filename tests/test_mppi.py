@@ -367,7 +367,7 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
             if seq:
                 wp.launch(_sequential_path_critic_kernel, dim=K, inputs=args, outputs=o, device=device)
             else:
-                wp.launch_tiled(mk.path_critic_kernel, dim=K, inputs=args, outputs=o, block_dim=block_dim, device=device)
+                mk.launch_path_critic(*args, *o, block_dim=block_dim, device=device)
             outs.append([a.numpy() for a in o])
         for want, got in zip(*outs):
             np.testing.assert_array_equal(got, want)
