@@ -314,6 +314,23 @@ def block_sums(x: Any):
     return wp.tile_extract(wp.tile_sum(wp.tile(x, preserve_type=True)), 0)
 
 
+SAMPLE_UNROLL = 8
+"""Samples a thread of a reduction block loads at once, before it sums them in its order (i = lane,
+lane + nb, ...): the loads wait on each other's latency no longer (a 256-thread block's pass over
+K = 2000 costs was eight L2 round trips one after another), and the sums are the same bit for bit."""
+unrolled = wp.types.vector(length=SAMPLE_UNROLL, dtype=wp.float32)
+
+
+@wp.func
+def strided_loads(a: wp.array(dtype=wp.float32), c: int, nb: int) -> unrolled:
+    """a[c + j nb] for j < SAMPLE_UNROLL, each index clamped into the array (the caller skips those past its end)."""
+    last = a.shape[0] - 1
+    v = unrolled()
+    for j in range(SAMPLE_UNROLL):
+        v[j] = a[wp.min(c + j * nb, last)]
+    return v
+
+
 step_sums = wp.types.vector(length=5, dtype=wp.float32)
 """The step critics' per-thread sums reduced together (speed, attitude, crash, unknown, control)."""
 
@@ -662,12 +679,16 @@ def bisect_tree(lo: float, hi: float) -> bisect_mids:
 @wp.func
 def weight_sums(cost: wp.array(dtype=wp.float32), lane: int, nb: int, cmin: float, temperature: float) -> wp.vec2:
     """(sum_k w_k, sum_k w_k^2) over the block, w_k = exp(-(c_k - min c) / lambda): one pass, one reduction."""
+    n = cost.shape[0]
     s1 = float(0.0)
     s2 = float(0.0)
-    for i in range(lane, cost.shape[0], nb):
-        w = wp.exp(-(cost[i] - cmin) / temperature)
-        s1 += w
-        s2 += w * w
+    for c in range(lane, n, nb * SAMPLE_UNROLL):
+        v = strided_loads(cost, c, nb)
+        for j in range(SAMPLE_UNROLL):
+            if c + j * nb < n:
+                w = wp.exp(-(v[j] - cmin) / temperature)
+                s1 += w
+                s2 += w * w
     return block_sums(wp.vec2(s1, s2))
 
 
@@ -708,8 +729,11 @@ def softmax_weights_kernel(
     nb = wp.block_dim()
     n = cost.shape[0]
     m = float(1.0e30)
-    for i in range(lane, n, nb):
-        m = wp.min(m, cost[i])
+    for c in range(lane, n, nb * SAMPLE_UNROLL):
+        v = strided_loads(cost, c, nb)
+        for j in range(SAMPLE_UNROLL):
+            if c + j * nb < n:
+                m = wp.min(m, v[j])
     cmin = block_min(m)
     lam = wp.clamp(temperature_out[0], params.temperature_min, params.temperature_max)
     sums = weight_sums(cost, lane, nb, cmin, lam)
@@ -718,18 +742,21 @@ def softmax_weights_kernel(
         target = wp.log(wp.sqrt(params.ess_min * params.ess_max))
         lo = wp.log(params.temperature_min)
         hi = wp.log(params.temperature_max)
-        for _pass in range(BISECT_PASSES):
+        passes = int(BISECT_PASSES)  # a run-time bound: the passes stay a loop, not eight copies of one
+        for _pass in range(passes):
             mids = bisect_tree(lo, hi)
             lams = bisect_mids()
             for j in range(BISECT_NODES):
                 lams[j] = wp.exp(mids[j])
             part = bisect_sums()
-            for i in range(lane, n, nb):
-                c = cost[i]
-                for j in range(BISECT_NODES):
-                    w = wp.exp(-(c - cmin) / lams[j])
-                    part[2 * j] = part[2 * j] + w
-                    part[2 * j + 1] = part[2 * j + 1] + w * w
+            for c in range(lane, n, nb * SAMPLE_UNROLL):
+                v = strided_loads(cost, c, nb)
+                for u in range(SAMPLE_UNROLL):
+                    if c + u * nb < n:
+                        for j in range(BISECT_NODES):
+                            w = wp.exp(-(v[u] - cmin) / lams[j])
+                            part[2 * j] = part[2 * j] + w
+                            part[2 * j + 1] = part[2 * j + 1] + w * w
             sums_all = block_sums(part)  # one reduction of all nodes' sums
             node = int(0)
             for _level in range(BISECT_LEVELS):
@@ -742,8 +769,11 @@ def softmax_weights_kernel(
         lam = wp.exp(0.5 * (lo + hi))
         sums = weight_sums(cost, lane, nb, cmin, lam)  # at the lambda bisection landed on
     total = sums[0]  # the normaliser at lam (sums in the order a pass over the weights would)
-    for i in range(lane, n, nb):
-        weights_out[i] = wp.exp(-(cost[i] - cmin) / lam) / total
+    for c in range(lane, n, nb * SAMPLE_UNROLL):
+        v = strided_loads(cost, c, nb)
+        for j in range(SAMPLE_UNROLL):
+            if c + j * nb < n:
+                weights_out[c + j * nb] = wp.exp(-(v[j] - cmin) / lam) / total
     if lane == 0:
         temperature_out[0] = lam
         stats_out[0] = cmin
@@ -757,16 +787,29 @@ def weighted_controls(weights: wp.array(dtype=wp.float32), controls: wp.array3d(
                       lane: int, nb: int) -> wp.vec4:
     """(sum_k w_k controls[k, t0], sum_k w_k controls[k, t1]) over the block (speed, steer of each):
     one pass over the samples, one reduction."""
+    n = controls.shape[0]
     v0 = float(0.0)
     s0 = float(0.0)
     v1 = float(0.0)
     s1 = float(0.0)
-    for k in range(lane, controls.shape[0], nb):
-        w = weights[k]
-        v0 += w * controls[k, t0, SPEED]
-        s0 += w * controls[k, t0, STEER]
-        v1 += w * controls[k, t1, SPEED]
-        s1 += w * controls[k, t1, STEER]
+    for c in range(lane, n, nb * SAMPLE_UNROLL):
+        w = strided_loads(weights, c, nb)
+        a0 = unrolled()
+        b0 = unrolled()
+        a1 = unrolled()
+        b1 = unrolled()
+        for j in range(SAMPLE_UNROLL):  # every load first (SAMPLE_UNROLL)
+            k = wp.min(c + j * nb, n - 1)
+            a0[j] = controls[k, t0, SPEED]
+            b0[j] = controls[k, t0, STEER]
+            a1[j] = controls[k, t1, SPEED]
+            b1[j] = controls[k, t1, STEER]
+        for j in range(SAMPLE_UNROLL):
+            if c + j * nb < n:
+                v0 += w[j] * a0[j]
+                s0 += w[j] * b0[j]
+                v1 += w[j] * a1[j]
+                s1 += w[j] * b1[j]
     return block_sums(wp.vec4(v0, s0, v1, s1))
 
 
@@ -819,9 +862,16 @@ def update_nominal_kernel(
             nominal_out[b, STEER] = u[1]
     else:
         c = b - horizon
+        n = controls.shape[0]
         acc = float(0.0)
-        for k in range(lane, controls.shape[0], nb):
-            acc += weights[k] * critic[k, c]
+        for c0 in range(lane, n, nb * SAMPLE_UNROLL):
+            w = strided_loads(weights, c0, nb)
+            v = unrolled()
+            for j in range(SAMPLE_UNROLL):
+                v[j] = critic[wp.min(c0 + j * nb, n - 1), c]
+            for j in range(SAMPLE_UNROLL):
+                if c0 + j * nb < n:
+                    acc += w[j] * v[j]
         total = block_sum(acc)
         if lane == 0:
             critic_mean_out[c] = total
