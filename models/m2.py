@@ -117,6 +117,24 @@ vec_out = wp.types.vector(length=N_OUTPUTS, dtype=wp.float32)
 
 
 @wp.func
+def norm_vec(a: wp.array(dtype=wp.float32)) -> vec_feat:
+    """The N_FEATURES values of a normalisation array in registers: the rollouts read them once, not every step."""
+    v = vec_feat()
+    for i in range(N_FEATURES):
+        v[i] = a[i]
+    return v
+
+
+@wp.func
+def scale_vec(a: wp.array(dtype=wp.float32)) -> vec_out:
+    """``norm.out_scale``'s N_OUTPUTS values in registers (see :func:`norm_vec`)."""
+    v = vec_out()
+    for i in range(N_OUTPUTS):
+        v[i] = a[i]
+    return v
+
+
+@wp.func
 def m2_features(
     geom: VehicleGeom,
     vel: wp.vec3,
@@ -124,10 +142,11 @@ def m2_features(
     pitch: float,
     speed: float,
     steer: float,
-    in_mean: wp.array(dtype=wp.float32),
-    in_std: wp.array(dtype=wp.float32),
+    in_mean: vec_feat,
+    in_std: vec_feat,
 ) -> vec_feat:
-    """Normalised MLP inputs (see :data:`FEATURES`) from the previous rates/attitude and a control."""
+    """Normalised MLP inputs (see :data:`FEATURES`) from the previous rates/attitude and a control
+    (``in_mean``, ``in_std``: the normalisation in registers, :func:`norm_vec`)."""
     prior = bicycle_rates(speed, steer, geom.wheelbase)
     f = vec_feat(vel[0], vel[1], vel[2], wp.sin(roll), wp.sin(pitch), speed, steer, prior[0], prior[1], prior[2])
     for i in range(N_FEATURES):
@@ -141,7 +160,7 @@ def m2_rates(
     speed: float,
     steer: float,
     residual: vec_out,
-    out_scale: wp.array(dtype=wp.float32),
+    out_scale: vec_out,
 ) -> wp.vec3:
     """Body rates (vx, vy, wz) = bicycle prior + out_scale * residual[0:3]."""
     prior = bicycle_rates(speed, steer, geom.wheelbase)
@@ -157,7 +176,7 @@ def m2_write_row(
     pose: wp.vec3,
     rates: wp.vec3,
     residual: vec_out,
-    out_scale: wp.array(dtype=wp.float32),
+    out_scale: vec_out,
     k: int,
     t: int,
     states_out: wp.array3d(dtype=wp.float32),
@@ -200,7 +219,7 @@ def m2_features_kernel(
         roll = states[k, t - 1, ROLL]
         pitch = states[k, t - 1, PITCH]
     steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-    f = m2_features(geom, vel, roll, pitch, controls[k, t, SPEED], steer, in_mean, in_std)
+    f = m2_features(geom, vel, roll, pitch, controls[k, t, SPEED], steer, norm_vec(in_mean), norm_vec(in_std))
     for i in range(N_FEATURES):
         feat_out[k, i] = f[i]
 
@@ -231,9 +250,10 @@ def m2_integrate_kernel(
     r = vec_out()
     for i in range(N_OUTPUTS):
         r[i] = residual[k, i]
-    rates = m2_rates(geom, controls[k, t, SPEED], steer, r, out_scale)
+    scale = scale_vec(out_scale)
+    rates = m2_rates(geom, controls[k, t, SPEED], steer, r, scale)
     pose = integrate_planar(pose, rates, dt)
-    m2_write_row(geom, heights, meta[0], x0[j, Z] - geom.ride_height, pose, rates, r, out_scale, k, t, states_out)
+    m2_write_row(geom, heights, meta[0], x0[j, Z] - geom.ride_height, pose, rates, r, scale, k, t, states_out)
 
 
 # --------------------------------------------------------------------------- fused path
@@ -290,6 +310,9 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
         vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
         att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
+        mean = norm_vec(in_mean)  # the normalisation in registers for the whole rollout
+        std = norm_vec(in_std)
+        scale = scale_vec(out_scale)
         if wp.static(tile):
             t_w0 = wp.tile_load(w0, shape=(hidden, N_FEATURES), storage="shared")
             t_w1 = wp.tile_load(w1, shape=(hidden, hidden), storage="shared")
@@ -300,7 +323,7 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         for t in range(controls.shape[1]):
             speed = controls[k, t, SPEED]
             steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-            f = m2_features(geom, vel, att[0], att[1], speed, steer, in_mean, in_std)
+            f = m2_features(geom, vel, att[0], att[1], speed, steer, mean, std)
             if wp.static(tile):
                 a = wp.tile(f)
                 z = wp.tile_matmul(t_w0, a)
@@ -314,12 +337,12 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
                     residual[i] = r[i]
             else:
                 residual = fc2(fc1(fc0(f, w0, b0), w1, b1), w2, b2)
-            vel = m2_rates(geom, speed, steer, residual, out_scale)
+            vel = m2_rates(geom, speed, steer, residual, scale)
             pose = integrate_planar(pose, vel, dt)
             row = k
             if not live:
                 row = -1  # padding thread: same arithmetic, nothing written
-            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, out_scale, row, t, states_out)
+            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, scale, row, t, states_out)
 
     return m2_rollout
 
@@ -392,6 +415,9 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
         pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
         vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
         att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
+        mean = norm_vec(in_mean)  # the normalisation in registers for the whole rollout
+        std = norm_vec(in_std)
+        scale = scale_vec(out_scale)
         t_w0 = wp.tile_load(w0, shape=(hidden, N_FEATURES), storage="shared")
         t_w1 = wp.tile_load(w1, shape=(hidden, hidden), storage="shared")
         t_w2 = wp.tile_load(w2, shape=(N_OUTPUTS, hidden), storage="shared")
@@ -404,7 +430,7 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
         for t in range(controls.shape[1]):
             speed = controls[kk, t, SPEED]
             steer = wp.clamp(controls[kk, t, STEER], -geom.max_steer, geom.max_steer)
-            f = m2_features(geom, vel, att[0], att[1], speed, steer, in_mean, in_std)
+            f = m2_features(geom, vel, att[0], att[1], speed, steer, mean, std)
             for r in range((N_FEATURES + lanes - 1) // lanes):  # column s of the features tile
                 i = r * lanes + sub
                 ii = wp.min(i, N_FEATURES - 1)
@@ -415,9 +441,9 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
             residual = vec_out()
             for n in range(N_OUTPUTS):
                 residual[n] = o[n, s] + b2[n]
-            vel = m2_rates(geom, speed, steer, residual, out_scale)
+            vel = m2_rates(geom, speed, steer, residual, scale)
             pose = integrate_planar(pose, vel, dt)
-            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, out_scale, row, t, states_out)
+            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, scale, row, t, states_out)
 
     return m2_rollout_block
 
