@@ -17,6 +17,7 @@ import warp as wp
 
 from ado_warp.config import Config, check_map_reach
 from ado_warp.kernels import mppi as mk
+from ado_warp.kernels import weights as wk
 from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.state import NU, NX, STATE_NAMES
 
@@ -71,9 +72,9 @@ def critic_params(mp) -> mk.CriticParams:
     return c
 
 
-def weight_params(mp, samples: int) -> mk.WeightParams:
+def weight_params(mp, samples: int) -> wk.WeightParams:
     """The importance weights' kernel struct from an :class:`ado_warp.config.MPPIConfig` and K."""
-    p = mk.WeightParams()
+    p = wk.WeightParams()
     p.temperature_min = mp.temperature_min
     p.temperature_max = mp.temperature_max
     p.ess_min = mp.ess_min * samples
@@ -284,19 +285,19 @@ class MPPIPlanner:
         mk.launch_critics(self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length,
                           self.controls, self.states, self._remaining, self._counted, self.cost, self.critic, device=d)
         wp.launch_tiled(
-            mk.softmax_weights_kernel,
+            wk.softmax_weights_kernel,
             dim=1,
             inputs=[self.weighting, self.cost],
             outputs=[self.temperature, self.weights, self.stats],
-            block_dim=mk.REDUCE_BLOCK,
+            block_dim=wk.REDUCE_BLOCK,
             device=d,
         )
         wp.launch_tiled(
-            mk.update_nominal_kernel,
+            wk.update_nominal_kernel,
             dim=self.H + mk.N_CRITICS,
             inputs=[self.shift, self.weights, self.controls, self.critic],
             outputs=[self.nominal, self.command, self.critic_mean, self.seed],
-            block_dim=mk.REDUCE_BLOCK,
+            block_dim=wk.REDUCE_BLOCK,
             device=d,
         )
         if self._pinned:

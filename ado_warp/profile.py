@@ -52,14 +52,15 @@ import numpy as np
 import warp as wp
 
 from ado_warp.kernels import mppi as mk
+from ado_warp.kernels import weights as wk
 from ado_warp.planner import check_state
 
 PLANNER_STAGES = {
     mk.sample_controls_kernel.key: "sampling",
     mk.path_critic_kernel.key: "critics",
     mk.step_critics_kernel.key: "critics",
-    mk.softmax_weights_kernel.key: "weights",
-    mk.update_nominal_kernel.key: "update",
+    wk.softmax_weights_kernel.key: "weights",
+    wk.update_nominal_kernel.key: "update",
 }
 """Stage of each of the planner's own kernels (the model's kernels are "rollout", the hooks'
 "pre_cycle" / "post_cycle")."""

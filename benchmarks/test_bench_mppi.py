@@ -81,6 +81,7 @@ def test_cycle_launch_floor(benchmark, device):
         pytest.skip("a CUDA graph's launch and node latency")
     from ado_warp.kernels import bicycle as bk
     from ado_warp.kernels import mppi as mk
+    from ado_warp.kernels import weights as wk
     from ado_warp.planner import PATH_WINDOW
     from ado_warp.state import NU, NX
 
@@ -92,8 +93,8 @@ def test_cycle_launch_floor(benchmark, device):
     out_h = wp.zeros(out.shape, dtype=wp.float32, device="cpu", pinned=True)
     done = wp.Event(d)
     grids = [(2 * K, 256), (K * bk.M1_BLOCK, bk.M1_BLOCK), (K * mk.PATH_LANES, mk.PATH_BLOCK),
-             (K * mk.CRITIC_BLOCK, mk.CRITIC_BLOCK), (mk.REDUCE_BLOCK, mk.REDUCE_BLOCK),
-             ((H + mk.N_CRITICS) * mk.REDUCE_BLOCK, mk.REDUCE_BLOCK)]  # sampling .. update
+             (K * mk.CRITIC_BLOCK, mk.CRITIC_BLOCK), (wk.REDUCE_BLOCK, wk.REDUCE_BLOCK),
+             ((H + mk.N_CRITICS) * wk.REDUCE_BLOCK, wk.REDUCE_BLOCK)]  # sampling .. update
 
     def cycle():
         wp.copy(inp, inp_h)
@@ -189,7 +190,7 @@ def test_critic_kernel(benchmark, device, impl):
 REDUCE_CASES = [f"softmax-{n}" for n in (256, 512, 1024)] + [f"softmax-bisect-{n}" for n in (256, 1024)] \
     + [f"update-{n}" for n in (256, 512, 1024)]
 """The cycle's two reduction kernels at block sizes other than the planner's
-(:data:`ado_warp.kernels.mppi.REDUCE_BLOCK`): ``softmax-N`` the importance weights with the
+(:data:`ado_warp.kernels.weights.REDUCE_BLOCK`): ``softmax-N`` the importance weights with the
 temperature kept (the ESS in its band, the usual cycle), ``softmax-bisect-N`` with the temperature
 re-solved on every launch (a band no ESS is in), ``update-N`` the weighted control average."""
 
@@ -204,6 +205,7 @@ def test_reduce_kernel(benchmark, device, impl):
     if device == "cpu":
         pytest.skip("the block size of a CUDA launch")
     from ado_warp.kernels import mppi as mk
+    from ado_warp.kernels import weights as wk
     from ado_warp.planner import weight_params
 
     cfg, terrain, _, x0 = make_scene(device)
@@ -213,7 +215,7 @@ def test_reduce_kernel(benchmark, device, impl):
     p.step(x0)
     kind, block = impl.rsplit("-", 1)
     block = int(block)
-    base = mk.update_nominal_kernel if kind == "update" else mk.softmax_weights_kernel
+    base = wk.update_nominal_kernel if kind == "update" else wk.softmax_weights_kernel
     kernel = base
     if block > 512:  # 120 registers x 1024 threads would not fit an SM's 64 K
         kernel = wp.kernel(module="unique", enable_backward=False, launch_bounds=(block, 1))(base.func)
@@ -236,7 +238,7 @@ def test_reduce_kernel(benchmark, device, impl):
             wp.launch_tiled(k, dim=1, inputs=[params, p.cost], outputs=o, block_dim=n, device=device)
 
     ref, out = outputs(), outputs()
-    launch(base, mk.REDUCE_BLOCK, ref)
+    launch(base, wk.REDUCE_BLOCK, ref)
     res = launch_resources(lambda: launch(kernel, block, out), device)
     for a, b in zip(out, ref):
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-7)

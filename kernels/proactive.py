@@ -46,7 +46,7 @@ import warp as wp
 
 from ado_warp.kernels.bicycle import commanded_rates, integrate_planar
 from ado_warp.kernels.layout import SPEED, STEER, X, Y, YAW
-from ado_warp.kernels.mppi import block_sums
+from ado_warp.kernels.weights import block_sums
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, cell_index
 
 wp.set_module_options({"enable_backward": False})

@@ -12,7 +12,7 @@ import warp as wp
 
 from ado_warp import aot
 from ado_warp.cli import main
-from ado_warp.kernels import bicycle, competence, mppi, terrain
+from ado_warp.kernels import bicycle, competence, mppi, terrain, weights
 from ado_warp.kernels import proactive, semantics
 from ado_warp.models import m2, m3
 from ado_warp.semantics import DEFAULT_SEMANTICS, SemanticCalibration
@@ -41,7 +41,7 @@ def built(tmp_path_factory):
 def _expected():
     """(module, CUDA block size) of every launch of a CUDA planner, from the models' own documented
     choices (AUTO_IMPL["cuda"], the factories, the block constants), not from the recorder."""
-    want = {(mppi.sample_controls_kernel.module, mppi.SAMPLE_BLOCK), (mppi.softmax_weights_kernel.module, 256),
+    want = {(mppi.sample_controls_kernel.module, mppi.SAMPLE_BLOCK), (weights.softmax_weights_kernel.module, weights.REDUCE_BLOCK),
             (bicycle.m1_rollout_kernel.module, bicycle.M1_BLOCK),
             (mppi.step_critics_kernel.module, mppi.CRITIC_BLOCK), (mppi.path_critic_kernel.module, mppi.PATH_BLOCK)}
     assert m2.AUTO_IMPL["cuda"] == "fused-block" and m3.AUTO_IMPL["cuda"] == "fused"
@@ -57,11 +57,11 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     mods = aot.planner_modules()
     got = {(p.module, p.block_dim) for p in mods}
     assert got == _expected()
-    # 5 (mppi, its sampler, path and step critics, bicycle) + 1 (M2's block kernel) + 1 (M3's fused kernel) + 3 (stack)
+    # 5 (the weights and update, the sampler, path and step critics, bicycle) + 1 (M2's block kernel) + 1 (M3's fused kernel) + 3 (stack)
     assert len(mods) == 10
     by_name = {p.name: p for p in mods}
-    assert by_name["ado_warp.kernels.mppi"].models == ["m1", "m2", "m3"]
-    assert set(by_name["ado_warp.kernels.mppi"].kernels) == {
+    assert by_name["ado_warp.kernels.weights"].models == ["m1", "m2", "m3"]
+    assert set(by_name["ado_warp.kernels.weights"].kernels) == {
         "softmax_weights_kernel", "update_nominal_kernel"}
     # modules of functions only (layout, the nn factories' own module) have nothing to compile: never listed
     assert "ado_warp.kernels.layout" not in by_name and "ado_warp.kernels.nn" not in by_name
@@ -69,7 +69,7 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     assert "ado_warp.models.m2" not in by_name and "ado_warp.models.m3" not in by_name
     assert [p.name for p in aot.planner_modules(models=("m1",), stack=False)] == [
         mppi.sample_controls_kernel.module.name, "ado_warp.kernels.bicycle", mppi.path_critic_kernel.module.name,
-        mppi.step_critics_kernel.module.name, "ado_warp.kernels.mppi"]
+        mppi.step_critics_kernel.module.name, "ado_warp.kernels.weights"]
     with pytest.raises(ValueError, match="m9"):
         aot.planner_modules(models=("m9",))
     # proactive ADO: the semantic map's module and the terrain-context kernel of that cluster count

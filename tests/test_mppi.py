@@ -8,6 +8,7 @@ import warp as wp
 
 from ado_warp.config import make_config
 from ado_warp.kernels import mppi as mk
+from ado_warp.kernels import weights as wk
 from ado_warp.kernels.terrain import vehicle_geom
 from ado_warp.models import M1
 from ado_warp.planner import MPPIPlanner, resample_path
@@ -18,15 +19,15 @@ from ado_warp.terrain import TerrainMap
 
 # block sizes of the reduction kernels under test: the planner's, one that leaves threads with
 # fewer samples than others, and one thread (CPU blocks at full width: conftest.wide_cpu_blocks)
-BLOCKS = [mk.REDUCE_BLOCK, 48, 1]
+BLOCKS = [wk.REDUCE_BLOCK, 48, 1]
 
 
-def softmax_weights(cost, temperature, device, block_dim=mk.REDUCE_BLOCK, *, band=None, bounds=None):
+def softmax_weights(cost, temperature, device, block_dim=wk.REDUCE_BLOCK, *, band=None, bounds=None):
     """Run the weights kernel; a fixed ``temperature`` unless ``band`` = (ess_min, ess_max) samples.
 
     Returns (weights, stats = (min cost, normaliser, ESS, lambda)).
     """
-    p = mk.WeightParams()
+    p = wk.WeightParams()
     lo, hi = bounds if bounds is not None else ((temperature, temperature) if band is None else (1e-3, 1e9))
     p.temperature_min, p.temperature_max = lo, hi
     p.ess_min, p.ess_max = band if band is not None else (0.0, 1e9)
@@ -34,7 +35,7 @@ def softmax_weights(cost, temperature, device, block_dim=mk.REDUCE_BLOCK, *, ban
     lam = wp.array([temperature], dtype=wp.float32, device=device)
     w = wp.zeros(len(cost), dtype=wp.float32, device=device)
     stats = wp.zeros(4, dtype=wp.float32, device=device)
-    wp.launch_tiled(mk.softmax_weights_kernel, dim=1, inputs=[p, c], outputs=[lam, w, stats], block_dim=block_dim, device=device)
+    wp.launch_tiled(wk.softmax_weights_kernel, dim=1, inputs=[p, c], outputs=[lam, w, stats], block_dim=block_dim, device=device)
     return w.numpy(), stats.numpy()
 
 
@@ -88,7 +89,7 @@ def test_adaptive_temperature_puts_ess_in_band_and_is_scale_free(device, rng, bl
 
 
 @wp.kernel(module="unique", enable_backward=False)
-def _sequential_bisection_kernel(params: mk.WeightParams, cost: wp.array(dtype=wp.float32), lam_out: wp.array(dtype=wp.float32)):
+def _sequential_bisection_kernel(params: wk.WeightParams, cost: wp.array(dtype=wp.float32), lam_out: wp.array(dtype=wp.float32)):
     """Reference: the plain bisection (one pass over the samples and one reduction per step) on
     log(lambda) the weights kernel re-solves with, from the same block sums."""
     _block, lane = wp.tid()
@@ -96,13 +97,13 @@ def _sequential_bisection_kernel(params: mk.WeightParams, cost: wp.array(dtype=w
     m = float(1.0e30)
     for i in range(lane, cost.shape[0], nb):
         m = wp.min(m, cost[i])
-    cmin = mk.block_min(m)
+    cmin = wk.block_min(m)
     target = wp.log(wp.sqrt(params.ess_min * params.ess_max))
     lo = wp.log(params.temperature_min)
     hi = wp.log(params.temperature_max)
     for _step in range(24):
         mid = 0.5 * (lo + hi)
-        sm = mk.weight_sums(cost, lane, nb, cmin, wp.exp(mid))
+        sm = wk.weight_sums(cost, lane, nb, cmin, wp.exp(mid))
         if wp.log(sm[0] * sm[0] / sm[1]) < target:
             lo = mid
         else:
@@ -119,9 +120,9 @@ def _block_sums_kernel(x: wp.array2d(dtype=wp.float32), vec_out: wp.array(dtype=
     for i in range(lane, x.shape[0], nb):  # each thread's partial sums, as the kernels make them
         for c in range(5):
             acc[c] = acc[c] + x[i, c]
-    v = mk.block_sums(acc)
-    e = mk.step_sums(mk.block_sum(acc[0]), mk.block_sum(acc[1]), mk.block_sum(acc[2]), mk.block_sum(acc[3]),
-                     mk.block_sum(acc[4]))
+    v = wk.block_sums(acc)
+    e = mk.step_sums(wk.block_sum(acc[0]), wk.block_sum(acc[1]), wk.block_sum(acc[2]), wk.block_sum(acc[3]),
+                     wk.block_sum(acc[4]))
     if lane == 0:
         for c in range(5):
             vec_out[c] = v[c]
@@ -146,7 +147,7 @@ def test_one_vector_reduction_sums_each_component_as_the_scalar_one(device, rng,
 def test_re_solved_temperature_is_the_sequential_bisections_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
     """The weights kernel decides three bisection steps per pass (the tree of midpoints below the
     interval); it must land on the very lambda of one step per pass, or the closed loop changes."""
-    assert mk.BISECT_STEPS == 24
+    assert wk.BISECT_STEPS == 24
     lams = []
     for trial in range(6):
         K = int(rng.integers(300, 3000))
@@ -158,7 +159,7 @@ def test_re_solved_temperature_is_the_sequential_bisections_bit_for_bit(device, 
             band = (1.5 * K, 3.0 * K)  # out of reach: lambda runs up to its bound
         # from the lower bound (ESS about 1, below every band): the kernel re-solves
         _, stats = softmax_weights(cost, 1e-9, device, block_dim, band=band, bounds=(1e-4, 1e6))
-        p = mk.WeightParams()
+        p = wk.WeightParams()
         p.temperature_min, p.temperature_max, p.ess_min, p.ess_max = 1e-4, 1e6, band[0], band[1]
         lam = wp.zeros(1, dtype=wp.float32, device=device)
         c = wp.array(cost.astype(np.float32), device=device)
@@ -203,7 +204,7 @@ def test_update_nominal_matches_float64_weighted_average(device, rng, K, H, shif
     critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=device)
     f32 = lambda a: wp.array(a.astype(np.float32), device=device)  # noqa: E731
     seed = wp.array([41], dtype=wp.int32, device=device)
-    wp.launch_tiled(mk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(critic)],
+    wp.launch_tiled(wk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(critic)],
                     outputs=[nominal, command, critic_mean, seed], block_dim=block_dim, device=device)
     assert seed.numpy()[0] == 42  # the noise counter advances once per cycle, whatever the block size
     u = np.einsum("k,khc->hc", w, controls)
@@ -234,9 +235,9 @@ def test_warm_start_shift_above_one_step_stays_within_bounds(device, rng, shift)
     command = wp.zeros(2, dtype=wp.float32, device=device)
     critic_mean = wp.zeros(mk.N_CRITICS, dtype=wp.float32, device=device)
     f32 = lambda a: wp.array(a.astype(np.float32), device=device)  # noqa: E731
-    wp.launch_tiled(mk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(np.zeros((K, mk.N_CRITICS)))],
+    wp.launch_tiled(wk.update_nominal_kernel, dim=H + mk.N_CRITICS, inputs=[shift, f32(w), f32(controls), f32(np.zeros((K, mk.N_CRITICS)))],
                     outputs=[nominal, command, critic_mean, wp.zeros(1, dtype=wp.int32, device=device)],
-                    block_dim=mk.REDUCE_BLOCK, device=device)
+                    block_dim=wk.REDUCE_BLOCK, device=device)
     u = controls.mean(0)
     np.testing.assert_allclose(nominal.numpy(), shifted(u, shift), atol=1e-5)
     np.testing.assert_allclose(command.numpy(), u[0], atol=1e-5)
