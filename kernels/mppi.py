@@ -392,8 +392,12 @@ def path_critic_kernel(
             else:
                 p = wp.vec2(states[kk, t, X], states[kk, t, Y])
             best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
-            for i in range(first + sub, last, lanes):
-                best = nearer(best, segment_candidate(path, i, p))
+            if t > 0 and lanes > 2 * PATH_SEARCH:  # a window of at most 2 PATH_SEARCH + 1: one segment a thread
+                if first + sub < last:
+                    best = nearer(best, segment_candidate(path, first + sub, p))
+            else:
+                for i in range(first + sub, last, lanes):
+                    best = nearer(best, segment_candidate(path, i, p))
             near = best
             if one_warp:
                 near = warp_nearest(best, lanes)
