@@ -8,6 +8,8 @@ reads the *current* origin after a recentring step (a struct passed by value wou
 the graph).
 """
 
+from typing import Any
+
 import warp as wp
 
 from ado_warp.kernels.layout import at2
@@ -160,34 +162,25 @@ def contact_heights(fl: wp.vec2, fr: wp.vec2, rl: wp.vec2, rr: wp.vec2) -> wp.ve
 
 
 @wp.func
-def plane_fit(
-    heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float, fallback: float
-) -> vec5:
-    """Least-squares plane through the four wheel contacts of a vehicle at (x, y, yaw).
-
-    The contacts sit at (+-wheelbase/2, +-track/2) in the yaw-aligned frame. For this symmetric
-    layout the least-squares normal equations decouple, giving the exact solution
-    ``c = mean(h)``, ``a = (h_fl + h_fr - h_rl - h_rr) / (2 wheelbase)`` (slope along the heading),
-    ``b = (h_fl - h_fr + h_rl - h_rr) / (2 track)`` (slope to the left), and the residual
-    ``twist = (h_fl - h_fr - h_rl + h_rr) / 4`` at every contact (+-). Unknown contacts take the
-    heights :func:`contact_heights` gives them (``fallback`` only when all four are unknown).
-
-    With body axes R = Rz(yaw) Ry(pitch) Rx(roll) and body z along the plane normal
-    n ~ (-a, -b, 1): pitch = -atan(a), roll = atan(b cos(pitch)), and the body origin, ride_height
-    along the normal above the plane, is at z = c + ride_height * sqrt(1 + a^2 + b^2).
-
-    Returns:
-        vec5 (z [m], roll [rad], pitch [rad], twist [m], known fraction of the contacts [0..1]).
-    """
-    cy = wp.cos(yaw)
-    sy = wp.sin(yaw)
+def wheel_point(geom: VehicleGeom, x: float, y: float, cy: float, sy: float, wheel: int) -> wp.vec2:
+    """Contact ``wheel`` (0 front-left, 1 front-right, 2 rear-left, 3 rear-right) of a vehicle at
+    (x, y) with heading cosine ``cy`` and sine ``sy``: at (+-wheelbase/2, +-track/2) in the
+    yaw-aligned frame. Each contact's own expression, so a call with a run-time ``wheel`` gives
+    the same floats as one with a constant."""
     hl = 0.5 * geom.wheelbase
     hw = 0.5 * geom.track
-    # front-left, front-right, rear-left, rear-right
-    fl = height_bilinear(heights, meta, x + cy * hl - sy * hw, y + sy * hl + cy * hw, fallback)
-    fr = height_bilinear(heights, meta, x + cy * hl + sy * hw, y + sy * hl - cy * hw, fallback)
-    rl = height_bilinear(heights, meta, x - cy * hl - sy * hw, y - sy * hl + cy * hw, fallback)
-    rr = height_bilinear(heights, meta, x - cy * hl + sy * hw, y - sy * hl - cy * hw, fallback)
+    if wheel == 0:
+        return wp.vec2(x + cy * hl - sy * hw, y + sy * hl + cy * hw)
+    if wheel == 1:
+        return wp.vec2(x + cy * hl + sy * hw, y + sy * hl - cy * hw)
+    if wheel == 2:
+        return wp.vec2(x - cy * hl - sy * hw, y - sy * hl + cy * hw)
+    return wp.vec2(x - cy * hl + sy * hw, y - sy * hl - cy * hw)
+
+
+@wp.func
+def fit_contacts(geom: VehicleGeom, fl: wp.vec2, fr: wp.vec2, rl: wp.vec2, rr: wp.vec2) -> vec5:
+    """The plane of :func:`plane_fit` from its four contact lookups (height [m], known weight)."""
     h = contact_heights(fl, fr, rl, rr)
     c = 0.25 * (h[0] + h[1] + h[2] + h[3])
     a = (h[0] + h[1] - h[2] - h[3]) / (2.0 * geom.wheelbase)
@@ -198,6 +191,59 @@ def plane_fit(
     z = c + geom.ride_height * wp.sqrt(1.0 + a * a + b * b)
     known = 0.25 * (fl[1] + fr[1] + rl[1] + rr[1])
     return vec5(z, roll, pitch, twist, known)
+
+
+@wp.func
+def plane_fit(
+    heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float, fallback: float
+) -> vec5:
+    """Least-squares plane through the four wheel contacts of a vehicle at (x, y, yaw).
+
+    The contacts sit at (+-wheelbase/2, +-track/2) in the yaw-aligned frame (:func:`wheel_point`).
+    For this symmetric layout the least-squares normal equations decouple, giving the exact solution
+    ``c = mean(h)``, ``a = (h_fl + h_fr - h_rl - h_rr) / (2 wheelbase)`` (slope along the heading),
+    ``b = (h_fl - h_fr + h_rl - h_rr) / (2 track)`` (slope to the left), and the residual
+    ``twist = (h_fl - h_fr - h_rl + h_rr) / 4`` at every contact (+-). Unknown contacts take the
+    heights :func:`contact_heights` gives them (``fallback`` only when all four are unknown).
+
+    With body axes R = Rz(yaw) Ry(pitch) Rx(roll) and body z along the plane normal
+    n ~ (-a, -b, 1): pitch = -atan(a), roll = atan(b cos(pitch)), and the body origin, ride_height
+    along the normal above the plane, is at z = c + ride_height * sqrt(1 + a^2 + b^2)
+    (:func:`fit_contacts`).
+
+    Returns:
+        vec5 (z [m], roll [rad], pitch [rad], twist [m], known fraction of the contacts [0..1]).
+    """
+    cy = wp.cos(yaw)
+    sy = wp.sin(yaw)
+    p0 = wheel_point(geom, x, y, cy, sy, 0)
+    p1 = wheel_point(geom, x, y, cy, sy, 1)
+    p2 = wheel_point(geom, x, y, cy, sy, 2)
+    p3 = wheel_point(geom, x, y, cy, sy, 3)
+    fl = height_bilinear(heights, meta, p0[0], p0[1], fallback)
+    fr = height_bilinear(heights, meta, p1[0], p1[1], fallback)
+    rl = height_bilinear(heights, meta, p2[0], p2[1], fallback)
+    rr = height_bilinear(heights, meta, p3[0], p3[1], fallback)
+    return fit_contacts(geom, fl, fr, rl, rr)
+
+
+@wp.func
+def plane_fit_shared(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float,
+                     fallback: float, contacts: Any, o: int, sub: int, lanes: int) -> vec5:
+    """:func:`plane_fit` by the ``lanes`` threads of one sample in a block, the four contact
+    lookups shared out: thread ``sub`` < 4 looks up contact ``sub`` and hands it round through the
+    shared tile ``contacts`` (vec2 entries ``o`` .. ``o + 3``, one barrier), so a warp runs the
+    lookup code once for all four contacts instead of four times; every thread then fits the same
+    plane from the same floats as :func:`plane_fit`. Call it with every thread of the block (the
+    barrier); a sample of fewer than 4 threads fits alone. The next write to ``contacts`` must
+    follow another barrier of the block (the readers of this one are done by then)."""
+    if lanes < 4:
+        return plane_fit(heights, meta, geom, x, y, yaw, fallback)
+    w = wp.min(sub, 3)
+    p = wheel_point(geom, x, y, wp.cos(yaw), wp.sin(yaw), w)
+    wp.tile_scatter_masked(contacts, o + w, height_bilinear(heights, meta, p[0], p[1], fallback), sub < 4)
+    return fit_contacts(geom, wp.tile_extract(contacts, o), wp.tile_extract(contacts, o + 1), wp.tile_extract(contacts, o + 2),
+                        wp.tile_extract(contacts, o + 3))
 
 
 @wp.kernel

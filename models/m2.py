@@ -61,7 +61,7 @@ import warp as wp
 from ado_warp.kernels import nn
 from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar, write_state
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
-from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit, plane_fit_shared, vec5
 from ado_warp.models.base import LearnedModel, start_states
 
 wp.set_module_options({"enable_backward": False})
@@ -169,10 +169,7 @@ def m2_rates(
 
 @wp.func
 def m2_write_row(
-    geom: VehicleGeom,
-    heights: wp.array2d(dtype=wp.float32),
-    meta: MapMeta,
-    fallback: float,
+    fit: vec5,
     pose: wp.vec3,
     rates: wp.vec3,
     residual: vec_out,
@@ -181,9 +178,8 @@ def m2_write_row(
     t: int,
     states_out: wp.array3d(dtype=wp.float32),
 ) -> wp.vec2:
-    """Plane fit at ``pose`` plus the chassis attitude residual; writes state row ``[k, t]`` when
-    ``k >= 0``; returns the new (roll, pitch) [rad]."""
-    fit = plane_fit(heights, meta, geom, pose[0], pose[1], pose[2], fallback)
+    """The plane fit at ``pose`` (:func:`~ado_warp.kernels.terrain.plane_fit`) plus the chassis
+    attitude residual; writes state row ``[k, t]`` when ``k >= 0``; returns the new (roll, pitch) [rad]."""
     att = wp.vec2(fit[1] + out_scale[3] * residual[3], fit[2] + out_scale[4] * residual[4])
     if k < 0:
         return att
@@ -253,7 +249,8 @@ def m2_integrate_kernel(
     scale = scale_vec(out_scale)
     rates = m2_rates(geom, controls[k, t, SPEED], steer, r, scale)
     pose = integrate_planar(pose, rates, dt)
-    m2_write_row(geom, heights, meta[0], x0[j, Z] - geom.ride_height, pose, rates, r, scale, k, t, states_out)
+    fit = plane_fit(heights, meta[0], geom, pose[0], pose[1], pose[2], x0[j, Z] - geom.ride_height)
+    m2_write_row(fit, pose, rates, r, scale, k, t, states_out)
 
 
 # --------------------------------------------------------------------------- fused path
@@ -342,7 +339,8 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
             row = k
             if not live:
                 row = -1  # padding thread: same arithmetic, nothing written
-            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, scale, row, t, states_out)
+            fit = plane_fit(heights, m, geom, pose[0], pose[1], pose[2], fallback)
+            att = m2_write_row(fit, pose, vel, residual, scale, row, t, states_out)
 
     return m2_rollout
 
@@ -426,6 +424,7 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
         t_b1 = wp.tile_broadcast(wp.tile_reshape(wp.tile_load(b1, shape=hidden, storage="shared"), shape=(hidden, 1)),
                                  shape=(hidden, samples))
         t_f = wp.tile_zeros(shape=(N_FEATURES, samples), dtype=wp.float32, storage="shared")
+        t_c = wp.tile_zeros(shape=wp.static(4 * samples), dtype=wp.vec2, storage="shared")  # each sample's contact lookups
         row = wp.where(sub == 0 and k == kk, k, -1)  # a sample's first thread writes its states
         for t in range(controls.shape[1]):
             speed = controls[kk, t, SPEED]
@@ -443,7 +442,9 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
                 residual[n] = o[n, s] + b2[n]
             vel = m2_rates(geom, speed, steer, residual, scale)
             pose = integrate_planar(pose, vel, dt)
-            att = m2_write_row(geom, heights, m, fallback, pose, vel, residual, scale, row, t, states_out)
+            # the four contact lookups shared out over the sample's threads (one barrier)
+            fit = plane_fit_shared(heights, m, geom, pose[0], pose[1], pose[2], fallback, t_c, 4 * s, sub, lanes)
+            att = m2_write_row(fit, pose, vel, residual, scale, row, t, states_out)
 
     return m2_rollout_block
 

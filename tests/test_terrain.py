@@ -430,3 +430,46 @@ def test_footprint_is_not_laid_from_a_tilt_past_the_bound(device, roll, pitch, l
     m.integrate_footprint(state)
     front = m.heights_numpy()[ic - 1 : ic + 2, ic + 1 : ic + 4]
     assert np.isfinite(front).all() if laid else np.isnan(front).all()
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _plane_fit_shared_kernel(geom: tk.VehicleGeom, heights: wp.array2d(dtype=wp.float32), meta: wp.array(dtype=tk.MapMeta),
+                             poses: wp.array(dtype=wp.vec3), samples: int, fit_out: wp.array2d(dtype=wp.float32)):
+    blk, lane = wp.tid()
+    lanes = wp.block_dim() // samples
+    s = lane // lanes
+    sub = lane - s * lanes
+    i = wp.min(blk * samples + s, poses.shape[0] - 1)
+    contacts = wp.tile_zeros(shape=16, dtype=wp.vec2, storage="shared")
+    p = poses[i]
+    f = tk.plane_fit_shared(heights, meta[0], geom, p[0], p[1], p[2], 0.2, contacts, 4 * s, sub, lanes)
+    for c in range(5):
+        fit_out[i * wp.block_dim() + lane, c] = f[c]
+
+
+@pytest.mark.usefixtures("wide_cpu_blocks")
+@pytest.mark.parametrize(("block", "samples"), [(16, 4), (8, 1), (10, 2), (6, 2), (1, 1)])
+def test_plane_fit_shared_is_plane_fit_bit_for_bit(device, rng, block, samples):
+    """The plane fit with its four contact lookups shared out over a sample's threads gives every
+    thread of the sample :func:`plane_fit`'s floats exactly: on rough ground with unseen cells and
+    at poses off the map, at 4, 5 and 8 threads a sample, and alone at 3 and 1 (no sharing)."""
+    geom = tk.vehicle_geom(GEOM_CFG)
+    n, res = 64, 0.02
+    h = (0.1 * rng.standard_normal((n, n))).astype(np.float32)
+    h[rng.random((n, n)) < 0.01] = np.nan
+    meta = make_meta((-0.64, -0.64), res, n, n, device)
+    poses = np.column_stack([rng.uniform(-0.9, 0.9, 40), rng.uniform(-0.9, 0.9, 40), rng.uniform(-np.pi, np.pi, 40)])
+    grid = wp.array(h, device=device)
+    pw = wp.array(poses.astype(np.float32), dtype=wp.vec3, device=device)
+    want = wp.zeros(len(poses), dtype=tk.vec5, device=device)
+    wp.launch(tk.plane_fit_kernel, dim=len(poses), inputs=[geom, grid, meta, pw, 0.2], outputs=[want], device=device)
+    got = wp.full((len(poses) * block, 5), np.nan, dtype=wp.float32, device=device)
+    wp.launch_tiled(_plane_fit_shared_kernel, dim=(len(poses) + samples - 1) // samples, inputs=[geom, grid, meta, pw, samples],
+                    outputs=[got], block_dim=block, device=device)
+    lanes = block // samples
+    g = got.numpy().reshape(len(poses), block, 5)
+    w = want.numpy()
+    for sample_lanes in range(lanes):  # every thread of a sample holds the fit
+        lane_of = (np.arange(len(poses)) % samples) * lanes + sample_lanes
+        np.testing.assert_array_equal(g[np.arange(len(poses)), lane_of], w)
+    assert np.isfinite(w).all() and (w[:, 4] < 1.0).any() and (w[:, 4] == 1.0).any()
