@@ -339,14 +339,17 @@ def _sequential_path_critic_kernel(cp: mk.CriticParams, path: wp.array(dtype=wp.
     critic_out[k, mk.C_PROGRESS] = cp.w_progress * remaining
 
 
-@pytest.mark.parametrize("block_dim", [mk.PATH_BLOCK, 5, 1])
-def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
-    """The path critic shares each step's search out over a block and reduces: at any block width
-    it picks the segment a search in segment order picks, ties included (a point nearest to a path
-    vertex is as near to both segments that meet there, and the lower one must win, or the next
-    step's window moves), so remaining length, counted steps and costs are bit for bit those of
-    one thread per sample. Random bent paths; rollouts that wander, reach the goal, stop exactly
-    at vertices, and one with NaN states."""
+@pytest.mark.parametrize(("block_dim", "samples"), [(mk.PATH_BLOCK, None), (mk.PATH_BLOCK, 2), (16, 1), (16, 2), (5, 1), (1, 1)],
+                         ids=["launcher", "32-threads-2-samples", "16-threads", "16-threads-2-samples", "5-threads", "1-thread"])
+def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_dim, samples, wide_cpu_blocks):
+    """The path critic shares each step's search out over a block: at any block width and samples
+    a block (the launcher's choice, 32 threads; samples of 16 threads, two a block or one, with the
+    chunked search; a step at a time at two samples of 8 threads, 5 and 1) it picks the segment a search in segment order picks, ties
+    included (a point nearest to a path vertex is as near to both segments that meet there, and
+    the lower one must win, or the next step's window moves), so remaining length, counted steps
+    and costs are bit for bit those of one thread per sample. Random bent paths; rollouts that
+    wander (jumps up to the window's reach), reach the goal, stop exactly at vertices, and one with
+    NaN states."""
     cfg, cp = critic_params()
     reached = []
     for trial in range(4):
@@ -368,7 +371,11 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
             if seq:
                 wp.launch(_sequential_path_critic_kernel, dim=K, inputs=args, outputs=o, device=device)
             else:
-                mk.launch_path_critic(*args, *o, block_dim=block_dim, device=device)
+                if samples is None:
+                    mk.launch_path_critic(*args, *o, block_dim=block_dim, device=device)
+                else:
+                    wp.launch_tiled(mk.path_critic_kernel, dim=(K + samples - 1) // samples, inputs=[args[0], samples, *args[1:]],
+                                    outputs=o, block_dim=block_dim, device=device)
             outs.append([a.numpy() for a in o])
         for want, got in zip(*outs):
             np.testing.assert_array_equal(got, want)
