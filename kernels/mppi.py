@@ -350,7 +350,12 @@ def path_samples_per_block(device, block_dim: int = PATH_BLOCK) -> int:
 def launch_path_critic(cp, path, path_length, states, remaining, counted, critic_out, *, device,
                        block_dim: int = PATH_BLOCK) -> None:
     """:func:`path_critic_kernel` over the K samples of ``states`` (K, H, NX) at ``block_dim``
-    threads a block (:func:`path_samples_per_block` samples a block)."""
+    threads a block (:func:`path_samples_per_block` samples a block; the kernel's shared tiles
+    hold PATH_BLOCK threads and PATH_BLOCK / PATH_LANES samples).
+
+    Raises:
+        ValueError: ``block_dim`` outside [1, PATH_BLOCK].
+    """
     if not 1 <= block_dim <= PATH_BLOCK:
         raise ValueError(f"block_dim = {block_dim}: the path critic's blocks have 1 to {PATH_BLOCK} threads")
     spb = path_samples_per_block(device, block_dim)

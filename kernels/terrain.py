@@ -166,7 +166,8 @@ def wheel_point(geom: VehicleGeom, x: float, y: float, cy: float, sy: float, whe
     """Contact ``wheel`` (0 front-left, 1 front-right, 2 rear-left, 3 rear-right) of a vehicle at
     (x, y) with heading cosine ``cy`` and sine ``sy``: at (+-wheelbase/2, +-track/2) in the
     yaw-aligned frame. Each contact's own expression, so a call with a run-time ``wheel`` gives
-    the same floats as one with a constant."""
+    the same floats as one with a constant (on the CPU; on CUDA the compiler may fuse a branch's
+    products differently, so :func:`plane_fit_shared` computes all four with constants)."""
     hl = 0.5 * geom.wheelbase
     hw = 0.5 * geom.track
     if wheel == 0:
@@ -240,7 +241,11 @@ def plane_fit_shared(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom:
     if lanes < 4:
         return plane_fit(heights, meta, geom, x, y, yaw, fallback)
     w = wp.min(sub, 3)
-    p = wheel_point(geom, x, y, wp.cos(yaw), wp.sin(yaw), w)
+    cy = wp.cos(yaw)
+    sy = wp.sin(yaw)
+    # all four points as plane_fit computes them (constant wheels: the same contractions on CUDA), then this thread's
+    p = wp.where(w < 2, wp.where(w == 0, wheel_point(geom, x, y, cy, sy, 0), wheel_point(geom, x, y, cy, sy, 1)),
+                 wp.where(w == 2, wheel_point(geom, x, y, cy, sy, 2), wheel_point(geom, x, y, cy, sy, 3)))
     wp.tile_scatter_masked(contacts, o + w, height_bilinear(heights, meta, p[0], p[1], fallback), sub < 4)
     return fit_contacts(geom, wp.tile_extract(contacts, o), wp.tile_extract(contacts, o + 1), wp.tile_extract(contacts, o + 2),
                         wp.tile_extract(contacts, o + 3))

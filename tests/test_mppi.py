@@ -352,10 +352,11 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
     NaN states."""
     cfg, cp = critic_params()
     reached = []
-    for trial in range(4):
+    for trial in range(6):  # the last two: paths of 2 to 6 points and horizons of 1 to 6 steps
         pts = np.cumsum(rng.uniform(-1.0, 1.0, (6, 2)) + [1.5, 0.0], axis=0)
-        path = resample_path(np.vstack([[0.0, 0.0], pts]))[: rng.integers(10, 30)]
-        K, H = 67, int(rng.integers(20, 45))
+        short = trial >= 4
+        path = resample_path(np.vstack([[0.0, 0.0], pts]))[: rng.integers(2, 7) if short else rng.integers(10, 30)]
+        K, H = 67, int(rng.integers(1, 7) if short else rng.integers(20, 45))
         # states: random walks along the path's points plus noise; some steps exactly on vertices
         idx = np.clip(np.cumsum(rng.integers(-1, 6, (K, H)), axis=1), 0, len(path) - 1)  # jumps up to the window
         states = np.zeros((K, H, NX))
@@ -383,6 +384,14 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
         np.testing.assert_array_equal(outs[0][0][3, H // 2:], np.float32(path[-1, 2] + trial * 0.1))
         reached.append((outs[0][1] < H).any())
     assert any(reached)  # some samples reached the goal (the absorbing end) too
+
+
+def test_path_critic_launch_refuses_a_block_it_has_no_room_for(device):
+    """The path critic's shared tiles hold PATH_BLOCK threads: a wider block is refused by name."""
+    z = wp.zeros(1, dtype=wp.float32, device=device)
+    with pytest.raises(ValueError, match="block_dim = 64"):
+        mk.launch_path_critic(None, None, z, wp.zeros((2, 3, NX), dtype=wp.float32, device=device), None, None, None,
+                              block_dim=64, device=device)
 
 
 def test_critics_hard_limits_and_unknown(device):
