@@ -11,7 +11,7 @@ from typing import Any
 import warp as wp
 
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, at3, step_run, vec3_at
-from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, plane_fit
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, plane_fit_cs
 from ado_warp.kernels.weights import block_sums
 
 wp.set_module_options({"enable_backward": False})
@@ -543,6 +543,8 @@ def step_critics_kernel(
         prev_yaw = x0[YAW]
         h_left = float(wp.nan)
         h_right = float(wp.nan)
+        c0 = float(0.0)  # cos and sin of prev_yaw
+        s0 = float(0.0)
         if t0 > 0:
             # the heights at the end of step t0 - 1's tracks, which run from the pose before it
             bx = at3(states, k, t0 - 1, X)
@@ -564,6 +566,11 @@ def step_critics_kernel(
             prev_x = bx
             prev_y = by
             prev_yaw = byaw
+            c0 = c1
+            s0 = s1
+        else:
+            c0 = wp.cos(prev_yaw)
+            s0 = wp.sin(prev_yaw)
         for t in range(t0, t1):
             px = at3(states, k, t, X)
             py = at3(states, k, t, Y)
@@ -577,16 +584,14 @@ def step_critics_kernel(
             c_att += cp.w_attitude * (roll * roll + pitch * pitch)
             if wp.abs(roll) > cp.rollover_limit or wp.abs(pitch) > cp.rollover_limit:
                 c_crash += cp.crash_cost
-            fit = plane_fit(heights, m, geom, px, py, yaw, fallback)
+            c1 = wp.cos(yaw)  # each heading's cosine and sine once: the plane fit, the tracks and the strike
+            s1 = wp.sin(yaw)
+            fit = plane_fit_cs(heights, m, geom, px, py, c1, s1, fallback)
             # a wheel off the plane of the other three by more than max_step (4 |twist|: one raised wheel's height)
             if 4.0 * wp.abs(fit[3]) > cp.max_step:
                 c_crash += cp.crash_cost
             # a ledge along the leading wheels' tracks since the previous step
             lead = wp.where(at3(controls, k, t, SPEED) >= 0.0, hl, -hl)
-            c0 = wp.cos(prev_yaw)
-            s0 = wp.sin(prev_yaw)
-            c1 = wp.cos(yaw)
-            s1 = wp.sin(yaw)
             tl = track_step(heights, m, prev_x + c0 * lead - s0 * hw, prev_y + s0 * lead + c0 * hw, h_left,
                             px + c1 * lead - s1 * hw, py + s1 * lead + c1 * hw, fallback)
             tr = track_step(heights, m, prev_x + c0 * lead + s0 * hw, prev_y + s0 * lead - c0 * hw, h_right,
@@ -600,6 +605,8 @@ def step_critics_kernel(
             prev_x = px
             prev_y = py
             prev_yaw = yaw
+            c0 = c1
+            s0 = s1
             # chassis strike: terrain under the centre or the front bumper above the chassis bottom
             a = -wp.tan(fit[2])
             b = wp.tan(fit[1]) / wp.cos(fit[2])

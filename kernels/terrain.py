@@ -215,8 +215,13 @@ def plane_fit(
     Returns:
         vec5 (z [m], roll [rad], pitch [rad], twist [m], known fraction of the contacts [0..1]).
     """
-    cy = wp.cos(yaw)
-    sy = wp.sin(yaw)
+    return plane_fit_cs(heights, meta, geom, x, y, wp.cos(yaw), wp.sin(yaw), fallback)
+
+
+@wp.func
+def plane_fit_cs(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, cy: float,
+                 sy: float, fallback: float) -> vec5:
+    """:func:`plane_fit` from the heading's cosine ``cy`` and sine ``sy`` (for a caller that has them already)."""
     p0 = wheel_point(geom, x, y, cy, sy, 0)
     p1 = wheel_point(geom, x, y, cy, sy, 1)
     p2 = wheel_point(geom, x, y, cy, sy, 2)
