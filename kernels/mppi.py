@@ -308,6 +308,13 @@ def band_offset(j: int) -> int:
 
 
 @wp.func
+def band_start(j: int, seg_c: int) -> int:
+    """The first segment of step j's band in a chunk whose first window was around segment
+    ``seg_c``: PATH_SEARCH (j + 1) segments below it (entry band_offset(j) + i - band_start holds segment i)."""
+    return seg_c - PATH_SEARCH * (j + 1)
+
+
+@wp.func
 def band_step(e: int) -> int:
     """The chunk step whose band holds candidate entry e (the last step for e past the bands)."""
     j = int(0)
@@ -411,17 +418,28 @@ def path_critic_kernel(
     total = path_length[0]
     bands = wp.tile_zeros(shape=wp.static(2 * (PATH_BLOCK // PATH_LANES) * PATH_BAND), dtype=wp.vec2, storage="shared")
     picks = wp.tile_zeros(shape=wp.static(2 * PATH_BLOCK), dtype=wp.vec3, storage="shared")  # two halves, by step parity
-    # step 0: the whole window, shared out over the sample's threads and reduced
-    p = wp.vec2(states[kk, 0, X], states[kk, 0, Y])
-    best = wp.vec3(1.0e30, 0.0, 0.0)  # no segment nearer: (1e30, 0, first)
-    for i in range(sub, n_seg, lanes):
-        best = nearer(best, segment_candidate(path, i, p))
-    near = path_pick(best, picks, lane, g * lanes, lanes)
-    seg = int(near[2])
-    acc = path_step(cp, near, 0, total, 0.0, horizon)  # (path cost, remaining, counted)
-    if owner:
-        remaining_out[k, 0] = acc[1]
-    if lanes >= PATH_CHUNK_LANES and n_seg > 0:
+    chunked = lanes >= PATH_CHUNK_LANES and n_seg > 0
+    seg = int(0)
+    acc = wp.vec3(0.0, total, float(horizon))  # (path cost, remaining, counted)
+    # a step at a time, each step's window shared out over the sample's threads and reduced: step 0
+    # alone when the later steps go in chunks, every step with fewer threads (the CPU, tests)
+    for t in range(wp.where(chunked, 1, horizon)):
+        first = int(0)
+        last = n_seg
+        if t > 0:
+            first = wp.max(seg - PATH_SEARCH, 0)
+            last = wp.min(seg + PATH_SEARCH + 1, n_seg)
+        p = wp.vec2(states[kk, t, X], states[kk, t, Y])
+        best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
+        for i in range(first + sub, last, lanes):
+            best = nearer(best, segment_candidate(path, i, p))
+        half = (t % 2) * PATH_BLOCK
+        near = path_pick(best, picks, half + lane, half + g * lanes, lanes)
+        seg = int(near[2])
+        acc = path_step(cp, near, t, total, acc[0], int(acc[2]))
+        if owner:
+            remaining_out[k, t] = acc[1]
+    if chunked:
         # PATH_CHUNK steps at a time: every segment their windows can reach (a band of 8 (j + 1) + 1
         # around the chunk's first window for its step j) evaluated at once over the threads, then
         # the steps' picks in order from those candidates (a sequential search in each window)
@@ -436,7 +454,7 @@ def path_critic_kernel(
             for r in range(PATH_ROUNDS):
                 e = r * lanes + sub
                 j = band_step(e)
-                i = wp.clamp(seg_c - PATH_SEARCH * (j + 1) + e - band_offset(j), 0, n_seg - 1)
+                i = wp.clamp(band_start(j, seg_c) + e - band_offset(j), 0, n_seg - 1)
                 t = wp.min(tc + j, horizon - 1)
                 q = segment_candidate(path, i, wp.vec2(states[kk, t, X], states[kk, t, Y]))
                 vd[r] = q[0]
@@ -444,7 +462,7 @@ def path_critic_kernel(
             for r in range(PATH_ROUNDS):
                 e = r * lanes + sub
                 j = band_step(e)
-                i = seg_c - PATH_SEARCH * (j + 1) + e - band_offset(j)
+                i = band_start(j, seg_c) + e - band_offset(j)
                 ok = e < PATH_BAND and tc + j < horizon and i >= 0 and i < n_seg
                 wp.tile_scatter_masked(bands, o + wp.min(e, PATH_BAND - 1), wp.vec2(vd[r], vs[r]), ok)
             for j in range(PATH_CHUNK):
@@ -452,7 +470,7 @@ def path_critic_kernel(
                 if t < horizon:
                     first = wp.max(seg - PATH_SEARCH, 0)
                     last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-                    at = o + band_offset(j) + PATH_SEARCH * (j + 1) - seg_c  # + i: segment i's entry
+                    at = o + band_offset(j) - band_start(j, seg_c)  # + i: segment i's entry
                     best = wp.vec3(1.0e30, 0.0, float(first))
                     for i in range(first, last):
                         v = wp.tile_extract(bands, at + i)
@@ -462,20 +480,6 @@ def path_critic_kernel(
                     if owner:
                         remaining_out[k, t] = acc[1]
             chunk += 1
-    else:  # a few threads a sample (the CPU, tests): a step at a time
-        for t in range(1, horizon):
-            first = wp.max(seg - PATH_SEARCH, 0)
-            last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-            p = wp.vec2(states[kk, t, X], states[kk, t, Y])
-            best = wp.vec3(1.0e30, 0.0, float(first))
-            for i in range(first + sub, last, lanes):
-                best = nearer(best, segment_candidate(path, i, p))
-            half = (t % 2) * PATH_BLOCK
-            near = path_pick(best, picks, half + lane, half + g * lanes, lanes)
-            seg = int(near[2])
-            acc = path_step(cp, near, t, total, acc[0], int(acc[2]))
-            if owner:
-                remaining_out[k, t] = acc[1]
     if owner:
         counted_out[k] = int(acc[2])
         critic_out[k, C_PATH] = acc[0]
