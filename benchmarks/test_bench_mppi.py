@@ -119,6 +119,17 @@ def test_cycle_launch_floor(benchmark, device):
     benchmark(step)
 
 
+def _time_one_node(benchmark, device, impl, res, launch):
+    """Time ``launch`` (one kernel launch) captured as a graph of one node, with the kernel's
+    resources (``res``, from :func:`ado_warp.profile.launch_resources`) in the extra info."""
+    with wp.ScopedCapture(device=device) as cap:
+        launch()
+    (r,) = res.values()
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True, registers=r.registers,
+                                local_bytes=r.local_bytes, blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)
+    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
+
+
 STEP_CRITICS_MIN_BLOCKS = (0, 12, 21)
 """Other launch bounds for the step critics in :func:`test_critic_kernel` (``step-critics-lbN``:
 N resident blocks per SM asked of the compiler, 0 none) beside the planner's
@@ -179,12 +190,7 @@ def test_critic_kernel(benchmark, device, impl):
             np.testing.assert_array_equal(a.numpy(), b.numpy())
     else:
         res = launch_resources(lambda: launch(out, impl), device)
-    with wp.ScopedCapture(device=device) as cap:
-        launch(out, impl)
-    (r,) = res.values()
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True, registers=r.registers,
-                                local_bytes=r.local_bytes, blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)
-    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
+    _time_one_node(benchmark, device, impl, res, lambda: launch(out, impl))
 
 
 REDUCE_CASES = [f"softmax-{n}" for n in (256, 512, 1024)] + [f"softmax-bisect-{n}" for n in (256, 1024)] \
@@ -242,9 +248,4 @@ def test_reduce_kernel(benchmark, device, impl):
     res = launch_resources(lambda: launch(kernel, block, out), device)
     for a, b in zip(out, ref):
         np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-4, atol=1e-7)
-    with wp.ScopedCapture(device=device) as cap:
-        launch(kernel, block, out)
-    (r,) = res.values()
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True, registers=r.registers,
-                                local_bytes=r.local_bytes, blocks_per_sm=r.blocks_per_sm, occupancy=r.occupancy)
-    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(device)))
+    _time_one_node(benchmark, device, impl, res, lambda: launch(kernel, block, out))
