@@ -224,29 +224,18 @@ def weighted_controls(weights: wp.array(dtype=wp.float32), controls: wp.array3d(
                       lane: int, nb: int) -> wp.vec4:
     """(sum_k w_k controls[k, t0], sum_k w_k controls[k, t1]) over the block (speed, steer of each):
     one pass over the samples, one reduction."""
-    n = controls.shape[0]
     v0 = float(0.0)
     s0 = float(0.0)
     v1 = float(0.0)
     s1 = float(0.0)
-    for c in range(lane, n, nb * SAMPLE_UNROLL):
-        w = strided_loads(weights, c, nb)
-        a0 = unrolled()
-        b0 = unrolled()
-        a1 = unrolled()
-        b1 = unrolled()
-        for j in range(SAMPLE_UNROLL):  # every load first (SAMPLE_UNROLL)
-            k = wp.min(c + j * nb, n - 1)
-            a0[j] = controls[k, t0, SPEED]
-            b0[j] = controls[k, t0, STEER]
-            a1[j] = controls[k, t1, SPEED]
-            b1[j] = controls[k, t1, STEER]
-        for j in range(SAMPLE_UNROLL):
-            if c + j * nb < n:
-                v0 += w[j] * a0[j]
-                s0 += w[j] * b0[j]
-                v1 += w[j] * a1[j]
-                s1 += w[j] * b1[j]
+    # one sample at a time: loading eight at once (strided_loads) took 156 registers a thread, one
+    # block of 256 an SM, and 1 us more on an H100 (nineteenth session); the softmax keeps it
+    for k in range(lane, controls.shape[0], nb):
+        w = weights[k]
+        v0 += w * controls[k, t0, SPEED]
+        s0 += w * controls[k, t0, STEER]
+        v1 += w * controls[k, t1, SPEED]
+        s1 += w * controls[k, t1, STEER]
     return block_sums(wp.vec4(v0, s0, v1, s1))
 
 
@@ -299,16 +288,9 @@ def update_nominal_kernel(
             nominal_out[b, STEER] = u[1]
     else:
         c = b - horizon
-        n = controls.shape[0]
         acc = float(0.0)
-        for c0 in range(lane, n, nb * SAMPLE_UNROLL):
-            w = strided_loads(weights, c0, nb)
-            v = unrolled()
-            for j in range(SAMPLE_UNROLL):
-                v[j] = critic[wp.min(c0 + j * nb, n - 1), c]
-            for j in range(SAMPLE_UNROLL):
-                if c0 + j * nb < n:
-                    acc += w[j] * v[j]
+        for k in range(lane, controls.shape[0], nb):
+            acc += weights[k] * critic[k, c]
         total = block_sum(acc)
         if lane == 0:
             critic_mean_out[c] = total
