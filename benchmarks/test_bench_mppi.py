@@ -193,6 +193,53 @@ def test_critic_kernel(benchmark, device, impl):
     _time_one_node(benchmark, device, impl, res, lambda: launch(out, impl))
 
 
+@pytest.mark.parametrize("impl", ["serial", "branches", "branches-join"])
+def test_critics_overlap(benchmark, device, impl):
+    """The path critic and the step critics of one planner cycle (K = 2000, H = 30, M1) as one
+    graph: one after the other as the cycle runs them (``serial``), or on two branches of the graph
+    that may run at once (``branches``; the step critics then read the previous launch's
+    ``remaining`` and ``counted``, so the sums are not the cycle's: a timing of the overlap alone),
+    ``branches-join`` with a third node of K threads after both (where a join of their sums would
+    go). Whether the overlap pays for the join node."""
+    if device == "cpu":
+        pytest.skip("graph branches of CUDA streams")
+    from ado_warp.kernels import mppi as mk
+
+    cfg, terrain, _, x0 = make_scene(device)
+    p = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
+    p.set_path([[0.0, 0.0], [6.0, 0.5]])
+    p.step(x0)
+    d = wp.get_device(device)
+    side = wp.Stream(d)
+
+    def path():
+        mk.launch_path_critic(p.critics, p.path, p.path_length, p.states, p._remaining, p._counted, p.critic, device=d)
+
+    def step():
+        wp.launch_tiled(mk.step_critics_kernel, dim=K_FULL,
+                        inputs=[p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.controls, p.states,
+                                p._remaining, p._counted], outputs=[p.cost, p.critic], block_dim=mk.CRITIC_BLOCK, device=d)
+
+    path()
+    step()
+    wp.synchronize_device(d)
+    with wp.ScopedCapture(device=d) as cap:
+        if impl == "serial":
+            path()
+            step()
+        else:
+            main = wp.get_stream(d)
+            side.wait_stream(main)
+            with wp.ScopedStream(side):
+                step()
+            path()
+            main.wait_stream(side)
+            if impl == "branches-join":
+                wp.launch(_touch_kernel, dim=K_FULL, inputs=[p.cost], block_dim=256, device=d)
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, kernel=impl, graph=True)
+    benchmark(lambda: (wp.capture_launch(cap.graph), wp.synchronize_device(d)))
+
+
 REDUCE_CASES = [f"softmax-{n}" for n in (256, 512, 1024)] + [f"softmax-bisect-{n}" for n in (256, 1024)] \
     + [f"update-{n}" for n in (256, 512, 1024)]
 """The cycle's two reduction kernels at block sizes other than the planner's
