@@ -341,6 +341,40 @@ def path_pick(best: wp.vec3, picks: Any, slot: int, first: int, lanes: int) -> w
     return near
 
 
+@wp.func
+def band_entry(bands: Any, at: int, i: int, n_seg: int) -> wp.vec3:
+    """Segment i's candidate from a chunk's ``bands`` (its entry at ``at + i``) as :func:`nearer`
+    takes it; a segment past the path's ends (an entry never written) infinitely far."""
+    v = wp.tile_extract(bands, at + i)
+    return wp.vec3(wp.where(i >= 0 and i < n_seg, v[0], wp.inf), v[1], float(i))
+
+
+PATH_WAYS = 3
+"""Interleaved chains of :func:`window_pick` (the window's 2 PATH_SEARCH + 1 = 9 segments, 3 each)."""
+assert (2 * PATH_SEARCH + 1) % PATH_WAYS == 0
+
+
+@wp.func
+def window_pick(bands: Any, at: int, seg: int, n_seg: int) -> wp.vec3:
+    """The sequential search's pick in the window of 2 PATH_SEARCH + 1 segments around ``seg`` (those
+    on the path), from a chunk's ``bands`` (segment i's entry at ``at + i``; none: (1e30, 0, the
+    window's first segment)). The window's entries are read at once and folded in PATH_WAYS
+    interleaved chains, then the chains' picks together: :func:`nearer` is a total order over the
+    non-NaN distances it keeps, so the grouping gives the first minimum bit for bit, with a chain a
+    third as long as the search's on the chain of dependent steps."""
+    far = wp.vec3(wp.inf, 0.0, 1.0e9)
+    w0 = far
+    w1 = far
+    w2 = far
+    for r in range(wp.static((2 * PATH_SEARCH + 1) // PATH_WAYS)):
+        i = seg - PATH_SEARCH + PATH_WAYS * r
+        w0 = nearer(w0, band_entry(bands, at, i, n_seg))
+        w1 = nearer(w1, band_entry(bands, at, i + 1, n_seg))
+        w2 = nearer(w2, band_entry(bands, at, i + 2, n_seg))
+    none = wp.vec3(1.0e30, 0.0, float(wp.max(seg - PATH_SEARCH, 0)))
+    return nearer(none, nearer(nearer(w0, w1), w2))
+
+
 PATH_BLOCK = 32
 """Threads of a block of :func:`path_critic_kernel` on CUDA (one warp)."""
 PATH_LANES = 16
@@ -468,13 +502,7 @@ def path_critic_kernel(
             for j in range(PATH_CHUNK):
                 t = tc + j
                 if t < horizon:
-                    first = wp.max(seg - PATH_SEARCH, 0)
-                    last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-                    at = o + band_offset(j) - band_start(j, seg_c)  # + i: segment i's entry
-                    best = wp.vec3(1.0e30, 0.0, float(first))
-                    for i in range(first, last):
-                        v = wp.tile_extract(bands, at + i)
-                        best = nearer(best, wp.vec3(v[0], v[1], float(i)))
+                    best = window_pick(bands, o + band_offset(j) - band_start(j, seg_c), seg, n_seg)
                     seg = int(best[2])
                     acc = path_step(cp, best, t, total, acc[0], int(acc[2]))
                     if owner:
