@@ -119,6 +119,45 @@ def test_cycle_launch_floor(benchmark, device):
     benchmark(step)
 
 
+MARGINAL_CASES = ("none", "sample_controls", "m1_rollout", "path_critic", "step_critics", "softmax_weights",
+                  "update_nominal", "all")
+"""The kernels :func:`test_cycle_marginal` leaves out of M1's cycle graph, one at a time (by its key),
+none, or all six."""
+
+
+@pytest.mark.parametrize("skip", MARGINAL_CASES)
+def test_cycle_marginal(benchmark, device, skip):
+    """M1's whole cycle as :func:`test_mppi_cycle` times it (``MPPIPlanner.step``), its graph captured
+    with one kernel left out: the difference to ``none`` is what that kernel adds to the cycle inside
+    the graph (its work, its node, its start and drain), beside the uncaptured device times of the
+    breakdown; ``all`` is the graph of the copies and the event alone. The kernels left in compute
+    on the last cycle's arrays, so the timing is the cycle's but the command is not."""
+    if device == "cpu":
+        pytest.skip("the nodes of a CUDA graph")
+    cfg, terrain, _, x0 = make_scene(device)
+    planner = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
+    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+    planner.step(x0)
+    real = wp.launch, wp.launch_tiled
+
+    def leave_out(fn):
+        def launch(kernel, *args, **kw):
+            if skip == "all" or kernel.key.startswith(skip):
+                return None
+            return fn(kernel, *args, **kw)
+        return launch
+
+    wp.launch, wp.launch_tiled = leave_out(real[0]), leave_out(real[1])
+    try:
+        with wp.ScopedCapture(device=device) as cap:
+            planner._launch_cycle(planner.models["m1"])
+    finally:
+        wp.launch, wp.launch_tiled = real
+    planner.graphs["m1"] = cap.graph
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model="m1", left_out=skip, graph=True)
+    benchmark(lambda: planner.step(x0))
+
+
 def _time_one_node(benchmark, device, impl, res, launch):
     """Time ``launch`` (one kernel launch) captured as a graph of one node, with the kernel's
     resources (``res``, from :func:`ado_warp.profile.launch_resources`) in the extra info."""
