@@ -179,8 +179,8 @@ N resident blocks per SM asked of the compiler, 0 none) beside the planner's
                          + [f"step-critics-lb{n}" for n in STEP_CRITICS_MIN_BLOCKS])
 def test_critic_kernel(benchmark, device, impl):
     """One critics kernel alone, as a graph of one node, on one planner cycle's rollouts (K = 2000,
-    H = 30, M1, the cycle's path window): the path critic (two samples a warp, four steps' candidates
-    at a time; a one-thread-per-sample version took 57.0 us against its 32.6 on an H100 and was
+    H = 30, M1, the cycle's path window): the path critic (two samples a warp, a register-shuffle
+    reduction per step; a one-thread-per-sample version took 57.0 us against its 32.6 on an H100 and was
     dropped) and the step critics (one warp per sample, a thread per step), also compiled with
     other launch bounds (``step-critics-lbN``: N resident blocks per SM asked for, fewer registers,
     more samples at once; the same outputs bit for bit, checked); "empty" is a kernel of the same grid that does nothing (the

@@ -75,3 +75,29 @@ return *reinterpret_cast<const float*>(reinterpret_cast<const char*>(a.data) + (
 def at3(a: wp.array3d(dtype=wp.float32), i: int, j: int, k: int) -> float:
     """``a[i, j, k]`` (see above)."""
     ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return true;
+#else
+    return false;
+#endif
+""")
+def on_cuda() -> bool:
+    """Whether the calling kernel runs on a CUDA device (compile-time in the generated code)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __shfl_sync(0xffffffffu, value, src);
+#else
+    return value;
+#endif
+""")
+def warp_broadcast(value: float, src: int) -> float:
+    """Thread ``src``'s ``value`` to every thread of a one-warp block (a register shuffle,
+    ``__shfl_sync``); call it with every thread of the warp and on CUDA only (:func:`on_cuda`; the
+    CPU returns the caller's own ``value``)."""
+    ...

@@ -6,11 +6,9 @@ update_nominal`` (the last two in :mod:`ado_warp.kernels.weights`; the update al
 noise counter). The host reads back only the command.
 """
 
-from typing import Any
-
 import warp as wp
 
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, at3, step_run, vec3_at
+from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, at3, on_cuda, step_run, vec3_at, warp_broadcast
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, plane_fit_cs
 from ado_warp.kernels.weights import block_sums
 
@@ -213,6 +211,36 @@ def nearer(a: wp.vec3, b: wp.vec3) -> wp.vec3:
     return a
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    if (lanes == 32 || lanes == 16) {
+        wp::vec3 b = best;
+        #pragma unroll
+        for (int off = 16; off > 0; off >>= 1) {
+            if (off >= lanes) continue;  // (uniform) the first round only in a 32-thread group
+            const float d = __shfl_xor_sync(0xffffffffu, b[0], off);
+            const float s = __shfl_xor_sync(0xffffffffu, b[1], off);
+            const float i = __shfl_xor_sync(0xffffffffu, b[2], off);
+            if (d < b[0] || (d == b[0] && i < b[2]))
+                b = wp::vec3(d, s, i);
+        }
+        return b;
+    }
+#endif
+    return best;
+""")
+def warp_nearest(best: wp.vec3, lanes: int) -> wp.vec3:
+    """:func:`nearer` over each aligned group of ``lanes`` threads of a warp (16 or 32), returned to
+    every thread of the group: a butterfly of register shuffles (``__shfl_xor_sync``; an offset
+    below the group's width never leaves it), no shared memory and no barrier. Call it with every
+    thread of the warp and on CUDA only (:func:`on_cuda`; any other ``lanes``, and the CPU, return
+    ``best`` unchanged). The snippet repeats :func:`nearer`'s comparison (a native snippet cannot
+    call a Warp function); the path critic's bit-for-bit test against a sequential search holds it
+    to it on CUDA. The pick is the first minimum whatever the order of the pairings, because
+    :func:`nearer` is a total order over the non-NaN partials it meets."""
+    ...
+
+
 TRACK_SAMPLES = wp.constant(8)
 """Most samples along a wheel's track in one rollout step (a longer step is sampled more sparsely)."""
 
@@ -271,115 +299,12 @@ def track_end_height(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, ax: f
     return wp.where(s[1] > 0.5, s[0], wp.nan)
 
 
-@wp.func
-def path_step(cp: CriticParams, near: wp.vec3, t: int, total: float, c_path: float, counted: int) -> wp.vec3:
-    """One step of the path critic from its pick ``near`` (squared distance, arc length, segment):
-    (path cost so far, remaining length, counted steps as a float). The goal is absorbing: the
-    steps after the first one within goal_radius of it cost nothing."""
-    remaining = total - near[1]
-    c = c_path
-    n = counted
-    if t < n:
-        c += cp.w_path * near[0]
-        if remaining <= cp.goal_radius:
-            n = t + 1
-    return wp.vec3(c, remaining, float(n))
-
-
-PATH_CHUNK = 4
-"""Steps of the path critic resolved together after the first (with PATH_CHUNK_LANES threads or
-more a sample): their candidates are evaluated at once, so the chain of dependent picks waits on
-one round of candidates a chunk instead of one a step."""
-PATH_BAND = PATH_SEARCH * PATH_CHUNK * (PATH_CHUNK + 1) + PATH_CHUNK
-"""Candidates a chunk: a pick moves at most PATH_SEARCH segments a step, so step j of a chunk
-(from 0) can search only the 2 PATH_SEARCH (j + 1) + 1 segments around the chunk's first window;
-summed over the chunk (84 at 4 steps)."""
-PATH_CHUNK_LANES = 16
-"""Fewest threads a sample for the chunked search (below: a step at a time)."""
-PATH_ROUNDS = (PATH_BAND + PATH_CHUNK_LANES - 1) // PATH_CHUNK_LANES
-"""Candidates a thread evaluates a chunk (6: the band over 16 threads; a wider sample masks the rest)."""
-band_round = wp.types.vector(length=PATH_ROUNDS, dtype=wp.float32)
-
-
-@wp.func
-def band_offset(j: int) -> int:
-    """First entry of step j's band in a chunk's candidates: the sum over j' < j of 2 PATH_SEARCH (j' + 1) + 1."""
-    return PATH_SEARCH * j * (j + 1) + j
-
-
-@wp.func
-def band_start(j: int, seg_c: int) -> int:
-    """The first segment of step j's band in a chunk whose first window was around segment
-    ``seg_c``: PATH_SEARCH (j + 1) segments below it (entry band_offset(j) + i - band_start holds segment i)."""
-    return seg_c - PATH_SEARCH * (j + 1)
-
-
-@wp.func
-def band_step(e: int) -> int:
-    """The chunk step whose band holds candidate entry e (the last step for e past the bands)."""
-    j = int(0)
-    for jj in range(1, PATH_CHUNK):
-        if e >= band_offset(jj):
-            j = jj
-    return j
-
-
-@wp.func
-def path_pick(best: wp.vec3, picks: Any, slot: int, first: int, lanes: int) -> wp.vec3:
-    """:func:`nearer` over a sample's ``lanes`` threads, returned to each: every thread's ``best``
-    into the shared tile ``picks`` at ``first + its lane`` (``slot``), one barrier, then each folds
-    its sample's entries in lane order. The pick is the first minimum whatever the order, because
-    :func:`nearer` is a total order over the non-NaN partials it meets. Call it with every thread of
-    the block; a one-thread sample returns ``best``. Alternate two halves of ``picks`` between
-    calls: a call's writes then never meet the previous call's reads."""
-    if lanes == 1:
-        return best
-    wp.tile_scatter_masked(picks, slot, best, True)
-    near = wp.tile_extract(picks, first)
-    for j in range(1, lanes):
-        near = nearer(near, wp.tile_extract(picks, first + j))
-    return near
-
-
-@wp.func
-def band_entry(bands: Any, at: int, i: int, n_seg: int) -> wp.vec3:
-    """Segment i's candidate from a chunk's ``bands`` (its entry at ``at + i``) as :func:`nearer`
-    takes it; a segment past the path's ends (an entry never written) infinitely far."""
-    v = wp.tile_extract(bands, at + i)
-    return wp.vec3(wp.where(i >= 0 and i < n_seg, v[0], wp.inf), v[1], float(i))
-
-
-PATH_WAYS = 3
-"""Interleaved chains of :func:`window_pick` (the window's 2 PATH_SEARCH + 1 = 9 segments, 3 each)."""
-assert (2 * PATH_SEARCH + 1) % PATH_WAYS == 0
-
-
-@wp.func
-def window_pick(bands: Any, at: int, seg: int, n_seg: int) -> wp.vec3:
-    """The sequential search's pick in the window of 2 PATH_SEARCH + 1 segments around ``seg`` (those
-    on the path), from a chunk's ``bands`` (segment i's entry at ``at + i``; none: (1e30, 0, the
-    window's first segment)). The window's entries are read at once and folded in PATH_WAYS
-    interleaved chains, then the chains' picks together: :func:`nearer` is a total order over the
-    non-NaN distances it keeps, so the grouping gives the first minimum bit for bit, with a chain a
-    third as long as the search's on the chain of dependent steps."""
-    far = wp.vec3(wp.inf, 0.0, 1.0e9)
-    w0 = far
-    w1 = far
-    w2 = far
-    for r in range(wp.static((2 * PATH_SEARCH + 1) // PATH_WAYS)):
-        i = seg - PATH_SEARCH + PATH_WAYS * r
-        w0 = nearer(w0, band_entry(bands, at, i, n_seg))
-        w1 = nearer(w1, band_entry(bands, at, i + 1, n_seg))
-        w2 = nearer(w2, band_entry(bands, at, i + 2, n_seg))
-    none = wp.vec3(1.0e30, 0.0, float(wp.max(seg - PATH_SEARCH, 0)))
-    return nearer(none, nearer(nearer(w0, w1), w2))
-
-
 PATH_BLOCK = 32
 """Threads of a block of :func:`path_critic_kernel` on CUDA (one warp)."""
 PATH_LANES = 16
 """Threads per sample of :func:`path_critic_kernel` in the one-warp CUDA block (two samples a
-warp): a chunk's PATH_BAND candidates take ceil(84 / 16) = 6 rounds."""
+warp): a step's window after the first (2 PATH_SEARCH + 1 = 9 segments) fits, and the pick is a
+4-round butterfly, for half the warps of one sample a warp."""
 
 
 def path_samples_per_block(device, block_dim: int = PATH_BLOCK) -> int:
@@ -391,14 +316,7 @@ def path_samples_per_block(device, block_dim: int = PATH_BLOCK) -> int:
 def launch_path_critic(cp, path, path_length, states, remaining, counted, critic_out, *, device,
                        block_dim: int = PATH_BLOCK) -> None:
     """:func:`path_critic_kernel` over the K samples of ``states`` (K, H, NX) at ``block_dim``
-    threads a block (:func:`path_samples_per_block` samples a block; the kernel's shared tiles
-    hold PATH_BLOCK threads and PATH_BLOCK / PATH_LANES samples).
-
-    Raises:
-        ValueError: ``block_dim`` outside [1, PATH_BLOCK].
-    """
-    if not 1 <= block_dim <= PATH_BLOCK:
-        raise ValueError(f"block_dim = {block_dim}: the path critic's blocks have 1 to {PATH_BLOCK} threads")
+    threads a block (:func:`path_samples_per_block` samples a block)."""
     spb = path_samples_per_block(device, block_dim)
     k = states.shape[0]
     wp.launch_tiled(path_critic_kernel, dim=(k + spb - 1) // spb, inputs=[cp, spb, path, path_length, states],
@@ -422,16 +340,14 @@ def path_critic_kernel(
     """The path-following part of sample k's cost (launch: :func:`launch_path_critic`; the only
     part of the critics that is sequential over the horizon), each sample on block_dim /
     ``samples_per_block`` threads: each step's nearest path point is searched near the previous
-    step's (the path is monotone: the window of 2 PATH_SEARCH + 1 segments around its pick, the
-    whole path at step 0), and the pick is the first minimum of :func:`nearer`, as a search in
-    segment order picks it. Step 0's segments are shared out over the sample's threads and
-    reduced (:func:`path_pick`). With PATH_CHUNK_LANES threads a sample or more, the later steps
-    go PATH_CHUNK at a time: the threads evaluate every segment the chunk's windows can reach
-    (PATH_BAND candidates, into shared memory, double-buffered between chunks), then every
-    thread runs the chunk's searches in order on them; so the chain of dependent picks waits on
-    one round of candidates a chunk, not one a step. Fewer threads take a step at a time. Every
-    way gives the sequential search's picks and sums bit for bit; a block's second sample past K
-    computes on the last one and writes nothing.
+    step's (the path is monotone), the window's segments shared out over the sample's threads and
+    the nearest picked by one reduction (:func:`nearer`: the first minimum, as a search in segment
+    order picks it; in the one-warp CUDA block register shuffles over PATH_LANES threads,
+    :func:`warp_nearest`, else a tile reduction over a one-sample block), so the result does not
+    depend on the block. In the one-warp block the step positions are loaded PATH_LANES steps at a
+    time, one a thread, and handed round by :func:`warp_broadcast` (the search chain waits on no
+    load of the states); both samples of a warp run the same steps, so every shuffle meets the
+    whole warp, and a second sample past K computes on the last one and writes nothing.
 
     Writes the remaining path length at every step (``remaining_out`` (K, H) [m]), the number of steps
     that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
@@ -450,68 +366,51 @@ def path_critic_kernel(
     horizon = states.shape[1]
     n_seg = path.shape[0] - 1
     total = path_length[0]
-    bands = wp.tile_zeros(shape=wp.static(2 * (PATH_BLOCK // PATH_LANES) * PATH_BAND), dtype=wp.vec2, storage="shared")
-    picks = wp.tile_zeros(shape=wp.static(2 * PATH_BLOCK), dtype=wp.vec3, storage="shared")  # two halves, by step parity
-    chunked = lanes >= PATH_CHUNK_LANES and n_seg > 0
+    c_path = float(0.0)
     seg = int(0)
-    acc = wp.vec3(0.0, total, float(horizon))  # (path cost, remaining, counted)
-    # a step at a time, each step's window shared out over the sample's threads and reduced: step 0
-    # alone when the later steps go in chunks, every step with fewer threads (the CPU, tests)
-    for t in range(wp.where(chunked, 1, horizon)):
-        first = int(0)
-        last = n_seg
-        if t > 0:
-            first = wp.max(seg - PATH_SEARCH, 0)
-            last = wp.min(seg + PATH_SEARCH + 1, n_seg)
-        p = wp.vec2(states[kk, t, X], states[kk, t, Y])
-        best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
-        for i in range(first + sub, last, lanes):
-            best = nearer(best, segment_candidate(path, i, p))
-        half = (t % 2) * PATH_BLOCK
-        near = path_pick(best, picks, half + lane, half + g * lanes, lanes)
-        seg = int(near[2])
-        acc = path_step(cp, near, t, total, acc[0], int(acc[2]))
-        if owner:
-            remaining_out[k, t] = acc[1]
-    if chunked:
-        # PATH_CHUNK steps at a time: every segment their windows can reach (a band of 8 (j + 1) + 1
-        # around the chunk's first window for its step j) evaluated at once over the threads, then
-        # the steps' picks in order from those candidates (a sequential search in each window)
-        chunk = int(0)
-        for tc in range(1, horizon, PATH_CHUNK):
-            o = ((chunk % 2) * wp.static(PATH_BLOCK // PATH_LANES) + g) * PATH_BAND  # double-buffered
-            seg_c = seg
-            # every round's candidate first, at clamped indices and without a branch, so that their
-            # loads and arithmetic overlap; then the rounds' entries into shared memory
-            vd = band_round()
-            vs = band_round()
-            for r in range(PATH_ROUNDS):
-                e = r * lanes + sub
-                j = band_step(e)
-                i = wp.clamp(band_start(j, seg_c) + e - band_offset(j), 0, n_seg - 1)
-                t = wp.min(tc + j, horizon - 1)
-                q = segment_candidate(path, i, wp.vec2(states[kk, t, X], states[kk, t, Y]))
-                vd[r] = q[0]
-                vs[r] = q[1]
-            for r in range(PATH_ROUNDS):
-                e = r * lanes + sub
-                j = band_step(e)
-                i = band_start(j, seg_c) + e - band_offset(j)
-                ok = e < PATH_BAND and tc + j < horizon and i >= 0 and i < n_seg
-                wp.tile_scatter_masked(bands, o + wp.min(e, PATH_BAND - 1), wp.vec2(vd[r], vs[r]), ok)
-            for j in range(PATH_CHUNK):
-                t = tc + j
-                if t < horizon:
-                    best = window_pick(bands, o + band_offset(j) - band_start(j, seg_c), seg, n_seg)
-                    seg = int(best[2])
-                    acc = path_step(cp, best, t, total, acc[0], int(acc[2]))
-                    if owner:
-                        remaining_out[k, t] = acc[1]
-            chunk += 1
+    remaining = total
+    counted = horizon
+    one_warp = nb == 32 and on_cuda() and (lanes == 16 or lanes == 32)  # CUDA's launch: register shuffles
+    for c0 in range(0, horizon, lanes):
+        # one warp: the chunk's step positions loaded at once, one step a thread, and handed to the
+        # sample's threads step by step (the search chain then waits on no global load of the states)
+        own_x = float(0.0)
+        own_y = float(0.0)
+        if one_warp and c0 + sub < horizon:
+            own_x = states[kk, c0 + sub, X]
+            own_y = states[kk, c0 + sub, Y]
+        for t in range(c0, wp.min(c0 + lanes, horizon)):
+            first = int(0)
+            last = n_seg
+            if t > 0:
+                first = wp.max(seg - PATH_SEARCH, 0)
+                last = wp.min(seg + PATH_SEARCH + 1, n_seg)
+            p = wp.vec2(0.0, 0.0)
+            if one_warp:
+                src = g * lanes + t - c0
+                p = wp.vec2(warp_broadcast(own_x, src), warp_broadcast(own_y, src))
+            else:
+                p = wp.vec2(states[kk, t, X], states[kk, t, Y])
+            best = wp.vec3(1.0e30, 0.0, float(first))  # no segment nearer: (1e30, 0, first)
+            for i in range(first + sub, last, lanes):
+                best = nearer(best, segment_candidate(path, i, p))
+            near = best
+            if one_warp:
+                near = warp_nearest(best, lanes)
+            elif nb > 1:  # any other block (tests; one sample a block): a tile reduction; every thread gets the pick
+                near = wp.tile_extract(wp.tile_reduce(nearer, wp.tile(best, preserve_type=True)), 0)
+            seg = int(near[2])
+            remaining = total - near[1]
+            if owner:
+                remaining_out[k, t] = remaining
+            if t < counted:
+                c_path += cp.w_path * near[0]
+                if remaining <= cp.goal_radius:
+                    counted = t + 1
     if owner:
-        counted_out[k] = int(acc[2])
-        critic_out[k, C_PATH] = acc[0]
-        critic_out[k, C_PROGRESS] = cp.w_progress * acc[1]
+        counted_out[k] = counted
+        critic_out[k, C_PATH] = c_path
+        critic_out[k, C_PROGRESS] = cp.w_progress * remaining
 
 
 CRITIC_BLOCK = 32

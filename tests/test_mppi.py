@@ -339,17 +339,14 @@ def _sequential_path_critic_kernel(cp: mk.CriticParams, path: wp.array(dtype=wp.
     critic_out[k, mk.C_PROGRESS] = cp.w_progress * remaining
 
 
-@pytest.mark.parametrize(("block_dim", "samples"), [(mk.PATH_BLOCK, None), (mk.PATH_BLOCK, 2), (16, 1), (16, 2), (5, 1), (1, 1)],
-                         ids=["launcher", "32-threads-2-samples", "16-threads", "16-threads-2-samples", "5-threads", "1-thread"])
-def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_dim, samples, wide_cpu_blocks):
-    """The path critic shares each step's search out over a block: at any block width and samples
-    a block (the launcher's choice, 32 threads; samples of 16 threads, two a block or one, with the
-    chunked search; a step at a time at two samples of 8 threads, 5 and 1) it picks the segment a search in segment order picks, ties
-    included (a point nearest to a path vertex is as near to both segments that meet there, and
-    the lower one must win, or the next step's window moves), so remaining length, counted steps
-    and costs are bit for bit those of one thread per sample. Random bent paths; rollouts that
-    wander (jumps up to the window's reach), reach the goal, stop exactly at vertices, and one with
-    NaN states."""
+@pytest.mark.parametrize("block_dim", [mk.PATH_BLOCK, 5, 1])
+def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_dim, wide_cpu_blocks):
+    """The path critic shares each step's search out over a block and reduces: at any block width
+    it picks the segment a search in segment order picks, ties included (a point nearest to a path
+    vertex is as near to both segments that meet there, and the lower one must win, or the next
+    step's window moves), so remaining length, counted steps and costs are bit for bit those of
+    one thread per sample. Random bent paths; rollouts that wander, reach the goal, stop exactly
+    at vertices, and one with NaN states."""
     cfg, cp = critic_params()
     reached = []
     for trial in range(6):  # the last two: paths of 2 to 6 points and horizons of 1 to 6 steps
@@ -372,11 +369,7 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
             if seq:
                 wp.launch(_sequential_path_critic_kernel, dim=K, inputs=args, outputs=o, device=device)
             else:
-                if samples is None:
-                    mk.launch_path_critic(*args, *o, block_dim=block_dim, device=device)
-                else:
-                    wp.launch_tiled(mk.path_critic_kernel, dim=(K + samples - 1) // samples, inputs=[args[0], samples, *args[1:]],
-                                    outputs=o, block_dim=block_dim, device=device)
+                mk.launch_path_critic(*args, *o, block_dim=block_dim, device=device)
             outs.append([a.numpy() for a in o])
         for want, got in zip(*outs):
             np.testing.assert_array_equal(got, want)
@@ -384,14 +377,6 @@ def test_path_critic_is_the_sequential_searchs_bit_for_bit(device, rng, block_di
         np.testing.assert_array_equal(outs[0][0][3, H // 2:], np.float32(path[-1, 2] + trial * 0.1))
         reached.append((outs[0][1] < H).any())
     assert any(reached)  # some samples reached the goal (the absorbing end) too
-
-
-def test_path_critic_launch_refuses_a_block_it_has_no_room_for(device):
-    """The path critic's shared tiles hold PATH_BLOCK threads: a wider block is refused by name."""
-    z = wp.zeros(1, dtype=wp.float32, device=device)
-    with pytest.raises(ValueError, match="block_dim = 64"):
-        mk.launch_path_critic(None, None, z, wp.zeros((2, 3, NX), dtype=wp.float32, device=device), None, None, None,
-                              block_dim=64, device=device)
 
 
 def test_critics_hard_limits_and_unknown(device):
