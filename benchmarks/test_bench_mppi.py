@@ -43,9 +43,10 @@ def test_mppi_cycle(benchmark, device, name):
         benchmark(lambda: planner.step(x0))
 
 
-CYCLE_BLOCK_CASES = [("m2", 64, 1), ("m2", 32, 2), ("m3", 64, 1), ("m3", 32, 1)]
-"""Whole cycles at block shapes other than the defaults (M2 64 x 8, M3 64 x 4): one sample a block
-(the first default) and a runner-up of the fifteenth session's rollout sweep."""
+CYCLE_BLOCK_CASES = [("m2", 64, 1), ("m2", 32, 2), ("m2", 64, 8), ("m3", 64, 1), ("m3", 32, 1)]
+"""Whole cycles at block shapes other than the defaults (M2 128 x 16, M3 64 x 4): one sample a block
+(the first default), a runner-up of the fifteenth session's rollout sweep, and M2's default before the
+nineteenth session (64 x 8)."""
 
 
 @pytest.mark.parametrize(("name", "threads", "samples"), CYCLE_BLOCK_CASES,

@@ -345,18 +345,19 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
     return m2_rollout
 
 
-BLOCK_THREADS = 64
+BLOCK_THREADS = 128
 """Threads per block of the block rollout (:func:`m2_block_kernel`) on CUDA."""
-BLOCK_SAMPLES = 8
+BLOCK_SAMPLES = 16
 """Samples per block of the block rollout on CUDA (each gets ``BLOCK_THREADS // BLOCK_SAMPLES`` = 8
 threads for its physics): several samples per warp run their per-step physics side by side
-instead of every thread of a block repeating one sample's, and each layer's matmul has eight
-columns. The kernel needs 207 registers a thread at 8 samples a block (173 at 4; sm_90), so an SM
-holds 4 blocks of 64 threads: K = 2000 samples in one wave on a 132-SM H100 from 4 samples a
-block up. Measured there
-(sixteenth session, BENCHMARKS.md, K = 2000, H = 30): 216 us a rollout at 64 x 8, 243 us at
-64 x 4, 213 us at 128 x 16 (125 blocks: fewer SMs busy, so less to gain on a smaller GPU),
-259 / 283 / 331 us at 32 x 4 / 32 x 8 / 32 x 2, 593 / 708 us at 32 x 1 / 64 x 1."""
+instead of every thread of a block repeating one sample's, and each layer's matmul has sixteen
+columns, so every weight read from shared memory serves sixteen samples. The kernel needs 229
+registers a thread (sm_90), so an SM holds 2 blocks of 128 threads: K = 2000 samples (125 blocks)
+in one wave on a 132-SM H100. Measured there (nineteenth session, BENCHMARKS.md, K = 2000,
+H = 30, one run): 155.2 us a rollout at 128 x 16, 168.3 at 64 x 8 (the default before), 190.8 at
+64 x 4, 199.5 / 211.0 / 261.3 us at 32 x 4 / 32 x 8 / 32 x 2, 486.0 / 645.6 us at 32 x 1 / 64 x 1;
+the whole cycle 237.2 us against 245.4 at 64 x 8. A smaller GPU runs K = 2000 in several waves
+either way; the sixteen columns' reuse of each weight does not depend on the GPU."""
 
 
 @functools.cache
