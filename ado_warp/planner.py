@@ -119,11 +119,15 @@ class MPPIPlanner:
         extra_readout: floats that such work may write into :attr:`extra_readout` (device; None
             for 0) to have them come back in the cycle's graph after the post-cycle hooks
             (:meth:`read_extra` waits for them).
+        fused_critics: both critics in one kernel (:func:`ado_warp.kernels.mppi.critics_kernel`;
+            the same costs bit for bit, one graph node fewer) instead of two (default: two, until
+            the one kernel has been timed against them on a GPU).
     """
 
     def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=(),
-                 post_cycle=(), extra_readout: int = 0):
+                 post_cycle=(), extra_readout: int = 0, fused_critics: bool = False):
         self.cfg = cfg
+        self.fused_critics = bool(fused_critics)
         mp = cfg.mppi
         self.device = wp.get_device(device if device is not None else terrain.device)
         if str(terrain.device) != str(self.device):
@@ -283,7 +287,8 @@ class MPPIPlanner:
                         outputs=[self.controls], block_dim=mk.SAMPLE_BLOCK, device=d)
         model.rollout(self.x0, self.controls, self.terrain, self.states)
         mk.launch_critics(self.critics, self.geom, self.terrain.heights, self.terrain.meta, self.x0, self.path, self.path_length,
-                          self.controls, self.states, self._remaining, self._counted, self.cost, self.critic, device=d)
+                          self.controls, self.states, self._remaining, self._counted, self.cost, self.critic, device=d,
+                          fused=self.fused_critics)
         wp.launch_tiled(
             wk.softmax_weights_kernel,
             dim=1,

@@ -24,19 +24,23 @@ def make_scene(device, K=K_FULL, H=H_FULL, seed=0, n_clusters=1):
     return cfg, terrain, controls, x0
 
 
-@pytest.mark.parametrize("name", ["m1", "m2", "m3"])
+@pytest.mark.parametrize("name", ["m1", "m2", "m3", "m1-fused-critics"])
 def test_mppi_cycle(benchmark, device, name):
-    """One full cycle: state copy-in, graph launch (sample, rollout, critics, weights, update), command read-back."""
+    """One full cycle: state copy-in, graph launch (sample, rollout, critics, weights, update),
+    command read-back; ``m1-fused-critics`` with both critics in one kernel
+    (``MPPIPlanner(fused_critics=True)``)."""
+    fused = name.endswith("-fused-critics")
+    name = name.removesuffix("-fused-critics")
     cfg, terrain, _, x0 = make_scene(device)
     model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device)
     t = time.perf_counter()
-    planner = MPPIPlanner(cfg, model, terrain)
+    planner = MPPIPlanner(cfg, model, terrain, fused_critics=fused)
     planner.set_path([[0.0, 0.0], [6.0, 0.5]])
     planner.step(x0)
     compile_s = time.perf_counter() - t
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name,
                                 impl="warp-" + getattr(model, "impl", "kernel"), compile_s=compile_s,
-                                graph=planner.use_graph)
+                                graph=planner.use_graph, fused_critics=fused)
     if device == "cpu" and name != "m1":  # seconds per cycle: a few rounds
         benchmark.pedantic(lambda: planner.step(x0), rounds=3, warmup_rounds=0)
     else:
@@ -233,14 +237,15 @@ def test_critic_kernel(benchmark, device, impl):
     _time_one_node(benchmark, device, impl, res, lambda: launch(out, impl))
 
 
-@pytest.mark.parametrize("impl", ["serial", "branches", "branches-join"])
+@pytest.mark.parametrize("impl", ["serial", "branches", "branches-join", "fused"])
 def test_critics_overlap(benchmark, device, impl):
     """The path critic and the step critics of one planner cycle (K = 2000, H = 30, M1) as one
     graph: one after the other as the cycle runs them (``serial``), or on two branches of the graph
     that may run at once (``branches``; the step critics then read the previous launch's
     ``remaining`` and ``counted``, so the sums are not the cycle's: a timing of the overlap alone),
     ``branches-join`` with a third node of K threads after both (where a join of their sums would
-    go). Whether the overlap pays for the join node."""
+    go), or ``fused``: both in one kernel (:func:`ado_warp.kernels.mppi.critics_kernel`, one node).
+    Whether the overlap pays for the join node, and what one node fewer gives."""
     if device == "cpu":
         pytest.skip("graph branches of CUDA streams")
     from ado_warp.kernels import mppi as mk
@@ -260,11 +265,20 @@ def test_critics_overlap(benchmark, device, impl):
                         inputs=[p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.controls, p.states,
                                 p._remaining, p._counted], outputs=[p.cost, p.critic], block_dim=mk.CRITIC_BLOCK, device=d)
 
+    def fused():
+        mk.launch_critics(p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.path, p.path_length, p.controls,
+                          p.states, p._remaining, p._counted, p.cost, p.critic, device=d, fused=True)
+
     path()
     step()
-    wp.synchronize_device(d)
+    ref = [a.numpy().copy() for a in (p.cost, p.critic)]
+    fused()
+    for a, b in zip((p.cost, p.critic), ref):  # one kernel: the two kernels' costs bit for bit
+        np.testing.assert_array_equal(a.numpy(), b)
     with wp.ScopedCapture(device=d) as cap:
-        if impl == "serial":
+        if impl == "fused":
+            fused()
+        elif impl == "serial":
             path()
             step()
         else:

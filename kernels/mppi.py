@@ -8,7 +8,8 @@ noise counter). The host reads back only the command.
 
 import warp as wp
 
-from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, at3, on_cuda, step_run, vec3_at, warp_broadcast
+from ado_warp.kernels.layout import (PITCH, ROLL, SPEED, STEER, VX, X, Y, YAW, Z, at3, block_barrier, on_cuda, step_run,
+                                     vec3_at, warp_broadcast)
 from ado_warp.kernels.terrain import MapMeta, VehicleGeom, height_bilinear, plane_fit_cs
 from ado_warp.kernels.weights import block_sums
 
@@ -323,40 +324,13 @@ def launch_path_critic(cp, path, path_length, states, remaining, counted, critic
                     outputs=[remaining, counted, critic_out], block_dim=block_dim, device=device)
 
 
-@wp.kernel(module="unique", enable_backward=False)
-def path_critic_kernel(
-    # Params:
-    cp: CriticParams,
-    samples_per_block: int,
-    # In:
-    path: wp.array(dtype=wp.vec3),
-    path_length: wp.array(dtype=wp.float32),
-    states: wp.array3d(dtype=wp.float32),
-    # Out:
-    remaining_out: wp.array2d(dtype=wp.float32),
-    counted_out: wp.array(dtype=wp.int32),
-    critic_out: wp.array2d(dtype=wp.float32),
-):
-    """The path-following part of sample k's cost (launch: :func:`launch_path_critic`; the only
-    part of the critics that is sequential over the horizon), each sample on block_dim /
-    ``samples_per_block`` threads: each step's nearest path point is searched near the previous
-    step's (the path is monotone), the window's segments shared out over the sample's threads and
-    the nearest picked by one reduction (:func:`nearer`: the first minimum, as a search in segment
-    order picks it; in the one-warp CUDA block register shuffles over PATH_LANES threads,
-    :func:`warp_nearest`, else a tile reduction over a one-sample block), so the result does not
-    depend on the block. In the one-warp block the step positions are loaded PATH_LANES steps at a
-    time, one a thread, and handed round by :func:`warp_broadcast` (the search chain waits on no
-    load of the states); both samples of a warp run the same steps, so every shuffle meets the
-    whole warp, and a second sample past K computes on the last one and writes nothing.
-
-    Writes the remaining path length at every step (``remaining_out`` (K, H) [m]), the number of steps
-    that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
-    ``goal_radius`` of it are free), the path cost over those steps and the terminal progress cost
-    (``critic_out[k, C_PATH]``, ``critic_out[k, C_PROGRESS]``). See :func:`step_critics_kernel`.
-    Needs H >= 1 (``mppi.horizon``).
-    """
-    blk, lane = wp.tid()
-    nb = wp.block_dim()
+@wp.func
+def path_critic_sample(cp: CriticParams, samples_per_block: int, path: wp.array(dtype=wp.vec3),
+                       path_length: wp.array(dtype=wp.float32), states: wp.array3d(dtype=wp.float32), blk: int,
+                       lane: int, nb: int, remaining_out: wp.array2d(dtype=wp.float32),
+                       counted_out: wp.array(dtype=wp.int32), critic_out: wp.array2d(dtype=wp.float32)):
+    """:func:`path_critic_kernel`'s work for thread ``lane`` of block ``blk`` of ``nb`` threads
+    (also :func:`critics_kernel`'s first part)."""
     lanes = nb // samples_per_block  # threads per sample
     g = lane // lanes
     sub = lane - g * lanes
@@ -413,6 +387,43 @@ def path_critic_kernel(
         critic_out[k, C_PROGRESS] = cp.w_progress * remaining
 
 
+
+@wp.kernel(module="unique", enable_backward=False)
+def path_critic_kernel(
+    # Params:
+    cp: CriticParams,
+    samples_per_block: int,
+    # In:
+    path: wp.array(dtype=wp.vec3),
+    path_length: wp.array(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    # Out:
+    remaining_out: wp.array2d(dtype=wp.float32),
+    counted_out: wp.array(dtype=wp.int32),
+    critic_out: wp.array2d(dtype=wp.float32),
+):
+    """The path-following part of sample k's cost (launch: :func:`launch_path_critic`; the only
+    part of the critics that is sequential over the horizon), each sample on block_dim /
+    ``samples_per_block`` threads: each step's nearest path point is searched near the previous
+    step's (the path is monotone), the window's segments shared out over the sample's threads and
+    the nearest picked by one reduction (:func:`nearer`: the first minimum, as a search in segment
+    order picks it; in the one-warp CUDA block register shuffles over PATH_LANES threads,
+    :func:`warp_nearest`, else a tile reduction over a one-sample block), so the result does not
+    depend on the block. In the one-warp block the step positions are loaded PATH_LANES steps at a
+    time, one a thread, and handed round by :func:`warp_broadcast` (the search chain waits on no
+    load of the states); both samples of a warp run the same steps, so every shuffle meets the
+    whole warp, and a second sample past K computes on the last one and writes nothing.
+
+    Writes the remaining path length at every step (``remaining_out`` (K, H) [m]), the number of steps
+    that cost anything (``counted_out``: the goal is absorbing, so the steps after the first one within
+    ``goal_radius`` of it are free), the path cost over those steps and the terminal progress cost
+    (``critic_out[k, C_PATH]``, ``critic_out[k, C_PROGRESS]``). See :func:`step_critics_kernel`.
+    Needs H >= 1 (``mppi.horizon``).
+    """
+    blk, lane = wp.tid()
+    path_critic_sample(cp, samples_per_block, path, path_length, states, blk, lane, wp.block_dim(), remaining_out,
+                       counted_out, critic_out)
+
 CRITIC_BLOCK = 32
 """Threads per sample of :func:`step_critics_kernel` on CUDA (one warp; a horizon longer than the
 block gives each thread a run of consecutive steps). The kernel is a module of its own, so this
@@ -425,35 +436,15 @@ in two waves on a 132-SM H100) and spills 280 bytes to local memory. Measured on
 or 21 blocks gave 33.5 and 45.3 us."""
 
 
-@wp.kernel(module="unique", enable_backward=False, launch_bounds=(CRITIC_BLOCK, CRITIC_MIN_BLOCKS))
-def step_critics_kernel(
-    # Params:
-    cp: CriticParams,
-    geom: VehicleGeom,
-    # In:
-    heights: wp.array2d(dtype=wp.float32),
-    meta: wp.array(dtype=MapMeta),
-    x0: wp.array(dtype=wp.float32),
-    controls: wp.array3d(dtype=wp.float32),
-    states: wp.array3d(dtype=wp.float32),
-    remaining: wp.array2d(dtype=wp.float32),
-    counted: wp.array(dtype=wp.int32),
-    # Out:
-    cost_out: wp.array(dtype=wp.float32),
-    critic_out: wp.array2d(dtype=wp.float32),
-):
-    """The per-step critics of sample k and its total cost, one block per sample, its threads sharing
-    the steps (launch: ``wp.launch_tiled(dim=K, block_dim=CRITIC_BLOCK)``, after
-    :func:`path_critic_kernel`, whose columns of ``critic_out`` it adds in).
-
-    Each thread takes a run of consecutive steps; a run that starts after step 0 starts its
-    leading-wheel tracks from the heights the step before would have handed on (the same lookups,
-    :func:`track_end_height`), so the result does not depend on the block size but for the order of
-    the sums. A non-finite total becomes a large finite cost, so one bad rollout never poisons the
-    weights.
-    """
-    k, lane = wp.tid()
-    nb = wp.block_dim()
+@wp.func
+def step_critics_sample(cp: CriticParams, geom: VehicleGeom, heights: wp.array2d(dtype=wp.float32),
+                        meta: wp.array(dtype=MapMeta), x0: wp.array(dtype=wp.float32),
+                        controls: wp.array3d(dtype=wp.float32), states: wp.array3d(dtype=wp.float32),
+                        remaining: wp.array2d(dtype=wp.float32), counted: wp.array(dtype=wp.int32),
+                        cost_out: wp.array(dtype=wp.float32), critic_out: wp.array2d(dtype=wp.float32), k: int,
+                        lane: int, nb: int):
+    """:func:`step_critics_kernel`'s work for thread ``lane`` of sample k's block of ``nb`` threads
+    (also :func:`critics_kernel`'s second part)."""
     m = meta[0]
     horizon = states.shape[1]
     fallback = x0[Z] - geom.ride_height
@@ -570,16 +561,86 @@ def step_critics_kernel(
         critic_out[k, C_CONTROL] = c_control
 
 
+
+@wp.kernel(module="unique", enable_backward=False, launch_bounds=(CRITIC_BLOCK, CRITIC_MIN_BLOCKS))
+def step_critics_kernel(
+    # Params:
+    cp: CriticParams,
+    geom: VehicleGeom,
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    x0: wp.array(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    remaining: wp.array2d(dtype=wp.float32),
+    counted: wp.array(dtype=wp.int32),
+    # Out:
+    cost_out: wp.array(dtype=wp.float32),
+    critic_out: wp.array2d(dtype=wp.float32),
+):
+    """The per-step critics of sample k and its total cost, one block per sample, its threads sharing
+    the steps (launch: ``wp.launch_tiled(dim=K, block_dim=CRITIC_BLOCK)``, after
+    :func:`path_critic_kernel`, whose columns of ``critic_out`` it adds in).
+
+    Each thread takes a run of consecutive steps; a run that starts after step 0 starts its
+    leading-wheel tracks from the heights the step before would have handed on (the same lookups,
+    :func:`track_end_height`), so the result does not depend on the block size but for the order of
+    the sums. A non-finite total becomes a large finite cost, so one bad rollout never poisons the
+    weights.
+    """
+    k, lane = wp.tid()
+    step_critics_sample(cp, geom, heights, meta, x0, controls, states, remaining, counted, cost_out, critic_out, k, lane, wp.block_dim())
+
+
+@wp.kernel(module="unique", enable_backward=False, launch_bounds=(CRITIC_BLOCK, CRITIC_MIN_BLOCKS))
+def critics_kernel(
+    # Params:
+    cp: CriticParams,
+    geom: VehicleGeom,
+    # In:
+    heights: wp.array2d(dtype=wp.float32),
+    meta: wp.array(dtype=MapMeta),
+    x0: wp.array(dtype=wp.float32),
+    path: wp.array(dtype=wp.vec3),
+    path_length: wp.array(dtype=wp.float32),
+    controls: wp.array3d(dtype=wp.float32),
+    states: wp.array3d(dtype=wp.float32),
+    # Out:
+    remaining: wp.array2d(dtype=wp.float32),
+    counted: wp.array(dtype=wp.int32),
+    cost_out: wp.array(dtype=wp.float32),
+    critic_out: wp.array2d(dtype=wp.float32),
+):
+    """Both critics of sample k in one kernel, one block per sample (launch: ``wp.launch_tiled(dim=K,
+    block_dim=CRITIC_BLOCK)``, or :func:`launch_critics` with ``fused=True``): the path critic's
+    search over the block's threads (:func:`path_critic_sample`, one sample a block), a barrier,
+    then the step critics (:func:`step_critics_sample`), which read the remaining lengths and the
+    counted steps the first part wrote. The same outputs bit for bit as :func:`path_critic_kernel`
+    then :func:`step_critics_kernel` (the path critic's picks do not depend on its threads a
+    sample), in one graph node instead of two and without the second kernel's start."""
+    k, lane = wp.tid()
+    nb = wp.block_dim()
+    sync = wp.tile_zeros(shape=1, dtype=wp.float32, storage="shared")
+    path_critic_sample(cp, 1, path, path_length, states, k, lane, nb, remaining, counted, critic_out)
+    block_barrier(sync)  # the remaining lengths and the counted steps, visible to the whole block
+    step_critics_sample(cp, geom, heights, meta, x0, controls, states, remaining, counted, cost_out, critic_out, k, lane, nb)
+
 def launch_critics(cp, geom, heights, meta, x0, path, path_length, controls, states, remaining, counted, cost_out, critic_out,
-                   *, device, block_dim: int = CRITIC_BLOCK) -> None:
+                   *, device, block_dim: int = CRITIC_BLOCK, fused: bool = False) -> None:
     """Total cost of each sample (running costs over the horizon + terminal cost), per critic too.
 
     ``path`` holds a window of the global path (x, y, s), ``path_length[0]`` its total length [m];
     ``remaining`` (K, H) float32 and ``counted`` (K,) int32 are scratch. Two launches, each one
     block per sample: :func:`path_critic_kernel` (sequential over the horizon, each step's search
     shared by the block's threads), then :func:`step_critics_kernel` (the steps shared by its
-    threads). ``block_dim`` is the step critics' block (tests vary it).
+    threads); with ``fused``, both in one launch (:func:`critics_kernel`, the same outputs bit for
+    bit). ``block_dim`` is the step critics' block (tests vary it).
     """
+    if fused:
+        wp.launch_tiled(critics_kernel, dim=states.shape[0], inputs=[cp, geom, heights, meta, x0, path, path_length, controls, states],
+                        outputs=[remaining, counted, cost_out, critic_out], block_dim=block_dim, device=device)
+        return
     launch_path_critic(cp, path, path_length, states, remaining, counted, critic_out, device=device)
     wp.launch_tiled(step_critics_kernel, dim=states.shape[0],
                     inputs=[cp, geom, heights, meta, x0, controls, states, remaining, counted],

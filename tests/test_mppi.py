@@ -252,7 +252,7 @@ def critic_params(**over):
     return cfg, planner_critic_params(cfg.mppi)
 
 
-def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0)), block_dim=mk.CRITIC_BLOCK):
+def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0)), block_dim=mk.CRITIC_BLOCK, fused=False):
     K, H, _ = states.shape
     terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
     terrain.set_heights(heights(terrain))
@@ -266,7 +266,7 @@ def run_critics(cfg, cp, states, controls, heights, device, path=((0, 0), (10, 0
                       wp.array([resample_path(path)[-1, 2]], dtype=wp.float32, device=device),
                       wp.array(controls.astype(np.float32), device=device), wp.array(states.astype(np.float32), device=device),
                       wp.zeros((K, H), dtype=wp.float32, device=device), wp.zeros(K, dtype=wp.int32, device=device),
-                      cost, critic, device=device, block_dim=block_dim)
+                      cost, critic, device=device, block_dim=block_dim, fused=fused)
     return cost.numpy(), critic.numpy()
 
 
@@ -467,7 +467,8 @@ def test_critics_do_not_depend_on_how_the_block_shares_the_steps(device, rng, bl
     a run after step 0 restarts the leading-wheel tracks from the heights the step before hands on.
     Against one thread per sample (the horizon in order), on M1 rollouts of noisy forward and reverse
     controls over rocks, ledges and unknown cells, some reaching the goal: every critic agrees up to
-    the order of the sums (block 7: runs of 5 steps; block 32: one step each, threads left over)."""
+    the order of the sums (block 7: runs of 5 steps; block 32: one step each, threads left over).
+    Both critics in one kernel (``fused``) give the two kernels' costs bit for bit."""
     cfg, cp = critic_params(crash_cost=50.0, goal_radius=0.3)
     K, H = 64, 30
     terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
@@ -493,6 +494,11 @@ def test_critics_do_not_depend_on_how_the_block_shares_the_steps(device, rng, bl
     assert np.count_nonzero(ref[:, mk.CRITIC_NAMES.index("unknown")]) > 0
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(cost, ref_cost, rtol=1e-5)
+    fused_cost, fused = run_critics(cfg, cp, states, controls, lambda t: h.astype(np.float32), device, path=path,
+                                    block_dim=block_dim, fused=True)
+    np.testing.assert_array_equal(fused, got)
+    np.testing.assert_array_equal(fused_cost, cost)
+
 
 def make_planner(device, samples=256, seed=0, **mppi):
     cfg = make_config(mppi=dict(samples=samples, seed=seed, **mppi))
@@ -649,6 +655,33 @@ def test_graph_capture_matches_direct_launches():
         planner.set_path([[0.0, 0.0], [6.0, 0.0]])
         cmds.append(np.array([planner.step(x0).command for _ in range(4)]))
     np.testing.assert_allclose(cmds[0], cmds[1], atol=1e-6)
+
+
+def test_fused_critics_plan_the_same_cycles_bit_for_bit(device, rng, wide_cpu_blocks):
+    """A planner with both critics in one kernel (``fused_critics``) gives the two-kernel planner's
+    commands, warm starts, costs and weight statistics bit for bit, cycle after cycle, on rough
+    ground with the robot moving along a bent path (CPU blocks at their launch width, as on CUDA)."""
+    cfg = make_config(mppi=dict(samples=300, seed=5))
+    xs = np.linspace(-6.4, 6.4, 9)
+    bumps = rng.uniform(0.0, 0.12, (9, 9))
+    out = []
+    for fused in (False, True):
+        terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device=device)
+        terrain.fill_from(lambda X_, Y_: 0.3 * np.sin(1.3 * X_) * np.cos(0.9 * Y_)
+                          + bumps[np.clip(np.searchsorted(xs, X_), 0, 8), np.clip(np.searchsorted(xs, Y_), 0, 8)])
+        planner = MPPIPlanner(cfg, M1(cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain, fused_critics=fused)
+        planner.set_path([[0.0, 0.0], [2.0, 0.5], [4.0, -0.5]])
+        x = np.zeros(NX)
+        x[Z] = cfg.vehicle.ride_height
+        rows = []
+        for i in range(5):
+            x[X], x[VX] = 0.1 * i, 0.8
+            cmd = planner.step(x).command
+            rows.append(np.concatenate([cmd, planner.nominal.numpy().ravel(), planner.cost.numpy(),
+                                        planner.stats.numpy(), planner.critic_mean.numpy()]))
+        out.append(np.array(rows))
+    np.testing.assert_array_equal(out[1], out[0])
+    assert not np.array_equal(out[0][0], out[0][-1])  # the cycles differ from each other
 
 
 def test_planner_effective_sample_size_stays_in_band(device):
