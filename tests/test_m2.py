@@ -236,15 +236,16 @@ def test_m2_shipped_weights_match_torch_at_full_horizon(rng, impl):
     assert np.linalg.norm(got[:, -1, X : Y + 1] - x0[:, X : Y + 1], axis=1).min() > 0.1
 
 
-@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 64, 4), (True, 64, 1), (True, 32, 4), (True, 24, 3), (True, 8, 8)],
+@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 64, 4), (True, 64, 1), (True, 32, 4), (True, 24, 3), (True, 8, 8),
+                                                      (True, m2mod.BLOCK_THREADS, m2mod.BLOCK_SAMPLES)],
                          ids=["one-thread-blocks", "64-threads-1-sample", "32-threads-4-samples", "24-threads-3-samples",
-                              "8-threads-8-samples"])
+                              "8-threads-8-samples", "the-cuda-default"])
 def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide, threads, samples):
     """The block rollout (a block per few samples, a sample's threads running its physics, each
     layer one tile matmul over the block's samples) against one thread per sample
     (``fused-scalar``): the same states up to rounding (the matmul adds the bias last), at one
     thread per block and at CUDA block widths, with 6 samples in blocks of 1, 3, 4 (a last block
-    half past K) and 8 (one thread per sample)."""
+    half past K), 8 (one thread per sample) and the CUDA default's 16 (ten past K)."""
     import warp as wp
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
