@@ -121,7 +121,8 @@ class MPPIPlanner:
             (:meth:`read_extra` waits for them).
         fused_critics: both critics in one kernel (:func:`ado_warp.kernels.mppi.critics_kernel`;
             the same costs bit for bit, one graph node fewer) instead of two (default: two, until
-            the one kernel has been timed against them on a GPU).
+            the one kernel has been timed against them on a GPU; ``build-kernels`` prebuilds the
+            two, so on CUDA the one kernel compiles at its first cycle).
     """
 
     def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=(),

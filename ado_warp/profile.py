@@ -59,6 +59,7 @@ PLANNER_STAGES = {
     mk.sample_controls_kernel.key: "sampling",
     mk.path_critic_kernel.key: "critics",
     mk.step_critics_kernel.key: "critics",
+    mk.critics_kernel.key: "critics",
     wk.softmax_weights_kernel.key: "weights",
     wk.update_nominal_kernel.key: "update",
 }

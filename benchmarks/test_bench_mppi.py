@@ -265,19 +265,19 @@ def test_critics_overlap(benchmark, device, impl):
                         inputs=[p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.controls, p.states,
                                 p._remaining, p._counted], outputs=[p.cost, p.critic], block_dim=mk.CRITIC_BLOCK, device=d)
 
-    def fused():
+    def fused(o):  # (remaining, counted, cost, critics)
         mk.launch_critics(p.critics, p.geom, p.terrain.heights, p.terrain.meta, p.x0, p.path, p.path_length, p.controls,
-                          p.states, p._remaining, p._counted, p.cost, p.critic, device=d, fused=True)
+                          p.states, *o, device=d, fused=True)
 
     path()
     step()
-    ref = [a.numpy().copy() for a in (p.cost, p.critic)]
-    fused()
-    for a, b in zip((p.cost, p.critic), ref):  # one kernel: the two kernels' costs bit for bit
-        np.testing.assert_array_equal(a.numpy(), b)
+    fresh = [wp.zeros_like(a) for a in (p._remaining, p._counted, p.cost, p.critic)]
+    fused(fresh)  # on zeroed scratch: the two kernels' costs bit for bit
+    for a, b in zip(fresh, (p._remaining, p._counted, p.cost, p.critic)):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
     with wp.ScopedCapture(device=d) as cap:
         if impl == "fused":
-            fused()
+            fused((p._remaining, p._counted, p.cost, p.critic))
         elif impl == "serial":
             path()
             step()

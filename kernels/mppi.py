@@ -635,7 +635,7 @@ def launch_critics(cp, geom, heights, meta, x0, path, path_length, controls, sta
     block per sample: :func:`path_critic_kernel` (sequential over the horizon, each step's search
     shared by the block's threads), then :func:`step_critics_kernel` (the steps shared by its
     threads); with ``fused``, both in one launch (:func:`critics_kernel`, the same outputs bit for
-    bit). ``block_dim`` is the step critics' block (tests vary it).
+    bit). ``block_dim`` is the step critics' block (tests vary it), and with ``fused`` the path part's too.
     """
     if fused:
         wp.launch_tiled(critics_kernel, dim=states.shape[0], inputs=[cp, geom, heights, meta, x0, path, path_length, controls, states],

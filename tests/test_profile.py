@@ -25,12 +25,12 @@ ROOT = Path(__file__).resolve().parents[1]
 K, H = 16, 3
 
 
-def make_planner(name="m1"):
+def make_planner(name="m1", **opts):
     cfg = make_config(mppi={"samples": K, "horizon": H})
     terrain = TerrainMap(cfg.map, cfg.vehicle, centre=(0.0, 0.0), device="cpu")
     terrain.fill_from(lambda X_, Y_: 0.1 * np.sin(1.3 * X_) + 0.05 * np.cos(0.7 * Y_))
     model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device="cpu")
-    planner = MPPIPlanner(cfg, model, terrain, device="cpu")
+    planner = MPPIPlanner(cfg, model, terrain, device="cpu", **opts)
     planner.set_path([[0.0, 0.0], [6.0, 0.5]])
     return planner, terrain
 
@@ -67,6 +67,18 @@ def record_launches(monkeypatch):
         monkeypatch.setattr(wp, "launch_tiled", real[1])
 
     return start_recording, stop
+
+
+def test_breakdown_files_the_one_kernel_critics_under_critics():
+    """With both critics in one kernel (``fused_critics``) the breakdown's critics stage is that
+    kernel, once a cycle, and the two separate kernels are not launched."""
+    planner, _ = make_planner("m1", fused_critics=True)
+    x = start(planner)
+    planner.step(x)
+    prof = profile_cycle(planner, x, repeats=1)
+    stages = {k.name: (k.stage, k.calls) for k in prof.kernels}
+    assert stages["critics_kernel"] == ("critics", 1)
+    assert "path_critic_kernel" not in stages and "step_critics_kernel" not in stages
 
 
 @pytest.mark.parametrize("name", ["m1", "m2", "m3"])
