@@ -49,7 +49,8 @@ for t in ncu nsys nvcc cuobjdump nvdisasm; do echo "$t: $(command -v $t || echo 
 nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.max.sm,clocks.mem,power.draw,utilization.gpu --format=csv -lms 500 > "$OUT/clocks.csv" 2>&1 &
 CLOCKS=$!
 trap 'kill $CLOCKS 2>/dev/null' EXIT
-stage tests 200 pytest -n 16 -v -p no:cacheprovider tests
+# the whole suite: 182-212 s on a fresh H100 machine (nineteenth session), most of it compiling
+stage tests 260 pytest -n 16 -v -p no:cacheprovider tests
 [ -f "$OUT/tests.txt" ] && { tail -3 "$OUT/tests.txt"; grep -E "^(FAILED|ERROR)" "$OUT/tests.txt" | head -30; }
 bench ado 60 benchmarks/test_bench_ado.py -k cuda
 bench semantics 40 benchmarks/test_bench_semantics.py -k "not cpu"
