@@ -387,7 +387,6 @@ def path_critic_sample(cp: CriticParams, samples_per_block: int, path: wp.array(
         critic_out[k, C_PROGRESS] = cp.w_progress * remaining
 
 
-
 @wp.kernel(module="unique", enable_backward=False)
 def path_critic_kernel(
     # Params:
@@ -423,6 +422,7 @@ def path_critic_kernel(
     blk, lane = wp.tid()
     path_critic_sample(cp, samples_per_block, path, path_length, states, blk, lane, wp.block_dim(), remaining_out,
                        counted_out, critic_out)
+
 
 CRITIC_BLOCK = 32
 """Threads per sample of :func:`step_critics_kernel` on CUDA (one warp; a horizon longer than the
@@ -561,7 +561,6 @@ def step_critics_sample(cp: CriticParams, geom: VehicleGeom, heights: wp.array2d
         critic_out[k, C_CONTROL] = c_control
 
 
-
 @wp.kernel(module="unique", enable_backward=False, launch_bounds=(CRITIC_BLOCK, CRITIC_MIN_BLOCKS))
 def step_critics_kernel(
     # Params:
@@ -590,7 +589,8 @@ def step_critics_kernel(
     weights.
     """
     k, lane = wp.tid()
-    step_critics_sample(cp, geom, heights, meta, x0, controls, states, remaining, counted, cost_out, critic_out, k, lane, wp.block_dim())
+    step_critics_sample(cp, geom, heights, meta, x0, controls, states, remaining, counted, cost_out, critic_out, k, lane,
+                        wp.block_dim())
 
 
 @wp.kernel(module="unique", enable_backward=False, launch_bounds=(CRITIC_BLOCK, CRITIC_MIN_BLOCKS))
