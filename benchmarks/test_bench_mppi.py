@@ -24,6 +24,22 @@ def make_scene(device, K=K_FULL, H=H_FULL, seed=0, n_clusters=1):
     return cfg, terrain, controls, x0
 
 
+BENCH_PATH = [[0.0, 0.0], [6.0, 0.5]]
+"""The global path of every benchmark's planner [m]."""
+
+
+def scene_planner(device, name="m1", cycles=1, **model_opts):
+    """A planner for model ``name`` (``model_opts`` to :func:`ado_warp.models.make_model`) on
+    :func:`make_scene`'s map with :data:`BENCH_PATH`, after ``cycles`` cycles from the scene's
+    start state (its modules compiled, its graph captured): (cfg, planner, start state)."""
+    cfg, terrain, _, x0 = make_scene(device)
+    planner = MPPIPlanner(cfg, make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, **model_opts), terrain)
+    planner.set_path(BENCH_PATH)
+    for _ in range(cycles):
+        planner.step(x0)
+    return cfg, planner, x0
+
+
 @pytest.mark.parametrize("name", ["m1", "m2", "m3", "m1-fused-critics"])
 def test_mppi_cycle(benchmark, device, name):
     """One full cycle: state copy-in, graph launch (sample, rollout, critics, weights, update),
@@ -35,7 +51,7 @@ def test_mppi_cycle(benchmark, device, name):
     model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device)
     t = time.perf_counter()
     planner = MPPIPlanner(cfg, model, terrain, fused_critics=fused)
-    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
+    planner.set_path(BENCH_PATH)
     planner.step(x0)
     compile_s = time.perf_counter() - t
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name,
@@ -60,12 +76,8 @@ def test_mppi_cycle_block_shape(benchmark, device, name, threads, samples):
     block shape (threads per block x samples per block; CUDA only), for the default's choice."""
     if device == "cpu":
         pytest.skip("block shapes are a CUDA launch parameter")
-    cfg, terrain, _, x0 = make_scene(device)
-    model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device, block_threads=threads, block_samples=samples)
-    planner = MPPIPlanner(cfg, model, terrain)
-    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
-    planner.step(x0)
-    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl="warp-" + model.impl,
+    _, planner, x0 = scene_planner(device, name, block_threads=threads, block_samples=samples)
+    benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl="warp-" + planner.models[name].impl,
                                 block_threads=threads, block_samples=samples, graph=planner.use_graph)
     benchmark(lambda: planner.step(x0))
 
@@ -139,10 +151,7 @@ def test_cycle_marginal(benchmark, device, skip):
     on the last cycle's arrays, so the timing is the cycle's but the command is not."""
     if device == "cpu":
         pytest.skip("the nodes of a CUDA graph")
-    cfg, terrain, _, x0 = make_scene(device)
-    planner = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
-    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
-    planner.step(x0)
+    _, planner, x0 = scene_planner(device)
     real = wp.launch, wp.launch_tiled
 
     def leave_out(fn):
@@ -196,11 +205,7 @@ def test_critic_kernel(benchmark, device, impl):
         pytest.skip("the critics' CUDA kernels in a graph")
     from ado_warp.kernels import mppi as mk
 
-    cfg, terrain, _, x0 = make_scene(device)
-    planner = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
-    planner.set_path([[0.0, 0.0], [6.0, 0.5]])
-    planner.step(x0)
-    p = planner
+    _, p, _ = scene_planner(device)
     args = [p.critics, p.path, p.path_length, p.states]
 
     def outputs():  # (remaining, counted, critics, cost)
@@ -250,10 +255,7 @@ def test_critics_overlap(benchmark, device, impl):
         pytest.skip("graph branches of CUDA streams")
     from ado_warp.kernels import mppi as mk
 
-    cfg, terrain, _, x0 = make_scene(device)
-    p = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
-    p.set_path([[0.0, 0.0], [6.0, 0.5]])
-    p.step(x0)
+    _, p, _ = scene_planner(device)
     d = wp.get_device(device)
     side = wp.Stream(d)
 
@@ -315,11 +317,7 @@ def test_reduce_kernel(benchmark, device, impl):
     from ado_warp.kernels import weights as wk
     from ado_warp.planner import weight_params
 
-    cfg, terrain, _, x0 = make_scene(device)
-    p = MPPIPlanner(cfg, make_model("m1", cfg.vehicle, dt=cfg.mppi.dt, device=device), terrain)
-    p.set_path([[0.0, 0.0], [6.0, 0.5]])
-    p.step(x0)
-    p.step(x0)
+    cfg, p, _ = scene_planner(device, cycles=2)
     kind, block = impl.rsplit("-", 1)
     block = int(block)
     base = wk.update_nominal_kernel if kind == "update" else wk.softmax_weights_kernel
