@@ -12,7 +12,7 @@ Design (from Warp 1.19's ``Module.load`` / ``compile_aot_module`` / ``load_aot_m
   at one *block size*: Warp hashes and names a module per ``block_dim``, and a launch with
   ``block_dim=32`` looks for the 32-thread variant only. :func:`planner_modules` therefore
   records what a CUDA planner launches rather than listing it by hand: it builds the models with
-  the implementation ``impl="auto"`` picks on CUDA (M2 fused-block, M3 fused, the shipped weights),
+  the implementation ``impl="auto"`` picks on CUDA (M2 fused-warp, M3 fused, the shipped weights),
   a planner and a terrain map of the configuration (K = 2000, H = 30 by default), and runs one
   planning cycle with ``wp.launch`` / ``wp.launch_tiled`` replaced by recorders (nothing is
   executed; the arrays live on the CPU). The per-configuration kernels (M2's block kernel, M3's

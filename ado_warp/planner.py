@@ -120,13 +120,14 @@ class MPPIPlanner:
             for 0) to have them come back in the cycle's graph after the post-cycle hooks
             (:meth:`read_extra` waits for them).
         fused_critics: both critics in one kernel (:func:`ado_warp.kernels.mppi.critics_kernel`;
-            the same costs bit for bit, one graph node fewer) instead of two (default: two, until
-            the one kernel has been timed against them on a GPU; ``build-kernels`` prebuilds the
-            two, so on CUDA the one kernel compiles at its first cycle).
+            the same costs bit for bit, one graph node fewer; the default) or, with False, the path
+            critic's and the step critics' kernels one after the other. On an H100 (twentieth
+            session, BENCHMARKS.md) the one kernel took 42.8 us against 47.2 for the two, M1's
+            whole cycle 100.3 us against 105.2. ``build-kernels`` prebuilds the default's kernels.
     """
 
     def __init__(self, cfg: Config, model, terrain, *, device=None, use_graph: bool | None = None, pre_cycle=(),
-                 post_cycle=(), extra_readout: int = 0, fused_critics: bool = False):
+                 post_cycle=(), extra_readout: int = 0, fused_critics: bool = True):
         self.cfg = cfg
         self.fused_critics = bool(fused_critics)
         mp = cfg.mppi

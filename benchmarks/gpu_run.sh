@@ -10,7 +10,7 @@
 # each model's cycle breakdown (scripts/profile_cycle.py, auto and the alternative implementations,
 # and M1's at K = 250, H = 10, where the sweep's cycle stops shrinking), Nsight Compute's view of
 # the rollouts and the planner's kernels where the machine has ncu (stages ncu_m1, ncu_m2, ncu_m3;
-# per line of Python: lines_m2, lines_m3, lines_step, lines_path),
+# per line of Python: lines_m2, lines_m3, lines_critics),
 # the rollout and cycle benchmarks, the pytorch_mppi peer (the `bench` extra), then with time left
 # the scaling sweep, the start-up times and the 100,000-cycle soak per model. Each writes
 # OUT/<stage>.txt (and OUT/<stage>.json for benchmarks); OUT/log.txt lists each stage's exit code and
@@ -73,13 +73,12 @@ lines_stage() {  # lines_stage NAME MODEL KERNEL_REGEX
     && python3 scripts/ncu_lines.py --page '$OUT/$1-sass.csv' --out '$OUT/$1.md'; r=\$?; rm -f '$OUT/$1.ncu-rep'; exit \$r"
 }
 if command -v ncu > /dev/null; then
-  ncu_stage ncu_m2 m2 m2_rollout_block 1
+  ncu_stage ncu_m2 m2 m2_rollout_warp 1
   ncu_stage ncu_m3 m3 m3_rollout 1
-  ncu_stage ncu_m1 m1 "m1_rollout|path_critic|step_critics|softmax_weights|update_nominal|sample_controls" 6
-  lines_stage lines_m2 m2 m2_rollout_block
+  ncu_stage ncu_m1 m1 "m1_rollout|critics_kernel|softmax_weights|update_nominal|sample_controls" 5
+  lines_stage lines_m2 m2 m2_rollout_warp
   lines_stage lines_m3 m3 m3_rollout
-  lines_stage lines_step m1 step_critics
-  lines_stage lines_path m1 path_critic
+  lines_stage lines_critics m1 critics_kernel
 else
   echo "ncu skipped: not on this machine" >> "$OUT/log.txt"
 fi

@@ -87,9 +87,11 @@ def test_rollout_warp(benchmark, device, name, impl):
 # block shapes (threads per block, samples per block) of the block-per-samples rollouts on CUDA (the
 # defaults are M2 128 x 16, M3 64 x 4): one sample a block, then fewer threads a sample, several
 # samples a warp; M2 also at 16 threads a sample with 8 and 16 samples a block (more warps an SM
-# for the same matmul columns: at 128 x 16, K = 2000 is 125 blocks, one an SM, one warp a scheduler)
+# for the same matmul columns: at 128 x 16, K = 2000 is 125 blocks, one an SM, one warp a scheduler);
+# M2's warp rollout at 8, 16, 4 and 1 threads a sample (no shared memory: the block size only packs warps)
 BLOCK_CASES = [("m2", "fused-block", t, s) for t, s in ((64, 1), (32, 1), (32, 2), (32, 4), (64, 4), (64, 8), (32, 8), (128, 16),
                                                          (128, 8), (256, 16))] + [
+    ("m2", "fused-warp", t, s) for t, s in ((128, 16), (64, 8), (32, 4), (128, 8), (64, 4), (256, 16), (128, 32), (64, 16), (64, 64))] + [
     ("m3", "fused", t, s) for t, s in ((64, 1), (32, 1), (128, 1), (64, 2), (128, 4), (64, 4), (32, 4), (64, 8), (128, 8))]
 
 

@@ -40,13 +40,13 @@ def scene_planner(device, name="m1", cycles=1, **model_opts):
     return cfg, planner, x0
 
 
-@pytest.mark.parametrize("name", ["m1", "m2", "m3", "m1-fused-critics"])
+@pytest.mark.parametrize("name", ["m1", "m2", "m3", "m1-two-critics"])
 def test_mppi_cycle(benchmark, device, name):
     """One full cycle: state copy-in, graph launch (sample, rollout, critics, weights, update),
-    command read-back; ``m1-fused-critics`` with both critics in one kernel
-    (``MPPIPlanner(fused_critics=True)``)."""
-    fused = name.endswith("-fused-critics")
-    name = name.removesuffix("-fused-critics")
+    command read-back; ``m1-two-critics`` with the path and step critics in two kernels
+    (``MPPIPlanner(fused_critics=False)``) instead of the default's one."""
+    fused = not name.endswith("-two-critics")
+    name = name.removesuffix("-two-critics")
     cfg, terrain, _, x0 = make_scene(device)
     model = make_model(name, cfg.vehicle, dt=cfg.mppi.dt, device=device)
     t = time.perf_counter()
@@ -63,20 +63,22 @@ def test_mppi_cycle(benchmark, device, name):
         benchmark(lambda: planner.step(x0))
 
 
-CYCLE_BLOCK_CASES = [("m2", 64, 1), ("m2", 32, 2), ("m2", 64, 8), ("m3", 64, 1), ("m3", 32, 1)]
-"""Whole cycles at block shapes other than the defaults (M2 128 x 16, M3 64 x 4): one sample a block
-(the first default), a runner-up of the fifteenth session's rollout sweep, and M2's default before the
-nineteenth session (64 x 8)."""
+CYCLE_BLOCK_CASES = [("m2", "fused-block", 128, 16), ("m2", "fused-block", 64, 8), ("m3", "fused", 64, 1), ("m3", "fused", 32, 1),
+                     ("m2", "fused-warp", 128, 16), ("m2", "fused-warp", 64, 16)]
+"""Whole cycles at shapes or rollouts other than the defaults (M2 fused-warp 128 x 8, M3 64 x 4): M2's
+block rollout at its best shape and at its default before the nineteenth session (64 x 8), M3 at one
+sample a block (its first default) and a runner-up of the fifteenth session's sweep, M2's warp
+rollout at 8 and 4 threads a sample."""
 
 
-@pytest.mark.parametrize(("name", "threads", "samples"), CYCLE_BLOCK_CASES,
-                         ids=[f"{n}-{t}x{s}" for n, t, s in CYCLE_BLOCK_CASES])
-def test_mppi_cycle_block_shape(benchmark, device, name, threads, samples):
+@pytest.mark.parametrize(("name", "impl", "threads", "samples"), CYCLE_BLOCK_CASES,
+                         ids=[f"{n}-{i.removeprefix('fused-')}-{t}x{s}" for n, i, t, s in CYCLE_BLOCK_CASES])
+def test_mppi_cycle_block_shape(benchmark, device, name, impl, threads, samples):
     """The whole cycle as :func:`test_mppi_cycle`, with the learned model's block rollout at another
     block shape (threads per block x samples per block; CUDA only), for the default's choice."""
     if device == "cpu":
         pytest.skip("block shapes are a CUDA launch parameter")
-    _, planner, x0 = scene_planner(device, name, block_threads=threads, block_samples=samples)
+    _, planner, x0 = scene_planner(device, name, impl=impl, block_threads=threads, block_samples=samples)
     benchmark.extra_info.update(device_info(device), K=K_FULL, H=H_FULL, model=name, impl="warp-" + planner.models[name].impl,
                                 block_threads=threads, block_samples=samples, graph=planner.use_graph)
     benchmark(lambda: planner.step(x0))
@@ -90,7 +92,7 @@ def _touch_kernel(a: wp.array(dtype=wp.float32)):
 
 def test_cycle_launch_floor(benchmark, device):
     """The part of a cycle no kernel rewrite removes while the cycle keeps its shape: one captured
-    graph of the cycle's nodes with no work in them (the copy of the inputs in, six kernels with the
+    graph of the cycle's nodes with no work in them (the copy of the inputs in, five kernels with the
     cycle's grids and blocks that do nothing, the event and the copy of the read-back out), launched
     and waited for as ``MPPIPlanner.step`` does. The difference to ``test_mppi_cycle[m1]`` is what
     the kernels' work costs."""
@@ -109,8 +111,7 @@ def test_cycle_launch_floor(benchmark, device):
     out = wp.zeros(NU + 4 + mk.N_CRITICS, dtype=wp.float32, device=d)
     out_h = wp.zeros(out.shape, dtype=wp.float32, device="cpu", pinned=True)
     done = wp.Event(d)
-    grids = [(2 * K, 256), (K * bk.M1_BLOCK, bk.M1_BLOCK), (K * mk.PATH_LANES, mk.PATH_BLOCK),
-             (K * mk.CRITIC_BLOCK, mk.CRITIC_BLOCK), (wk.REDUCE_BLOCK, wk.REDUCE_BLOCK),
+    grids = [(2 * K, 256), (K * bk.M1_BLOCK, bk.M1_BLOCK), (K * mk.CRITIC_BLOCK, mk.CRITIC_BLOCK), (wk.REDUCE_BLOCK, wk.REDUCE_BLOCK),
              ((H + mk.N_CRITICS) * wk.REDUCE_BLOCK, wk.REDUCE_BLOCK)]  # sampling .. update
 
     def cycle():
@@ -136,10 +137,9 @@ def test_cycle_launch_floor(benchmark, device):
     benchmark(step)
 
 
-MARGINAL_CASES = ("none", "sample_controls", "m1_rollout", "path_critic", "step_critics", "softmax_weights",
-                  "update_nominal", "all")
+MARGINAL_CASES = ("none", "sample_controls", "m1_rollout", "critics_kernel", "softmax_weights", "update_nominal", "all")
 """The kernels :func:`test_cycle_marginal` leaves out of M1's cycle graph, one at a time (by its key),
-none, or all six."""
+none, or all five."""
 
 
 @pytest.mark.parametrize("skip", MARGINAL_CASES)

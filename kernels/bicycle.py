@@ -18,10 +18,16 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.func
 def bicycle_rates(speed: float, steer: float, wheelbase: float) -> wp.vec3:
-    """Body-frame (vx [m/s], vy [m/s], yaw rate [rad/s]) of the kinematic bicycle at the body origin."""
-    beta = wp.atan(0.5 * wp.tan(steer))
-    vx = speed * wp.cos(beta)
-    return wp.vec3(vx, speed * wp.sin(beta), vx * wp.tan(steer) / wheelbase)
+    """Body-frame (vx [m/s], vy [m/s], yaw rate [rad/s]) of the kinematic bicycle at the body origin.
+
+    The slip angle is beta = atan(tan(steer) / 2); for |steer| < pi / 2 (every caller clamps it to
+    the steering limit) cos(beta) = 1 / sqrt(1 + tan^2 / 4) and sin(beta) = (tan / 2) cos(beta), so
+    one tangent and one square root give (speed cos(beta), speed sin(beta), vx tan(steer) / L)
+    without the arctangent, sine and cosine (the same values to rounding)."""
+    tn = wp.tan(steer)
+    c = 1.0 / wp.sqrt(1.0 + 0.25 * tn * tn)
+    vx = speed * c
+    return wp.vec3(vx, 0.5 * tn * vx, vx * tn / wheelbase)
 
 
 @wp.func

@@ -89,15 +89,47 @@ def on_cuda() -> bool:
     ...
 
 
+# A CPU block of several threads (``wp.config.enable_cpu_blocks``) runs them as fibers on one OS
+# thread, switching at the block barrier: the register shuffles below become a write to a static
+# buffer of the block, a barrier, the read and a second barrier (so the buffer's next writer waits
+# for every reader). A one-thread CPU block is its own warp.
+_CPU_EXCHANGE = """
+    if (WP_TILE_BLOCK_DIM == 1)
+        return value;
+    static float exchange[WP_TILE_BLOCK_DIM];
+    const int me = WP_TILE_THREAD_IDX;
+    exchange[me] = value;
+    WP_TILE_SYNC();
+    const float got = exchange[{src}];
+    WP_TILE_SYNC();
+    return got;
+"""
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
     return __shfl_sync(0xffffffffu, value, src);
 #else
-    return value;
+""" + _CPU_EXCHANGE.format(src="(me & ~31) + src") + """
 #endif
 """)
 def warp_broadcast(value: float, src: int) -> float:
-    """Thread ``src``'s ``value`` to every thread of a one-warp block (a register shuffle,
-    ``__shfl_sync``); call it with every thread of the warp and on CUDA only (:func:`on_cuda`; the
-    CPU returns the caller's own ``value``)."""
+    """Warp lane ``src``'s ``value`` (0 <= src < 32) to the calling thread: a register shuffle
+    (``__shfl_sync``). Call it with every thread of the warp (all 32: launch whole warps, a block of a
+    multiple of 32 threads); on a CPU block of several threads an exchange through memory with two
+    barriers (every thread of the block must call it), on a one-thread CPU block the caller's own
+    ``value``."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __shfl_xor_sync(0xffffffffu, value, mask);
+#else
+""" + _CPU_EXCHANGE.format(src="me ^ mask") + """
+#endif
+""")
+def warp_xor(value: float, mask: int) -> float:
+    """The ``value`` of warp lane ``lane ^ mask`` (0 < mask < 32): a butterfly shuffle
+    (``__shfl_xor_sync``), called like :func:`warp_broadcast`."""
     ...

@@ -35,6 +35,8 @@ from typing import Any
 
 import warp as wp
 
+from ado_warp.kernels.layout import warp_broadcast, warp_xor
+
 wp.set_module_options({"enable_backward": False})
 
 ACTIVATIONS = ("none", "tanh", "elu", "relu")
@@ -104,6 +106,22 @@ def _tanh(x: float) -> float:
     return wp.tanh(x)
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return 1.0f - __fdividef(2.0f, 1.0f + __expf(2.0f * x));
+#else
+    return 1.0f - 2.0f / (1.0f + expf(2.0f * x));
+#endif
+""")
+def tanh_fast(x: float) -> float:
+    """tanh(x) as 1 - 2 / (1 + exp(2 x)), on CUDA with the hardware exponential and reciprocal
+    (``__expf``, ``__fdividef``): five instructions and no branch, against ``tanhf``'s two
+    branches and some twenty instructions. Its error is absolute (the subtraction from 1): under
+    3e-7 everywhere (tested against float64 on each device), so a layer's next sums move by
+    about that times their weights; +-1 past |x| ~ 44 (the exponential's overflow), NaN for NaN."""
+    ...
+
+
 @wp.func
 def _elu(x: float) -> float:
     return wp.where(x > 0.0, x, wp.exp(x) - 1.0)
@@ -117,8 +135,11 @@ def _relu(x: float) -> float:
 _ACT_FUNCS = {"none": _identity, "tanh": _tanh, "elu": _elu, "relu": _relu}
 
 
-def activation(name: str):
-    """The ``@wp.func`` (float -> float) of an activation name in :data:`ACTIVATIONS`."""
+def activation(name: str, fast: bool = False):
+    """The ``@wp.func`` (float -> float) of an activation name in :data:`ACTIVATIONS`; with ``fast``,
+    tanh is :func:`tanh_fast`."""
+    if fast and name == "tanh":
+        return tanh_fast
     try:
         return _ACT_FUNCS[name]
     except KeyError:
@@ -323,6 +344,133 @@ def _shared_rounds(name: str, n_out: int, act: str, output):
             wp.tile_scatter_masked(y, y0 + o, wp.static(fn)(acc), i < wp.static(n_out))
 
     return layer
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    wp::vec_t<4, float> v;
+    asm volatile("ld.global.nc.v4.f32 {%0, %1, %2, %3}, [%4];"
+                 : "=f"(v.c[0]), "=f"(v.c[1]), "=f"(v.c[2]), "=f"(v.c[3]) : "l"(reinterpret_cast<const float*>(ptr) + i));
+    return v;
+#else
+    const float* p = reinterpret_cast<const float*>(ptr) + i;
+    return wp::vec_t<4, float>(p[0], p[1], p[2], p[3]);
+#endif
+""")
+def load_f32x4(ptr: wp.uint64, i: int) -> wp.vec4:
+    """Elements ``i`` .. ``i + 3`` of the float32 buffer at ``ptr`` (:func:`flat_weights`; ``i`` a
+    multiple of 4): one 16-byte read-only load on CUDA. A volatile load, so the compiler keeps it
+    where it is written: the weights of a rollout's layers are the same at every step, and hoisted
+    out of the step loop they would fill the registers (and spill)."""
+    ...
+
+
+LANE_RUN = 4
+"""Consecutive outputs a thread owns in each run of the warp-lane layers (:func:`dense_lanes`): one
+16-byte load of a transposed weight row (:func:`load_f32x4`) gives a thread a run's weights."""
+
+
+def lane_layout(n: int, lanes: int, name: str = "n") -> int:
+    """How many of ``n`` values each of a sample's ``lanes`` threads holds in the warp-lane layers
+    (:func:`dense_lanes`): value ``j`` of the thread ``sub`` is value ``(j // 4) 4 lanes + 4 sub +
+    j % 4`` of the sample (runs of :data:`LANE_RUN`, the threads side by side, so a warp's 16-byte
+    weight loads are contiguous). Raises ValueError unless ``lanes`` divides 32 and ``4 lanes``
+    divides ``n``."""
+    if lanes < 1 or 32 % lanes:
+        raise ValueError(f"lanes = {lanes}: a sample's threads must divide a 32-thread warp (1, 2, 4, 8, 16 or 32)")
+    if n % (LANE_RUN * lanes):
+        raise ValueError(f"{name} = {n} is not a multiple of {LANE_RUN} x lanes = {LANE_RUN * lanes}: "
+                         f"each of the {lanes} threads of a sample holds whole runs of {LANE_RUN} values")
+    return n // lanes
+
+
+def _lane_value(j: int, lanes: int) -> tuple[int, int]:
+    """(owner thread, its local index) of value ``j`` of a sample in :func:`lane_layout`."""
+    run, q = divmod(j, LANE_RUN * lanes)
+    return (q // LANE_RUN), run * LANE_RUN + q % LANE_RUN
+
+
+@functools.cache
+def dense_lanes(n_in: int, n_out: int, act: str, lanes: int, spread_in: bool = True, fast_act: bool = False):
+    """Dense layer of one sample on ``lanes`` threads of a warp, as a ``@wp.func``
+    ``func(x, w_t, b, first, sub) -> vector(n_out / lanes)``: thread ``sub`` (0 <= sub < lanes; the
+    sample's threads are warp lanes ``first`` .. ``first + lanes - 1``) returns its share of
+    ``act(W x + b)`` in :func:`lane_layout`. ``x`` is the thread's share of the input (a
+    ``vector(n_in / lanes)`` in the same layout, handed round the sample's threads by register
+    shuffles, :func:`~ado_warp.kernels.layout.warp_broadcast`) or, with ``spread_in=False``, the
+    whole input (``vector(n_in)``, the same in every thread). ``w_t`` and ``b``: addresses
+    (:func:`flat_weights`) of the weight transposed, (n_in, n_out) contiguous and 16-byte aligned,
+    and of the bias. Each output sums ``b[o] + w[o, 0] x[0] + w[o, 1] x[1] + ...`` in that order, as
+    :func:`dense_vec`; ``fast_act``: the activation of ``activation(act, fast=True)``. Call it with
+    every thread of the warp (the shuffles)."""
+    _check_sizes(n_in=n_in, n_out=n_out)
+    p_out = lane_layout(n_out, lanes, "n_out")
+    p_in = lane_layout(n_in, lanes, "n_in") if spread_in else n_in
+    fn = activation(act, fast_act)
+    vin = wp.types.vector(length=p_in, dtype=wp.float32)
+    vout = wp.types.vector(length=p_out, dtype=wp.float32)
+    runs = p_out // LANE_RUN
+    src = [_lane_value(j, lanes) for j in range(n_in)]
+
+    @wp.func(name=f"dense_lanes_{n_in}_{n_out}_{act}_{lanes}_{int(spread_in)}{'_fast' * fast_act}", module="unique")
+    def layer(x: vin, w_t: wp.uint64, b: wp.uint64, first: int, sub: int) -> vout:
+        o = sub * wp.static(LANE_RUN)
+        y = vout()
+        for r in range(wp.static(runs)):
+            bias = load_f32x4(b, o + wp.static(r * LANE_RUN * lanes))
+            for q in range(wp.static(LANE_RUN)):
+                y[wp.static(r * LANE_RUN + q)] = bias[q]
+        for n in range(wp.static(n_in)):
+            xn = float(0.0)
+            if wp.static(not spread_in):
+                xn = x[n]
+            elif wp.static(lanes == 1):
+                xn = x[wp.static(src[n][1])]
+            else:
+                xn = warp_broadcast(x[wp.static(src[n][1])], first + wp.static(src[n][0]))
+            for r in range(wp.static(runs)):
+                w = load_f32x4(w_t, o + wp.static(n * n_out + r * LANE_RUN * lanes))
+                for q in range(wp.static(LANE_RUN)):
+                    y[wp.static(r * LANE_RUN + q)] += w[q] * xn
+        for j in range(wp.static(p_out)):
+            y[j] = wp.static(fn)(y[j])
+        return y
+
+    return layer, vin, vout
+
+
+@functools.cache
+def dense_lanes_sum(n_in: int, n_out: int, lanes: int):
+    """The output layer of a sample on ``lanes`` threads (no activation), as a ``@wp.func``
+    ``func(x, w_t, b, first, sub) -> vector(n_out)``: ``x`` is the thread's share of the input in
+    :func:`lane_layout` (as :func:`dense_lanes` returns it), and every thread of the sample gets
+    the whole ``W x + b``, the same floats: each thread sums its inputs' terms in order, the
+    threads' partial sums are added in a butterfly (:func:`~ado_warp.kernels.layout.warp_xor`, the
+    same additions in every thread), the bias last. So the sum order differs from
+    :func:`dense_vec`'s (rounding only). ``w_t``: the weight transposed, (n_in, n_out), and ``b``,
+    as addresses (:func:`flat_weights`). Call it with every thread of the warp."""
+    _check_sizes(n_in=n_in, n_out=n_out)
+    p_in = lane_layout(n_in, lanes, "n_in")
+    vin = wp.types.vector(length=p_in, dtype=wp.float32)
+    vout = wp.types.vector(length=n_out, dtype=wp.float32)
+    # input j of thread sub is input (j // 4) 4 lanes + 4 sub + j % 4: its weight row, less the sub part
+    rows = [(j // LANE_RUN) * LANE_RUN * lanes + j % LANE_RUN for j in range(p_in)]
+    masks = [m for m in (16, 8, 4, 2, 1) if m < lanes]
+
+    @wp.func(name=f"dense_lanes_sum_{n_in}_{n_out}_{lanes}", module="unique")
+    def layer(x: vin, w_t: wp.uint64, b: wp.uint64, first: int, sub: int) -> vout:
+        o = sub * wp.static(LANE_RUN * n_out)
+        y = vout()
+        for i in range(wp.static(n_out)):
+            acc = float(0.0)
+            for j in range(wp.static(p_in)):
+                acc += load_f32(w_t, o + wp.static(rows[j] * n_out + i)) * x[j]
+            for m in range(wp.static(len(masks))):
+                acc += warp_xor(acc, wp.static(masks[m]))
+            y[i] = acc + load_f32(b, i)
+        return y
+
+    return layer, vin, vout
 
 
 # --------------------------------------------------------------------------- conv2d

@@ -12,7 +12,7 @@ from typing import Any
 
 import warp as wp
 
-from ado_warp.kernels.layout import at2
+from ado_warp.kernels.layout import at2, warp_broadcast
 
 wp.set_module_options({"enable_backward": False})
 
@@ -246,14 +246,41 @@ def plane_fit_shared(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom:
     if lanes < 4:
         return plane_fit(heights, meta, geom, x, y, yaw, fallback)
     w = wp.min(sub, 3)
-    cy = wp.cos(yaw)
-    sy = wp.sin(yaw)
-    # all four points as plane_fit computes them (constant wheels: the same contractions on CUDA), then this thread's
-    p = wp.where(w < 2, wp.where(w == 0, wheel_point(geom, x, y, cy, sy, 0), wheel_point(geom, x, y, cy, sy, 1)),
-                 wp.where(w == 2, wheel_point(geom, x, y, cy, sy, 2), wheel_point(geom, x, y, cy, sy, 3)))
-    wp.tile_scatter_masked(contacts, o + w, height_bilinear(heights, meta, p[0], p[1], fallback), sub < 4)
+    wp.tile_scatter_masked(contacts, o + w, own_contact(heights, meta, geom, x, y, yaw, fallback, w), sub < 4)
     return fit_contacts(geom, wp.tile_extract(contacts, o), wp.tile_extract(contacts, o + 1), wp.tile_extract(contacts, o + 2),
                         wp.tile_extract(contacts, o + 3))
+
+
+@wp.func
+def own_contact(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float,
+                fallback: float, w: int) -> wp.vec2:
+    """Contact ``w``'s lookup (height, known weight) of a vehicle at (x, y, yaw), with the point
+    computed as :func:`plane_fit` computes it (all four with constant wheels, then contact ``w``'s:
+    the same contractions on CUDA), for the fits that share the lookups out over threads."""
+    cy = wp.cos(yaw)
+    sy = wp.sin(yaw)
+    p = wp.where(w < 2, wp.where(w == 0, wheel_point(geom, x, y, cy, sy, 0), wheel_point(geom, x, y, cy, sy, 1)),
+                 wp.where(w == 2, wheel_point(geom, x, y, cy, sy, 2), wheel_point(geom, x, y, cy, sy, 3)))
+    return height_bilinear(heights, meta, p[0], p[1], fallback)
+
+
+@wp.func
+def plane_fit_lanes(heights: wp.array2d(dtype=wp.float32), meta: MapMeta, geom: VehicleGeom, x: float, y: float, yaw: float,
+                    fallback: float, first: int, sub: int, lanes: int) -> vec5:
+    """:func:`plane_fit` by the ``lanes`` threads of one sample in a warp (warp lanes ``first`` ..
+    ``first + lanes - 1``, this one ``sub``), the four contact lookups shared out as in
+    :func:`plane_fit_shared` but handed round by register shuffles
+    (:func:`~ado_warp.kernels.layout.warp_broadcast`) instead of a shared tile and a block barrier:
+    every thread fits the same plane from the same floats as :func:`plane_fit`. Call it with every
+    thread of the warp; a sample of fewer than 4 threads fits alone."""
+    if lanes < 4:
+        return plane_fit(heights, meta, geom, x, y, yaw, fallback)
+    c = own_contact(heights, meta, geom, x, y, yaw, fallback, sub % 4)
+    fl = wp.vec2(warp_broadcast(c[0], first), warp_broadcast(c[1], first))
+    fr = wp.vec2(warp_broadcast(c[0], first + 1), warp_broadcast(c[1], first + 1))
+    rl = wp.vec2(warp_broadcast(c[0], first + 2), warp_broadcast(c[1], first + 2))
+    rr = wp.vec2(warp_broadcast(c[0], first + 3), warp_broadcast(c[1], first + 3))
+    return fit_contacts(geom, fl, fr, rl, rr)
 
 
 @wp.kernel

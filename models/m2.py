@@ -28,11 +28,15 @@ buffers, so a rollout can be captured in a CUDA graph:
   for the block's samples with one cooperative ``wp.tile_matmul`` (``wp.tile`` of the per-thread
   features in, ``wp.untile`` of the residuals out to the scalar physics).
 * ``"fused-block"``: one kernel too, but a group of threads per sample (:func:`m2_block_kernel`;
-  ``block_threads`` per block, ``block_samples`` samples per block, by default 64 and 8): a
+  ``block_threads`` per block, ``block_samples`` samples per block, by default 128 and 16): a
   sample's threads run its physics, each layer is one tile matmul over the block's samples with
   the weights staged in shared memory, so K samples fill K / 8 blocks (the fused kernels above put
-  32 samples in a block, one thread each: 63 blocks at K = 2000 on a 132-SM H100). ``auto`` picks
-  it on CUDA.
+  32 samples in a block, one thread each: 63 blocks at K = 2000 on a 132-SM H100).
+* ``"fused-warp"``: one kernel, a sample on ``block_threads / block_samples`` threads of one warp
+  (:func:`m2_warp_kernel`; by default 128 and 8, 16 threads a sample): its threads run its physics,
+  each dense layer's outputs are shared out over them and the inputs handed round by register
+  shuffles, so a step waits on no block barrier. ``auto`` picks it on CUDA (the block rollout
+  waited on about 21 barriers a step).
 * ``"layers-scalar"`` / ``"layers-tile"``: per step a features kernel, one batched launch per
   dense layer (:mod:`ado_warp.kernels.nn`) and an integrate kernel: H x 5 launches per rollout,
   each parallel over K x n_out threads; the generic layer-by-layer path.
@@ -49,7 +53,8 @@ without a graph: counterfactual replay). With cuBLASDx (:data:`ado_warp.kernels.
 took 0.99 ms on an H200 after 130-160 s of LTO compile per kernel, so it stays off. On an H100
 on 2026-12-22, fused-block at four samples per block (:data:`BLOCK_SAMPLES`) 0.308 ms against
 0.604 ms at one, fused-tile 0.803 ms; with its layers as tile matmuls (sixteenth session) 0.245 ms
-at four samples per block, 0.216 ms at eight.
+at four samples per block, 0.216 ms at eight. On an H100 (twentieth session): fused-warp 0.130 ms
+at 16 threads a sample, fused-block 0.146 ms at its best shape (:data:`WARP_SAMPLES`).
 """
 
 import functools
@@ -61,7 +66,7 @@ import warp as wp
 from ado_warp.kernels import nn
 from ado_warp.kernels.bicycle import bicycle_rates, integrate_planar, write_state
 from ado_warp.kernels.layout import PITCH, ROLL, SPEED, STEER, VX, VY, WZ, X, Y, YAW, Z, start_row
-from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit, plane_fit_shared, vec5
+from ado_warp.kernels.terrain import MapMeta, VehicleGeom, plane_fit, plane_fit_lanes, plane_fit_shared, vec5
 from ado_warp.models.base import LearnedModel, start_states
 
 wp.set_module_options({"enable_backward": False})
@@ -84,8 +89,8 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "m2.npz"
 TRAIN_SCRIPT = "scripts/train_models.py --models m2"
 """The script that trains M2 and writes :data:`DEFAULT_WEIGHTS`."""
 
-IMPLS = ("fused-scalar", "fused-tile", "fused-block", "layers-scalar", "layers-tile")
-AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-block"}
+IMPLS = ("fused-scalar", "fused-tile", "fused-block", "fused-warp", "layers-scalar", "layers-tile")
+AUTO_IMPL = {"cpu": "fused-scalar", "cuda": "fused-warp"}
 """``impl="auto"`` per device type (from the K = 2000, H = 30 timings in the module docstring)."""
 FUSED_BLOCK = 32
 """Samples (threads) per block of the fused tile kernel."""
@@ -126,6 +131,16 @@ def norm_vec(a: wp.array(dtype=wp.float32)) -> vec_feat:
 
 
 @wp.func
+def recip_vec(a: wp.array(dtype=wp.float32)) -> vec_feat:
+    """The reciprocals of ``norm.in_std``'s N_FEATURES values in registers: the features are scaled by
+    a multiplication each step, not a division (see :func:`norm_vec`)."""
+    v = vec_feat()
+    for i in range(N_FEATURES):
+        v[i] = 1.0 / a[i]
+    return v
+
+
+@wp.func
 def scale_vec(a: wp.array(dtype=wp.float32)) -> vec_out:
     """``norm.out_scale``'s N_OUTPUTS values in registers (see :func:`norm_vec`)."""
     v = vec_out()
@@ -136,35 +151,40 @@ def scale_vec(a: wp.array(dtype=wp.float32)) -> vec_out:
 
 @wp.func
 def m2_features(
-    geom: VehicleGeom,
     vel: wp.vec3,
     roll: float,
     pitch: float,
     speed: float,
     steer: float,
+    prior: wp.vec3,
     in_mean: vec_feat,
-    in_std: vec_feat,
+    inv_std: vec_feat,
 ) -> vec_feat:
-    """Normalised MLP inputs (see :data:`FEATURES`) from the previous rates/attitude and a control
-    (``in_mean``, ``in_std``: the normalisation in registers, :func:`norm_vec`)."""
-    prior = bicycle_rates(speed, steer, geom.wheelbase)
+    """Normalised MLP inputs (see :data:`FEATURES`) from the previous rates/attitude, a control and
+    its bicycle prior (``bicycle_rates(speed, steer)``, computed once a step for this and
+    :func:`m2_rates`); ``in_mean``, ``inv_std``: the normalisation in registers, :func:`norm_vec` and
+    the reciprocals of :func:`recip_vec` (``(f - mean) * (1 / std)`` differs from a division by
+    rounding only)."""
     f = vec_feat(vel[0], vel[1], vel[2], wp.sin(roll), wp.sin(pitch), speed, steer, prior[0], prior[1], prior[2])
     for i in range(N_FEATURES):
-        f[i] = (f[i] - in_mean[i]) / in_std[i]
+        f[i] = (f[i] - in_mean[i]) * inv_std[i]
     return f
 
 
 @wp.func
-def m2_rates(
-    geom: VehicleGeom,
-    speed: float,
-    steer: float,
-    residual: vec_out,
-    out_scale: vec_out,
-) -> wp.vec3:
+def m2_rates(prior: wp.vec3, residual: vec_out, out_scale: vec_out) -> wp.vec3:
     """Body rates (vx, vy, wz) = bicycle prior + out_scale * residual[0:3]."""
-    prior = bicycle_rates(speed, steer, geom.wheelbase)
     return wp.vec3(prior[0] + out_scale[0] * residual[0], prior[1] + out_scale[1] * residual[1], prior[2] + out_scale[2] * residual[2])
+
+
+@wp.func
+def m2_start(geom: VehicleGeom, x0: wp.array2d(dtype=wp.float32), k: int):
+    """Sample k's start (:func:`~ado_warp.kernels.layout.start_row` of ``x0``) as the rollouts carry
+    it: pose (x, y, yaw), rates (vx, vy, wz), attitude (roll, pitch) and the ground height under it
+    (the plane fit's fallback for unknown cells)."""
+    j = start_row(x0, k)
+    return (wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW]), wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ]), wp.vec2(x0[j, ROLL], x0[j, PITCH]),
+            x0[j, Z] - geom.ride_height)
 
 
 @wp.func
@@ -215,7 +235,8 @@ def m2_features_kernel(
         roll = states[k, t - 1, ROLL]
         pitch = states[k, t - 1, PITCH]
     steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-    f = m2_features(geom, vel, roll, pitch, controls[k, t, SPEED], steer, norm_vec(in_mean), norm_vec(in_std))
+    speed = controls[k, t, SPEED]
+    f = m2_features(vel, roll, pitch, speed, steer, bicycle_rates(speed, steer, geom.wheelbase), norm_vec(in_mean), recip_vec(in_std))
     for i in range(N_FEATURES):
         feat_out[k, i] = f[i]
 
@@ -247,7 +268,7 @@ def m2_integrate_kernel(
     for i in range(N_OUTPUTS):
         r[i] = residual[k, i]
     scale = scale_vec(out_scale)
-    rates = m2_rates(geom, controls[k, t, SPEED], steer, r, scale)
+    rates = m2_rates(bicycle_rates(controls[k, t, SPEED], steer, geom.wheelbase), r, scale)
     pose = integrate_planar(pose, rates, dt)
     fit = plane_fit(heights, meta[0], geom, pose[0], pose[1], pose[2], x0[j, Z] - geom.ride_height)
     m2_write_row(fit, pose, rates, r, scale, k, t, states_out)
@@ -302,13 +323,9 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         live = tid < n
         k = wp.min(tid, n - 1)  # padding threads of the last block compute sample n - 1, write nothing
         m = meta[0]
-        j = start_row(x0, k)
-        fallback = x0[j, Z] - geom.ride_height
-        pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
-        vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
-        att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
+        pose, vel, att, fallback = m2_start(geom, x0, k)
         mean = norm_vec(in_mean)  # the normalisation in registers for the whole rollout
-        std = norm_vec(in_std)
+        inv_std = recip_vec(in_std)
         scale = scale_vec(out_scale)
         if wp.static(tile):
             t_w0 = wp.tile_load(w0, shape=(hidden, N_FEATURES), storage="shared")
@@ -320,7 +337,8 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
         for t in range(controls.shape[1]):
             speed = controls[k, t, SPEED]
             steer = wp.clamp(controls[k, t, STEER], -geom.max_steer, geom.max_steer)
-            f = m2_features(geom, vel, att[0], att[1], speed, steer, mean, std)
+            prior = bicycle_rates(speed, steer, geom.wheelbase)
+            f = m2_features(vel, att[0], att[1], speed, steer, prior, mean, inv_std)
             if wp.static(tile):
                 a = wp.tile(f)
                 z = wp.tile_matmul(t_w0, a)
@@ -334,7 +352,7 @@ def m2_fused_kernel(hidden: int, act: str, tile: bool):
                     residual[i] = r[i]
             else:
                 residual = fc2(fc1(fc0(f, w0, b0), w1, b1), w2, b2)
-            vel = m2_rates(geom, speed, steer, residual, scale)
+            vel = m2_rates(prior, residual, scale)
             pose = integrate_planar(pose, vel, dt)
             row = k
             if not live:
@@ -358,6 +376,21 @@ H = 30, one run): 155.2 us a rollout at 128 x 16, 168.3 at 64 x 8 (the default b
 64 x 4, 199.5 / 211.0 / 261.3 us at 32 x 4 / 32 x 8 / 32 x 2, 486.0 / 645.6 us at 32 x 1 / 64 x 1;
 the whole cycle 237.2 us against 245.4 at 64 x 8. A smaller GPU runs K = 2000 in several waves
 either way; the sixteen columns' reuse of each weight does not depend on the GPU."""
+
+
+WARP_THREADS = 128
+"""Threads per block of the warp rollout (:func:`m2_warp_kernel`) on CUDA (a block only packs whole
+warps: the kernel has no shared memory and no block barrier)."""
+WARP_SAMPLES = 8
+"""Samples per block of the warp rollout on CUDA: 16 threads a sample, two samples a warp, each
+thread 4 of a hidden layer's 64 outputs. Measured on an H100 (twentieth session, BENCHMARKS.md,
+K = 2000, H = 30): 130.4 us a rollout at 128 x 8 against 138.1 at 128 x 16 (8 threads a sample),
+and 146.3 for the block rollout at its best shape (128 x 16); the whole cycle 211.4 us at 128 x 8
+against 214.9 at 128 x 16 (before the prior's algebraic form). At 4 threads a sample the rollout took 212 us and
+at 1 thread 966 us (each thread's share of the 64 x 64 layer then dominates)."""
+
+BLOCK_SHAPES = {"fused-block": (BLOCK_THREADS, BLOCK_SAMPLES), "fused-warp": (WARP_THREADS, WARP_SAMPLES)}
+"""The default (threads, samples) per block of each rollout that takes a block shape."""
 
 
 @functools.cache
@@ -409,13 +442,9 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
         k = blk * wp.static(samples) + s
         kk = wp.min(k, controls.shape[0] - 1)
         m = meta[0]
-        j = start_row(x0, kk)
-        fallback = x0[j, Z] - geom.ride_height
-        pose = wp.vec3(x0[j, X], x0[j, Y], x0[j, YAW])
-        vel = wp.vec3(x0[j, VX], x0[j, VY], x0[j, WZ])
-        att = wp.vec2(x0[j, ROLL], x0[j, PITCH])
+        pose, vel, att, fallback = m2_start(geom, x0, kk)
         mean = norm_vec(in_mean)  # the normalisation in registers for the whole rollout
-        std = norm_vec(in_std)
+        inv_std = recip_vec(in_std)
         scale = scale_vec(out_scale)
         t_w0 = wp.tile_load(w0, shape=(hidden, N_FEATURES), storage="shared")
         t_w1 = wp.tile_load(w1, shape=(hidden, hidden), storage="shared")
@@ -430,7 +459,8 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
         for t in range(controls.shape[1]):
             speed = controls[kk, t, SPEED]
             steer = wp.clamp(controls[kk, t, STEER], -geom.max_steer, geom.max_steer)
-            f = m2_features(geom, vel, att[0], att[1], speed, steer, mean, std)
+            prior = bicycle_rates(speed, steer, geom.wheelbase)
+            f = m2_features(vel, att[0], att[1], speed, steer, prior, mean, inv_std)
             for r in range((N_FEATURES + lanes - 1) // lanes):  # column s of the features tile
                 i = r * lanes + sub
                 ii = wp.min(i, N_FEATURES - 1)
@@ -441,13 +471,94 @@ def m2_block_kernel(hidden: int, act: str, samples: int):
             residual = vec_out()
             for n in range(N_OUTPUTS):
                 residual[n] = o[n, s] + b2[n]
-            vel = m2_rates(geom, speed, steer, residual, scale)
+            vel = m2_rates(prior, residual, scale)
             pose = integrate_planar(pose, vel, dt)
             # the four contact lookups shared out over the sample's threads (one barrier)
             fit = plane_fit_shared(heights, m, geom, pose[0], pose[1], pose[2], fallback, t_c, 4 * s, sub, lanes)
             att = m2_write_row(fit, pose, vel, residual, scale, row, t, states_out)
 
     return m2_rollout_block
+
+
+@functools.cache
+def m2_warp_kernel(hidden: int, act: str, lanes: int):
+    """The whole M2 rollout in one kernel, each sample on ``lanes`` threads of one warp (a
+    compile-time count dividing 32; 1 on a CPU, whose blocks are one thread): every one of them
+    holds the sample's state and runs its physics; the dense layers are shared out over them,
+    :func:`ado_warp.kernels.nn.dense_lanes` (``hidden / lanes`` outputs a thread, each from all of
+    the layer's inputs, handed round the sample's threads by register shuffles) and
+    :func:`ado_warp.kernels.nn.dense_lanes_sum` (the residual, a butterfly of partial sums), the
+    plane fit's contact lookups too (:func:`~ado_warp.kernels.terrain.plane_fit_lanes`). No block
+    barrier and no shared memory: a step's threads wait only on their own warp. The weights are
+    read-only global loads at constant offsets (the transposed copies of
+    :meth:`~ado_warp.models.base.LearnedModel.transposed`, as addresses), cached on chip.
+
+    The hidden layers sum in the order of ``fused-scalar``, the residual in the butterfly's order
+    (rounding only); tanh is :func:`ado_warp.kernels.nn.tanh_fast` (absolute error under 3e-7).
+
+    Launch: ``wp.launch(dim=T, block_dim=B)`` with T = ceil(K lanes / B) B threads and B a
+    multiple of 32 on CUDA (whole warps: every shuffle meets all 32 lanes); thread i runs sample
+    i // lanes, the threads past K lanes compute sample K - 1 again and write nothing. Same
+    arguments as :func:`m2_fused_kernel`'s kernel but the six weights and biases, which are
+    addresses (:func:`ado_warp.kernels.nn.flat_weights`) of the transposed weights (n_in, n_out)
+    and of the biases.
+    """
+    fc0, _, _ = nn.dense_lanes(N_FEATURES, hidden, act, lanes, spread_in=False, fast_act=True)
+    fc1, _, _ = nn.dense_lanes(hidden, hidden, act, lanes, fast_act=True)
+    fc2, _, _ = nn.dense_lanes_sum(hidden, N_OUTPUTS, lanes)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def m2_rollout_warp(
+        # Params:
+        geom: VehicleGeom,
+        dt: float,
+        # In:
+        heights: wp.array2d(dtype=wp.float32),
+        meta: wp.array(dtype=MapMeta),
+        x0: wp.array2d(dtype=wp.float32),
+        controls: wp.array3d(dtype=wp.float32),
+        w0: wp.uint64,
+        b0: wp.uint64,
+        w1: wp.uint64,
+        b1: wp.uint64,
+        w2: wp.uint64,
+        b2: wp.uint64,
+        in_mean: wp.array(dtype=wp.float32),
+        in_std: wp.array(dtype=wp.float32),
+        out_scale: wp.array(dtype=wp.float32),
+        # Out:
+        states_out: wp.array3d(dtype=wp.float32),
+    ):
+        tid = wp.tid()
+        k = tid // wp.static(lanes)
+        sub = tid - k * wp.static(lanes)
+        first = tid % 32 - sub  # the warp lane of the sample's first thread
+        kk = wp.min(k, controls.shape[0] - 1)
+        m = meta[0]
+        pose, vel, att, fallback = m2_start(geom, x0, kk)
+        mean = norm_vec(in_mean)  # the normalisation in registers for the whole rollout
+        inv_std = recip_vec(in_std)
+        scale = scale_vec(out_scale)
+        row = wp.where(sub == 0 and k == kk, k, -1)  # a sample's first thread writes its states
+        horizon = controls.shape[1]
+        u = wp.vec2(controls[kk, 0, SPEED], controls[kk, 0, STEER])
+        for t in range(horizon):
+            speed = u[0]
+            steer = wp.clamp(u[1], -geom.max_steer, geom.max_steer)
+            # the next step's control, loaded a step ahead: its latency is not on the chain of steps
+            tn = wp.min(t + 1, horizon - 1)
+            u = wp.vec2(controls[kk, tn, SPEED], controls[kk, tn, STEER])
+            prior = bicycle_rates(speed, steer, geom.wheelbase)
+            f = m2_features(vel, att[0], att[1], speed, steer, prior, mean, inv_std)
+            z0 = fc0(f, w0, b0, first, sub)
+            z1 = fc1(z0, w1, b1, first, sub)
+            residual = fc2(z1, w2, b2, first, sub)
+            vel = m2_rates(prior, residual, scale)
+            pose = integrate_planar(pose, vel, dt)
+            fit = plane_fit_lanes(heights, m, geom, pose[0], pose[1], pose[2], fallback, first, sub, wp.static(lanes))
+            att = m2_write_row(fit, pose, vel, residual, scale, row, t, states_out)
+
+    return m2_rollout_warp
 
 
 # --------------------------------------------------------------------------- model
@@ -464,10 +575,12 @@ class M2(LearnedModel):
             the same names (``fc0.weight``, ..., ``norm.in_mean``, ...), or None for
             :data:`DEFAULT_WEIGHTS` (FileNotFoundError naming :data:`TRAIN_SCRIPT` if absent).
         impl: rollout structure, one of :data:`IMPLS`, or "auto" (:data:`AUTO_IMPL`).
-        block_threads: threads per block of ``impl="fused-block"`` (default :data:`BLOCK_THREADS`).
-        block_samples: samples per block of ``impl="fused-block"`` (default :data:`BLOCK_SAMPLES`);
-            ``block_threads`` must be a multiple of it. One sample per block on a CPU whose
-            blocks are one thread.
+        block_threads: threads per block of ``impl="fused-block"`` and ``"fused-warp"`` (default:
+            the impl's in :data:`BLOCK_SHAPES`; a multiple of 32 for ``fused-warp``).
+        block_samples: samples per block of those impls (default: the impl's in
+            :data:`BLOCK_SHAPES`); ``block_threads`` must be a multiple of it, and for
+            ``fused-warp`` the threads a sample (``block_threads / block_samples``) must divide 32
+            and 64 / 4. One sample per block on a CPU whose blocks are one thread.
 
     Attributes:
         arch: the architecture (:func:`m2_arch`).
@@ -483,12 +596,21 @@ class M2(LearnedModel):
     TRAIN_SCRIPT = TRAIN_SCRIPT
 
     def __init__(self, vehicle, *, dt: float, device=None, weights=None, impl: str = "auto",
-                 block_threads: int = BLOCK_THREADS, block_samples: int = BLOCK_SAMPLES):
+                 block_threads: int | None = None, block_samples: int | None = None):
         self._setup(vehicle, dt=dt, device=device, weights=weights, impl=impl, arch=m2_arch(float(dt)))
-        self._set_block(block_threads, block_samples)
+        threads, samples = BLOCK_SHAPES.get(self.impl, BLOCK_SHAPES["fused-block"])
+        self._set_block(threads if block_threads is None else block_threads, samples if block_samples is None else block_samples)
         layers = self.arch["layers"]
         if self.impl in ("fused-scalar", "fused-tile"):
             self._kernel = m2_fused_kernel(layers[0]["out"], layers[0]["act"], self.impl == "fused-tile")
+        if self.impl == "fused-warp":
+            threads, samples = self.block
+            if threads % 32:
+                raise ValueError(f"block_threads = {threads}: impl 'fused-warp' runs whole warps, a multiple of 32 threads")
+            nn.lane_layout(layers[0]["out"], threads // samples, "hidden")  # a sample's threads share the layers
+            # each layer's (transposed weight, bias) by address (nn.flat_weights), in the kernel's argument order
+            self._flat = [nn.flat_weights(self.transposed(f"{n}.weight") if w == "weight" else self.params[f"{n}.bias"], f"{n}.{w}")
+                          for n in ("fc0", "fc1", "fc2") for w in ("weight", "bias")]
 
     def prepare(self, k: int) -> None:
         """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""
@@ -521,6 +643,13 @@ class M2(LearnedModel):
                 layers = self.arch["layers"]
                 kernel = m2_block_kernel(layers[0]["out"], layers[0]["act"], samples)
                 wp.launch_tiled(kernel, dim=blocks, inputs=args, outputs=[out], block_dim=threads, device=d)
+            elif self.impl == "fused-warp":
+                blocks, threads, samples, lanes = self._block_launch(k)
+                if samples == 1 and lanes == 1:  # a CPU of one-thread blocks: a sample a thread
+                    blocks, threads = k, 1
+                args[6:12] = self._flat
+                kernel = m2_warp_kernel(self.arch["layers"][0]["out"], self.arch["layers"][0]["act"], lanes)
+                wp.launch(kernel, dim=blocks * threads, inputs=args, outputs=[out], block_dim=threads, device=d)
             else:
                 n = (k + FUSED_BLOCK - 1) // FUSED_BLOCK * FUSED_BLOCK
                 wp.launch(self._kernel, dim=n, inputs=args, outputs=[out], block_dim=FUSED_BLOCK, device=d)

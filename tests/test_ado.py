@@ -157,16 +157,17 @@ def test_ado_off_without_latency_drives_as_before(tmp_path):
     # for the sampler's noise streams (one per sample and control channel in the twelfth session,
     # one draw per sample, channel and step since the fourteenth: 134 cycles, 2.68 s before it); the
     # ESS statistic is (sum w)^2 / sum w^2 of the weights' own sums since the thirteenth (was
-    # 1 / sum of the normalised weights squared: the same number up to rounding)
+    # 1 / sum of the normalised weights squared: the same number up to rounding); the bicycle's rates
+    # without the arctangent since the twentieth (the same maths: 2.6558947 m, 0.0265777 rad of roll before)
     cfg = make_config(mppi={"samples": 64}, sim={"max_time": 3.0, "latency": "off"})
     res = run_sim(cfg, course=flat_course(size=4.0), device="cpu", out_dir=tmp_path, progress=False)
     assert res.outcome == "goal" and res.cycles == 138
     assert res.traversal_time == pytest.approx(2.76, abs=1e-9)
-    assert res.path_length == pytest.approx(2.6558947284228824, rel=1e-9)
-    assert res.max_abs_roll == pytest.approx(0.026577661499151507, rel=1e-9)
-    assert res.max_abs_pitch == pytest.approx(0.04462768294267992, rel=1e-9)
-    assert res.mean_abs_pitch == pytest.approx(0.010186580583425892, rel=1e-9)
-    assert res.ess_median == pytest.approx(3.200000047683716, rel=1e-9)
+    assert res.path_length == pytest.approx(2.6558954274089692, rel=1e-9)
+    assert res.max_abs_roll == pytest.approx(0.02651664419374068, rel=1e-9)
+    assert res.max_abs_pitch == pytest.approx(0.04462785117930858, rel=1e-9)
+    assert res.mean_abs_pitch == pytest.approx(0.010186295824244683, rel=1e-9)
+    assert res.ess_median == pytest.approx(3.200000524520874, rel=1e-9)
     assert res.cycle_period_ms == pytest.approx(20.0)
 
 

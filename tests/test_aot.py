@@ -43,9 +43,9 @@ def _expected():
     choices (AUTO_IMPL["cuda"], the factories, the block constants), not from the recorder."""
     want = {(mppi.sample_controls_kernel.module, mppi.SAMPLE_BLOCK), (weights.softmax_weights_kernel.module, weights.REDUCE_BLOCK),
             (bicycle.m1_rollout_kernel.module, bicycle.M1_BLOCK),
-            (mppi.step_critics_kernel.module, mppi.CRITIC_BLOCK), (mppi.path_critic_kernel.module, mppi.PATH_BLOCK)}
-    assert m2.AUTO_IMPL["cuda"] == "fused-block" and m3.AUTO_IMPL["cuda"] == "fused"
-    want.add((m2.m2_block_kernel(m2.HIDDEN, m2.ACTIVATION, m2.BLOCK_SAMPLES).module, m2.BLOCK_THREADS))
+            (mppi.critics_kernel.module, mppi.CRITIC_BLOCK)}
+    assert m2.AUTO_IMPL["cuda"] == "fused-warp" and m3.AUTO_IMPL["cuda"] == "fused"
+    want.add((m2.m2_warp_kernel(m2.HIDDEN, m2.ACTIVATION, m2.WARP_THREADS // m2.WARP_SAMPLES).module, m2.WARP_THREADS))
     want.add((m3.m3_fused_kernel(m3.FUSED_SAMPLES, m3.FUSED_BLOCK // m3.FUSED_SAMPLES).module, m3.FUSED_BLOCK))
     for mod in (terrain, competence):
         want.add((wp.get_module(mod.__name__), 256))
@@ -57,8 +57,8 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     mods = aot.planner_modules()
     got = {(p.module, p.block_dim) for p in mods}
     assert got == _expected()
-    # 5 (the weights and update, the sampler, path and step critics, bicycle) + 1 (M2's block kernel) + 1 (M3's fused kernel) + 3 (stack)
-    assert len(mods) == 10
+    # 4 (the weights and update, the sampler, the critics, bicycle) + 1 (M2's warp kernel) + 1 (M3's fused kernel) + 3 (stack)
+    assert len(mods) == 9
     by_name = {p.name: p for p in mods}
     assert by_name["ado_warp.kernels.weights"].models == ["m1", "m2", "m3"]
     assert set(by_name["ado_warp.kernels.weights"].kernels) == {
@@ -68,8 +68,7 @@ def test_planner_modules_are_what_a_cuda_planner_launches():
     # M2's layer-by-layer kernels and M3's (their own modules) are not launched on CUDA, so not built
     assert "ado_warp.models.m2" not in by_name and "ado_warp.models.m3" not in by_name
     assert [p.name for p in aot.planner_modules(models=("m1",), stack=False)] == [
-        mppi.sample_controls_kernel.module.name, "ado_warp.kernels.bicycle", mppi.path_critic_kernel.module.name,
-        mppi.step_critics_kernel.module.name, "ado_warp.kernels.weights"]
+        mppi.sample_controls_kernel.module.name, "ado_warp.kernels.bicycle", mppi.critics_kernel.module.name, "ado_warp.kernels.weights"]
     with pytest.raises(ValueError, match="m9"):
         aot.planner_modules(models=("m9",))
     # proactive ADO: the semantic map's module and the terrain-context kernel of that cluster count
@@ -100,7 +99,7 @@ def test_build_writes_every_module_with_the_live_hash(built):
         assert m["bytes"] == sum(f.stat().st_size for f in folder.iterdir())
         assert m["compile_s"] > 0
         assert m["name"] in stdout
-    assert "13 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
+    assert "12 modules" in stdout and f"{K_SHIPPED} terrain clusters" in stdout
 
 
 def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):
@@ -124,14 +123,14 @@ def test_match_manifest_falls_back_with_named_reasons(built, tmp_path):
     todo, rep = variant(lambda m: m.update(cuda_toolkit="12.6"))
     assert not todo and "CUDA toolkit 12.6" in rep.warnings[0]
 
-    def stale_m2(m):  # M2's block kernel built from other source: another hash
-        e = next(e for e in m["modules"] if e["name"].startswith("m2_block"))
+    def stale_m2(m):  # M2's warp kernel built from other source: another hash
+        e = next(e for e in m["modules"] if e["name"].startswith("m2_warp"))
         e["identifier"] = e["identifier"][:-7] + "0000000"
 
     todo, rep = variant(stale_m2)
     assert len(todo) == len(mods) - 1
     ((name, reason),) = rep.missing
-    assert name.startswith("m2_block") and "module hash changed" in reason and name in rep.warnings[0]
+    assert name.startswith("m2_warp") and "module hash changed" in reason and name in rep.warnings[0]
     todo, rep = aot.match_manifest(tmp_path / "nowhere", mods, ARCH)
     assert not todo and "no readable manifest" in rep.warnings[0]
 

@@ -255,6 +255,30 @@ def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide, th
     np.testing.assert_allclose(block, thread, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 128, 16), (True, 32, 4), (True, 32, 2), (True, 64, 16), (True, 64, 64),
+                                                      (True, m2mod.WARP_THREADS, m2mod.WARP_SAMPLES)],
+                         ids=["one-thread-blocks", "8-lanes", "16-lanes", "4-lanes", "1-lane", "the-cuda-default"])
+def test_m2_warp_rollout_matches_the_per_thread_path(rng, monkeypatch, wide, threads, samples):
+    """The warp rollout (a sample on some lanes of a warp, the layers and the contact lookups
+    shared out over them by register shuffles) against one thread per sample (``fused-scalar``):
+    the same states up to rounding (the residual's butterfly sum), at one thread per block and at
+    CUDA block widths with 8, 16, 4 and 1 threads a sample (6 samples: a warp's last samples
+    compute past K and write nothing)."""
+    import warp as wp
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
+    model = M2(VEH, dt=DT, device="cpu", impl="fused-warp", block_threads=threads, block_samples=samples)
+    warp_path, thread = cpu_rollouts_at_h30(rng, model, M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
+    assert np.all(np.isfinite(warp_path))
+    np.testing.assert_allclose(warp_path, thread, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(("threads", "samples", "match"), [(96, 8, "32-thread warp"), (48, 2, "multiple of 32"), (64, 2, "hidden = 64")])
+def test_m2_warp_rejects_a_shape_whose_lanes_do_not_fit(threads, samples, match):
+    with pytest.raises(ValueError, match=match):
+        M2(VEH, dt=DT, device="cpu", impl="fused-warp", block_threads=threads, block_samples=samples)
+
+
 @pytest.mark.parametrize(("threads", "samples"), [(64, 0), (0, 1), (30, 4), (2048, 1), (32.5, 1), (True, 1)])
 def test_m2_rejects_a_bad_block_shape(threads, samples):
     with pytest.raises(ValueError, match="block_(threads|samples)"):

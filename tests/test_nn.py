@@ -146,6 +146,86 @@ def test_shared_layers_match_torch(device, rng, block_dim):
     ref = F.linear(a.flatten(1), t(w2), t(b2)).numpy()
     np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
 
+@wp.kernel(module="unique", enable_backward=False)
+def _tanh_fast(x: wp.array(dtype=wp.float32), y_out: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    y_out[i] = nn.tanh_fast(x[i])
+
+
+def test_tanh_fast_is_within_3e7_of_float64(device):
+    """The branch-free tanh of the warp-lane layers against float64 over +-60 (past the
+    exponential's overflow), densely near 0, where its error is largest relative to tanh, and NaN."""
+    x = np.concatenate([np.linspace(-60, 60, 200_001), np.linspace(-1e-3, 1e-3, 20_001), [0.0, -0.0, np.inf, -np.inf]]).astype(np.float32)
+    y = wp.zeros(len(x), dtype=wp.float32, device=device)
+    wp.launch(_tanh_fast, dim=len(x), inputs=[_wp(x, device)], outputs=[y], device=device)
+    got = y.numpy().astype(np.float64)
+    assert np.abs(got - np.tanh(x.astype(np.float64))).max() < 3e-7
+    nan = wp.zeros(1, dtype=wp.float32, device=device)
+    wp.launch(_tanh_fast, dim=1, inputs=[_wp(np.array([np.nan], np.float32), device)], outputs=[nan], device=device)
+    assert np.isnan(nan.numpy()[0])
+
+
+_LANE_MLPS = {}
+
+
+def _lane_mlp(lanes):
+    """A 12 -> 32 -> 32 -> 3 tanh MLP of one sample on ``lanes`` threads of a warp (the M2 layers' chain)."""
+    if lanes not in _LANE_MLPS:
+        l0, _, _ = nn.dense_lanes(12, 32, "tanh", lanes, spread_in=False)
+        l1, _, _ = nn.dense_lanes(32, 32, "tanh", lanes, fast_act=True)
+        l2, _, _ = nn.dense_lanes_sum(32, 3, lanes)
+        vin = wp.types.vector(length=12, dtype=wp.float32)
+
+        @wp.kernel(module="unique", enable_backward=False)
+        def mlp(x: wp.array2d(dtype=wp.float32), w0: wp.uint64, b0: wp.uint64, w1: wp.uint64, b1: wp.uint64, w2: wp.uint64,
+                b2: wp.uint64, y_out: wp.array3d(dtype=wp.float32)):
+            tid = wp.tid()
+            k = tid // wp.static(lanes)
+            sub = tid - k * wp.static(lanes)
+            kk = wp.min(k, x.shape[0] - 1)
+            v = vin()
+            for j in range(12):
+                v[j] = x[kk, j]
+            y = l2(l1(l0(v, w0, b0, tid % 32 - sub, sub), w1, b1, tid % 32 - sub, sub), w2, b2, tid % 32 - sub, sub)
+            if k == kk:
+                for j in range(3):
+                    y_out[k, sub, j] = y[j]  # every thread of the sample: all must hold the same floats
+
+        _LANE_MLPS[lanes] = mlp
+    return _LANE_MLPS[lanes]
+
+
+@pytest.mark.usefixtures("wide_cpu_blocks")
+@pytest.mark.parametrize("lanes", [1, 2, 4, 8])
+def test_lane_layers_match_torch_in_every_thread(device, rng, lanes):
+    """The warp-lane dense layers (a sample's outputs in runs over its threads, the inputs handed
+    round by shuffles, the output layer a butterfly of partial sums) against torch, in 32-thread
+    blocks (on the CPU as fibers): every thread of a sample returns the whole output, the same floats."""
+    k = 9  # the last warp's samples past K compute on sample K - 1 and write nothing
+    x = rng.standard_normal((k, 12)).astype(np.float32)
+    w0, b0 = rng.uniform(-0.5, 0.5, (32, 12)).astype(np.float32), rng.uniform(-0.5, 0.5, 32).astype(np.float32)
+    w1, b1 = rng.uniform(-0.3, 0.3, (32, 32)).astype(np.float32), rng.uniform(-0.5, 0.5, 32).astype(np.float32)
+    w2, b2 = rng.uniform(-0.3, 0.3, (3, 32)).astype(np.float32), rng.uniform(-0.5, 0.5, 3).astype(np.float32)
+    params = [_wp(np.ascontiguousarray(a), device) for a in (w0.T, b0, w1.T, b1, w2.T, b2)]  # alive through the launch
+    y = wp.zeros((k, lanes, 3), dtype=wp.float32, device=device)
+    n = (k * lanes + 31) // 32 * 32
+    wp.launch(_lane_mlp(lanes), dim=n, inputs=[_wp(x, device)] + [nn.flat_weights(a) for a in params], outputs=[y], block_dim=32,
+              device=device)
+    t = lambda a: torch.from_numpy(a)  # noqa: E731
+    ref = F.linear(torch.tanh(F.linear(torch.tanh(F.linear(t(x), t(w0), t(b0))), t(w1), t(b1))), t(w2), t(b2)).numpy()
+    got = y.numpy()
+    np.testing.assert_allclose(got[:, 0], ref, atol=ATOL)
+    np.testing.assert_array_equal(got, np.repeat(got[:, :1], lanes, axis=1))
+
+
+def test_lane_layout_rejects_lanes_that_do_not_fit():
+    assert nn.lane_layout(64, 8) == 8
+    with pytest.raises(ValueError, match="lanes = 3: a sample's threads must divide a 32-thread warp"):
+        nn.lane_layout(64, 3)
+    with pytest.raises(ValueError, match="hidden = 40 is not a multiple of 4 x lanes = 32"):
+        nn.lane_layout(40, 8, "hidden")
+
+
 def test_factories_are_cached_and_reject_bad_sizes():
     assert nn.dense_kernel(10, 64, "tanh") is nn.dense_kernel(10, 64, "tanh")
     with pytest.raises(ValueError, match="unknown activation 'gelu'"):

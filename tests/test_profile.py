@@ -109,7 +109,7 @@ def test_breakdown_lists_every_kernel_of_a_step_with_its_calls_per_cycle(name, r
     if name == "m3":
         assert in_step["m3_inputs_kernel"] == H
     stages = {k.name: k.stage for k in prof.kernels}
-    assert stages["path_critic_kernel"] == stages["step_critics_kernel"] == "critics" and stages["update_nominal_kernel"] == "update"
+    assert stages["critics_kernel"] == "critics" and stages["update_nominal_kernel"] == "update"
     assert stages["sample_controls_kernel"] == "sampling" and stages["softmax_weights_kernel"] == "weights"
 
 
@@ -310,7 +310,7 @@ def test_the_cli_writes_a_breakdown_per_model(tmp_path):
         d = json.loads((tmp_path / name / "breakdown.json").read_text())
         assert d["model"] == name and d["samples"] == 8 and d["horizon"] == 3
         md = (tmp_path / name / "breakdown.md").read_text()
-        assert md in r.stdout and "step_critics_kernel" in md
+        assert md in r.stdout and "critics_kernel" in md
         assert f"{name}: wrote" in r.stderr
     assert "[1/2] m1" in r.stderr and "[2/2] m2" in r.stderr
 
