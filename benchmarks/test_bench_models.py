@@ -85,7 +85,7 @@ def test_rollout_warp(benchmark, device, name, impl):
 
 
 # block shapes (threads per block, samples per block) of the block-per-samples rollouts on CUDA (the
-# defaults are M2 128 x 16, M3 64 x 4): one sample a block, then fewer threads a sample, several
+# defaults are M2 fused-block 128 x 16, fused-warp 128 x 8, M3 64 x 4): one sample a block, then fewer threads a sample, several
 # samples a warp; M2 also at 16 threads a sample with 8 and 16 samples a block (more warps an SM
 # for the same matmul columns: at 128 x 16, K = 2000 is 125 blocks, one an SM, one warp a scheduler);
 # M2's warp rollout at 8, 16, 4 and 1 threads a sample (no shared memory: the block size only packs warps)
@@ -96,7 +96,7 @@ BLOCK_CASES = [("m2", "fused-block", t, s) for t, s in ((64, 1), (32, 1), (32, 2
 
 
 @pytest.mark.parametrize(("name", "impl", "threads", "samples"), BLOCK_CASES,
-                         ids=[f"{n}-{t}x{s}" for n, _, t, s in BLOCK_CASES])
+                         ids=[f"{n}-{i.removeprefix('fused-') + '-' if n == 'm2' else ''}{t}x{s}" for n, i, t, s in BLOCK_CASES])
 def test_rollout_block_shape(benchmark, device, name, impl, threads, samples):
     """The learned models' block rollouts at other block shapes (CUDA only; a CPU block is one
     thread), each checked against the default shape's states before it is timed."""

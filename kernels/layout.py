@@ -116,7 +116,7 @@ _CPU_EXCHANGE = """
 def warp_broadcast(value: float, src: int) -> float:
     """Warp lane ``src``'s ``value`` (0 <= src < 32) to the calling thread: a register shuffle
     (``__shfl_sync``). Call it with every thread of the warp (all 32: launch whole warps, a block of a
-    multiple of 32 threads); on a CPU block of several threads an exchange through memory with two
+    multiple of 32 threads; the CPU's exchange would read past its buffer otherwise); on a CPU block of several threads an exchange through memory with two
     barriers (every thread of the block must call it), on a one-thread CPU block the caller's own
     ``value``."""
     ...

@@ -78,16 +78,21 @@ SHARED_CHUNK = 16
 constant-range loop of at most 16 iterations): the weights' offsets within a run are constants."""
 
 
-def flat_weights(a: wp.array, name: str = "weights") -> int:
-    """The address of a contiguous float32 array for the block-shared layers (``a.ptr``; the array
-    must outlive every launch, and a captured graph, that uses it).
+def flat_weights(a: wp.array, name: str = "weights", align: int = 4) -> int:
+    """The address of a contiguous float32 array for the block-shared and warp-lane layers
+    (``a.ptr``; the array must outlive every launch, and a captured graph, that uses it), a
+    multiple of ``align`` bytes (16 for :func:`load_f32x4`'s loads; an allocation is, a view at
+    an offset may not be).
 
     Raises:
-        ValueError: another dtype, or a non-contiguous array (a view with strides).
+        ValueError: another dtype, a non-contiguous array (a view with strides) or a misaligned one.
     """
     if a.dtype != wp.float32 or not a.is_contiguous:
         raise ValueError(f"{name}: a contiguous float32 array is needed, got dtype {wp.types.type_repr(a.dtype)}"
                          f"{'' if a.is_contiguous else ', not contiguous'} shape {a.shape}")
+    if int(a.ptr) % align:
+        raise ValueError(f"{name}: its address {int(a.ptr):#x} is not a multiple of {align} bytes (a view at an offset?); "
+                         f"pass a fresh array")
     return int(a.ptr)
 
 
@@ -116,9 +121,12 @@ def _tanh(x: float) -> float:
 def tanh_fast(x: float) -> float:
     """tanh(x) as 1 - 2 / (1 + exp(2 x)), on CUDA with the hardware exponential and reciprocal
     (``__expf``, ``__fdividef``): five instructions and no branch, against ``tanhf``'s two
-    branches and some twenty instructions. Its error is absolute (the subtraction from 1): under
-    3e-7 everywhere (tested against float64 on each device), so a layer's next sums move by
-    about that times their weights; +-1 past |x| ~ 44 (the exponential's overflow), NaN for NaN."""
+    branches and some twenty instructions. Its error is absolute (the subtraction from 1; 0 for
+    |x| below about 3e-8, -0 gives +0): its largest measured, against float64 over +-60 on a grid
+    of 6e-4 on each device (``test_tanh_fast_is_within_3e7_of_float64``), is under 3e-7 (1.8e-7
+    on the CPU over every float32 in 2^-12 <= |x| < 4); the documented worst cases of ``__expf``
+    and ``__fdividef`` add up to about 3e-7 near x = -1 on CUDA. So a layer's next sums move by
+    about that times their weights. Exactly +-1 from |x| ~ 9, NaN for NaN."""
     ...
 
 

@@ -19,7 +19,7 @@ Per step t of sample k (each step needs step t-1's output: Sequential Time Depen
 
 Zero last-layer weights and bias give M1 exactly (every state component).
 
-Two rollout structures compute this (``impl``), both only launch kernels on preallocated
+Several rollout structures compute this (``impl``); all only launch kernels on preallocated
 buffers, so a rollout can be captured in a CUDA graph:
 
 * ``"fused-scalar"`` / ``"fused-tile"``: one kernel for the whole rollout, one sample per thread,
@@ -30,7 +30,7 @@ buffers, so a rollout can be captured in a CUDA graph:
 * ``"fused-block"``: one kernel too, but a group of threads per sample (:func:`m2_block_kernel`;
   ``block_threads`` per block, ``block_samples`` samples per block, by default 128 and 16): a
   sample's threads run its physics, each layer is one tile matmul over the block's samples with
-  the weights staged in shared memory, so K samples fill K / 8 blocks (the fused kernels above put
+  the weights staged in shared memory, so K samples fill K / 16 blocks (the fused kernels above put
   32 samples in a block, one thread each: 63 blocks at K = 2000 on a 132-SM H100).
 * ``"fused-warp"``: one kernel, a sample on ``block_threads / block_samples`` threads of one warp
   (:func:`m2_warp_kernel`; by default 128 and 8, 16 threads a sample): its threads run its physics,
@@ -46,15 +46,16 @@ H100 on 2026-12-15 with Warp's own tile GEMM, fused-tile 0.71 ms, layers-tile 1.
 fused-scalar 1.68 ms, layers-scalar 1.70 ms; each compiles in a few seconds. On an NVIDIA H200
 on 2026-12-21 (after the fourth session's planner changes), fused-block 0.543 ms, fused-tile
 0.815 ms, layers-tile 1.18 ms, fused-scalar 1.73 ms, layers-scalar 1.77 ms; the whole MPPI cycle
-0.72 ms with fused-block against 0.98 ms with fused-tile. So CUDA uses fused-block (3.2x the
-scalar kernel, 1.5x fused-tile) and the CPU fused-scalar (a CPU block is one thread, so the tile
+0.72 ms with fused-block against 0.98 ms with fused-tile. So CUDA used fused-block (3.2x the
+scalar kernel, 1.5x fused-tile) until fused-warp (below), and the CPU uses fused-scalar (a CPU block is one thread, so the tile
 and block variants have nothing to share; the fused kernel is twice as fast as the layered one
 without a graph: counterfactual replay). With cuBLASDx (:data:`ado_warp.kernels.nn.MATHDX_GEMM`) fused-tile
 took 0.99 ms on an H200 after 130-160 s of LTO compile per kernel, so it stays off. On an H100
 on 2026-12-22, fused-block at four samples per block (:data:`BLOCK_SAMPLES`) 0.308 ms against
 0.604 ms at one, fused-tile 0.803 ms; with its layers as tile matmuls (sixteenth session) 0.245 ms
 at four samples per block, 0.216 ms at eight. On an H100 (twentieth session): fused-warp 0.130 ms
-at 16 threads a sample, fused-block 0.146 ms at its best shape (:data:`WARP_SAMPLES`).
+at 16 threads a sample (:data:`WARP_SAMPLES`), fused-block 0.146 ms at its best shape
+(:data:`BLOCK_SAMPLES`); with the prior's algebraic form 0.100 and 0.126 ms.
 """
 
 import functools
@@ -541,7 +542,9 @@ def m2_warp_kernel(hidden: int, act: str, lanes: int):
         scale = scale_vec(out_scale)
         row = wp.where(sub == 0 and k == kk, k, -1)  # a sample's first thread writes its states
         horizon = controls.shape[1]
-        u = wp.vec2(controls[kk, 0, SPEED], controls[kk, 0, STEER])
+        u = wp.vec2(0.0, 0.0)
+        if horizon > 0:  # (an empty horizon computes nothing, as the other rollouts)
+            u = wp.vec2(controls[kk, 0, SPEED], controls[kk, 0, STEER])
         for t in range(horizon):
             speed = u[0]
             steer = wp.clamp(u[1], -geom.max_steer, geom.max_steer)
@@ -609,8 +612,8 @@ class M2(LearnedModel):
                 raise ValueError(f"block_threads = {threads}: impl 'fused-warp' runs whole warps, a multiple of 32 threads")
             nn.lane_layout(layers[0]["out"], threads // samples, "hidden")  # a sample's threads share the layers
             # each layer's (transposed weight, bias) by address (nn.flat_weights), in the kernel's argument order
-            self._flat = [nn.flat_weights(self.transposed(f"{n}.weight") if w == "weight" else self.params[f"{n}.bias"], f"{n}.{w}")
-                          for n in ("fc0", "fc1", "fc2") for w in ("weight", "bias")]
+            self._flat = [nn.flat_weights(self.transposed(f"{n}.weight") if w == "weight" else self.params[f"{n}.bias"], f"{n}.{w}",
+                                          align=16) for n in ("fc0", "fc1", "fc2") for w in ("weight", "bias")]
 
     def prepare(self, k: int) -> None:
         """Allocate the scratch buffers for K samples (done by the first rollout with this K)."""

@@ -256,3 +256,7 @@ def test_flat_weights_refuse_a_strided_view_or_another_dtype():
         nn.flat_weights(w.transpose(), "head.fc1.weight")
     with pytest.raises(ValueError, match="got dtype float64"):
         nn.flat_weights(wp.zeros(3, dtype=wp.float64, device="cpu"))
+    v = wp.zeros(8, dtype=wp.float32, device="cpu")
+    assert nn.flat_weights(v, align=16) == v.ptr  # an allocation is aligned
+    with pytest.raises(ValueError, match=r"fc1.weight: its address 0x[0-9a-f]+ is not a multiple of 16 bytes"):
+        nn.flat_weights(v[1:], "fc1.weight", align=16)

@@ -69,16 +69,17 @@ def record_launches(monkeypatch):
     return start_recording, stop
 
 
-def test_breakdown_files_the_one_kernel_critics_under_critics():
-    """With both critics in one kernel (``fused_critics``) the breakdown's critics stage is that
-    kernel, once a cycle, and the two separate kernels are not launched."""
-    planner, _ = make_planner("m1", fused_critics=True)
+def test_breakdown_files_the_two_critics_kernels_under_critics():
+    """With the path and step critics in two kernels (``fused_critics=False``; the default runs
+    both in one, ``critics_kernel``) the breakdown's critics stage is those two, once a cycle each,
+    and the one kernel is not launched."""
+    planner, _ = make_planner("m1", fused_critics=False)
     x = start(planner)
     planner.step(x)
     prof = profile_cycle(planner, x, repeats=1)
     stages = {k.name: (k.stage, k.calls) for k in prof.kernels}
-    assert stages["critics_kernel"] == ("critics", 1)
-    assert "path_critic_kernel" not in stages and "step_critics_kernel" not in stages
+    assert stages["path_critic_kernel"] == stages["step_critics_kernel"] == ("critics", 1)
+    assert "critics_kernel" not in stages
 
 
 @pytest.mark.parametrize("name", ["m1", "m2", "m3"])
@@ -110,6 +111,7 @@ def test_breakdown_lists_every_kernel_of_a_step_with_its_calls_per_cycle(name, r
         assert in_step["m3_inputs_kernel"] == H
     stages = {k.name: k.stage for k in prof.kernels}
     assert stages["critics_kernel"] == "critics" and stages["update_nominal_kernel"] == "update"
+    assert "path_critic_kernel" not in stages and "step_critics_kernel" not in stages  # the default: one kernel
     assert stages["sample_controls_kernel"] == "sampling" and stages["softmax_weights_kernel"] == "weights"
 
 
