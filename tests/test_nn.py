@@ -100,37 +100,47 @@ def test_dense_vec_func_matches_torch(device, rng):
 
 
 
-# one sample's conv -> conv -> dense chain (M3's encoder sizes), shared out over a block
-_CONV0 = nn.conv2d_shared(1, 15, 15, 8, 3, 2, "elu")
-_CONV1 = nn.conv2d_shared(8, 7, 7, 16, 3, 2, "elu")
-_DENSE = nn.dense_shared(144, 16, "none")
+# one sample's conv -> conv -> dense chain (M3's encoder sizes), shared out over a block whose threads
+# a sample the convolutions know at compile time (``lanes``: 1, or the block's width, as M3's fused kernel)
+_CHAINS = {}
 
 
-@wp.kernel(module="unique", enable_backward=False)
-def _shared_chain(x: wp.array2d(dtype=wp.float32), w0: wp.uint64, b0: wp.uint64, w1: wp.uint64, b1: wp.uint64, w2t: wp.uint64,
+def _shared_chain(lanes):
+    if lanes not in _CHAINS:
+        conv0 = nn.conv2d_shared(1, 15, 15, 8, 3, 2, "elu", lanes)
+        conv1 = nn.conv2d_shared(8, 7, 7, 16, 3, 2, "elu", lanes)
+        dense = nn.dense_shared(144, 16, "none")
+
+        @wp.kernel(module="unique", enable_backward=False)
+        def chain(x: wp.array2d(dtype=wp.float32), w0: wp.uint64, b0: wp.uint64, w1: wp.uint64, b1: wp.uint64, w2t: wp.uint64,
                   b2: wp.uint64, y_out: wp.array2d(dtype=wp.float32)):
-    k, lane = wp.tid()
-    nb = wp.block_dim()
-    t_x = wp.tile_zeros(shape=225, dtype=wp.float32, storage="shared")
-    t_a = wp.tile_zeros(shape=392, dtype=wp.float32, storage="shared")
-    t_b = wp.tile_zeros(shape=144, dtype=wp.float32, storage="shared")
-    t_y = wp.tile_zeros(shape=16, dtype=wp.float32, storage="shared")
-    for r in range((225 + nb - 1) // nb):
-        i = wp.min(r * nb + lane, 224)
-        wp.tile_scatter_masked(t_x, i, x[k, i], r * nb + lane < 225)
-    _CONV0(t_x, 0, w0, b0, t_a, 0, lane, nb)
-    _CONV1(t_a, 0, w1, b1, t_b, 0, lane, nb)
-    _DENSE(t_b, 0, w2t, b2, t_y, 0, lane, nb)
-    if lane == 0:
-        for j in range(16):
-            y_out[k, j] = t_y[j]
+            k, lane = wp.tid()
+            nb = wp.block_dim()
+            t_x = wp.tile_zeros(shape=225, dtype=wp.float32, storage="shared")
+            t_a = wp.tile_zeros(shape=392, dtype=wp.float32, storage="shared")
+            t_b = wp.tile_zeros(shape=144, dtype=wp.float32, storage="shared")
+            t_y = wp.tile_zeros(shape=16, dtype=wp.float32, storage="shared")
+            for r in range((225 + nb - 1) // nb):
+                i = wp.min(r * nb + lane, 224)
+                wp.tile_scatter_masked(t_x, i, x[k, i], r * nb + lane < 225)
+            conv0(t_x, 0, w0, b0, t_a, 0, lane, nb)
+            conv1(t_a, 0, w1, b1, t_b, 0, lane, nb)
+            dense(t_b, 0, w2t, b2, t_y, 0, lane, nb)
+            if lane == 0:
+                for j in range(16):
+                    y_out[k, j] = t_y[j]
+
+        _CHAINS[lanes] = chain
+    return _CHAINS[lanes]
 
 
 @pytest.mark.usefixtures("wide_cpu_blocks")
-@pytest.mark.parametrize("block_dim", [1, 7, 64])
-def test_shared_layers_match_torch(device, rng, block_dim):
+@pytest.mark.parametrize(("block_dim", "lanes"), [(1, 1), (7, 1), (64, 1), (16, 16), (64, 64)])
+def test_shared_layers_match_torch(device, rng, block_dim, lanes):
     """The block-shared conv and dense funcs (a block per sample, outputs shared out over its
-    threads in rounds, handed on through shared tiles) against torch, at any block size."""
+    threads in rounds, handed on through shared tiles) against torch, at any block size, with the
+    convolutions' threads a sample known at compile time (16: two threads a channel of the first
+    convolution, one of the second; 64: eight and four) or not (1: channel after channel)."""
     k = 5
     x = rng.standard_normal((k, 225)).astype(np.float32)
     w0, b0 = rng.uniform(-0.5, 0.5, (8, 1, 3, 3)).astype(np.float32), rng.uniform(-0.5, 0.5, 8).astype(np.float32)
@@ -138,13 +148,14 @@ def test_shared_layers_match_torch(device, rng, block_dim):
     w2, b2 = rng.uniform(-0.1, 0.1, (16, 144)).astype(np.float32), rng.uniform(-0.5, 0.5, 16).astype(np.float32)
     y = wp.zeros((k, 16), dtype=wp.float32, device=device)
     params = [_wp(a, device) for a in (w0, b0, w1, b1, np.ascontiguousarray(w2.T), b2)]  # alive through the launch
-    wp.launch_tiled(_shared_chain, dim=k, inputs=[_wp(x, device)] + [nn.flat_weights(a) for a in params],
+    wp.launch_tiled(_shared_chain(lanes), dim=k, inputs=[_wp(x, device)] + [nn.flat_weights(a) for a in params],
                     outputs=[y], block_dim=block_dim, device=device)
     t = lambda a: torch.from_numpy(a)  # noqa: E731
     a = F.elu(F.conv2d(t(x).reshape(k, 1, 15, 15), t(w0), t(b0), stride=2))
     a = F.elu(F.conv2d(a, t(w1), t(b1), stride=2))
     ref = F.linear(a.flatten(1), t(w2), t(b2)).numpy()
     np.testing.assert_allclose(y.numpy(), ref, atol=ATOL)
+
 
 @wp.kernel(module="unique", enable_backward=False)
 def _tanh_fast(x: wp.array(dtype=wp.float32), y_out: wp.array(dtype=wp.float32)):
