@@ -118,8 +118,9 @@ class LearnedModel:
     def _block_launch(self, k: int) -> tuple[int, int, int, int]:
         """(blocks, threads per block, samples per block, threads a sample runs on) of a rollout of
         K samples. A CPU block is one thread unless ``wp.config.enable_cpu_blocks`` is set (Warp
-        runs wider CPU blocks as fibers then): one sample per block, on its one thread, there."""
+        runs wider CPU blocks as fibers then): one sample per block, on its one thread, there (Warp
+        launches a CPU kernel with one-thread blocks then, whatever ``block_dim`` it is given)."""
         threads, samples = self.block
         if not (self.device.is_cuda or wp.config.enable_cpu_blocks):
-            return k, threads, 1, 1
+            return k, 1, 1, 1
         return (k + samples - 1) // samples, threads, samples, threads // samples

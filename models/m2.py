@@ -647,9 +647,7 @@ class M2(LearnedModel):
                 kernel = m2_block_kernel(layers[0]["out"], layers[0]["act"], samples)
                 wp.launch_tiled(kernel, dim=blocks, inputs=args, outputs=[out], block_dim=threads, device=d)
             elif self.impl == "fused-warp":
-                blocks, threads, samples, lanes = self._block_launch(k)
-                if samples == 1 and lanes == 1:  # a CPU of one-thread blocks: a sample a thread
-                    blocks, threads = k, 1
+                blocks, threads, _, lanes = self._block_launch(k)
                 args[6:12] = self._flat
                 kernel = m2_warp_kernel(self.arch["layers"][0]["out"], self.arch["layers"][0]["act"], lanes)
                 wp.launch(kernel, dim=blocks * threads, inputs=args, outputs=[out], block_dim=threads, device=d)
