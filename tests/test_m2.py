@@ -236,41 +236,36 @@ def test_m2_shipped_weights_match_torch_at_full_horizon(rng, impl):
     assert np.linalg.norm(got[:, -1, X : Y + 1] - x0[:, X : Y + 1], axis=1).min() > 0.1
 
 
-@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 64, 4), (True, 64, 1), (True, 32, 4), (True, 24, 3), (True, 8, 8),
-                                                      (True, m2mod.BLOCK_THREADS, m2mod.BLOCK_SAMPLES)],
-                         ids=["one-thread-blocks", "64-threads-1-sample", "32-threads-4-samples", "24-threads-3-samples",
-                              "8-threads-8-samples", "the-cuda-default"])
-def test_m2_block_rollout_matches_the_per_thread_path(rng, monkeypatch, wide, threads, samples):
+SHAPED_CASES = {
+    # the block rollout: 6 samples in blocks of 1, 3, 4 (a last block half past K), 8 (one thread a
+    # sample) and the CUDA default's 16 (ten past K)
+    "block-one-thread-blocks": ("fused-block", False, 64, 4), "block-64-threads-1-sample": ("fused-block", True, 64, 1),
+    "block-32-threads-4-samples": ("fused-block", True, 32, 4), "block-24-threads-3-samples": ("fused-block", True, 24, 3),
+    "block-8-threads-8-samples": ("fused-block", True, 8, 8),
+    "block-the-cuda-default": ("fused-block", True, m2mod.BLOCK_THREADS, m2mod.BLOCK_SAMPLES),
+    # the warp rollout at 8, 16, 4 and 1 threads a sample (a warp's last samples compute past K, write nothing)
+    "warp-one-thread-blocks": ("fused-warp", False, 128, 16), "warp-8-lanes": ("fused-warp", True, 32, 4),
+    "warp-16-lanes": ("fused-warp", True, 32, 2), "warp-4-lanes": ("fused-warp", True, 64, 16),
+    "warp-1-lane": ("fused-warp", True, 64, 64),
+    "warp-the-cuda-default": ("fused-warp", True, m2mod.WARP_THREADS, m2mod.WARP_SAMPLES),
+}
+
+
+@pytest.mark.parametrize(("impl", "wide", "threads", "samples"), list(SHAPED_CASES.values()), ids=list(SHAPED_CASES))
+def test_m2_shaped_rollouts_match_the_per_thread_path(rng, monkeypatch, impl, wide, threads, samples):
     """The block rollout (a block per few samples, a sample's threads running its physics, each
-    layer one tile matmul over the block's samples) against one thread per sample
-    (``fused-scalar``): the same states up to rounding (the matmul adds the bias last), at one
-    thread per block and at CUDA block widths, with 6 samples in blocks of 1, 3, 4 (a last block
-    half past K), 8 (one thread per sample) and the CUDA default's 16 (ten past K)."""
+    layer one tile matmul over the block's samples) and the warp rollout (a sample on some lanes
+    of a warp, the layers and the contact lookups shared out over them by register shuffles)
+    against one thread per sample (``fused-scalar``): the same states up to rounding (the matmul
+    adds the bias last; the residual's butterfly sum), at one thread per block and at CUDA block
+    widths."""
     import warp as wp
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
-    model = M2(VEH, dt=DT, device="cpu", impl="fused-block", block_threads=threads, block_samples=samples)
-    block, thread = cpu_rollouts_at_h30(rng, model, M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
-    assert np.all(np.isfinite(block))
-    np.testing.assert_allclose(block, thread, rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize(("wide", "threads", "samples"), [(False, 128, 16), (True, 32, 4), (True, 32, 2), (True, 64, 16), (True, 64, 64),
-                                                      (True, m2mod.WARP_THREADS, m2mod.WARP_SAMPLES)],
-                         ids=["one-thread-blocks", "8-lanes", "16-lanes", "4-lanes", "1-lane", "the-cuda-default"])
-def test_m2_warp_rollout_matches_the_per_thread_path(rng, monkeypatch, wide, threads, samples):
-    """The warp rollout (a sample on some lanes of a warp, the layers and the contact lookups
-    shared out over them by register shuffles) against one thread per sample (``fused-scalar``):
-    the same states up to rounding (the residual's butterfly sum), at one thread per block and at
-    CUDA block widths with 8, 16, 4 and 1 threads a sample (6 samples: a warp's last samples
-    compute past K and write nothing)."""
-    import warp as wp
-
-    monkeypatch.setattr(wp.config, "enable_cpu_blocks", wide)
-    model = M2(VEH, dt=DT, device="cpu", impl="fused-warp", block_threads=threads, block_samples=samples)
-    warp_path, thread = cpu_rollouts_at_h30(rng, model, M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
-    assert np.all(np.isfinite(warp_path))
-    np.testing.assert_allclose(warp_path, thread, rtol=1e-5, atol=1e-5)
+    model = M2(VEH, dt=DT, device="cpu", impl=impl, block_threads=threads, block_samples=samples)
+    shaped, thread = cpu_rollouts_at_h30(rng, model, M2(VEH, dt=DT, device="cpu", impl="fused-scalar"))
+    assert np.all(np.isfinite(shaped))
+    np.testing.assert_allclose(shaped, thread, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize(("threads", "samples", "match"), [(96, 8, "32-thread warp"), (48, 2, "multiple of 32"), (64, 2, "hidden = 64")])
